@@ -1,0 +1,1 @@
+"""Stage-labelled MCAP episodes, catalogue and the training reader: issue 4."""

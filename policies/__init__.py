@@ -1,0 +1,1 @@
+"""Policy runtime, policy nodes, scripted partners and BC training: issue 5."""

@@ -1,0 +1,55 @@
+"""`sai-console`: one command, one subcommand per job (an explicit registry, no import magic)."""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import sys
+from collections.abc import Callable
+from typing import Annotated, Any, Union
+
+import tyro
+
+from server.router import RouterConfig, run_router
+from server.sim.config import SimConfig
+
+
+def run_sim(config: SimConfig) -> None:
+    # Offscreen rendering needs its GL backend chosen before mujoco creates a context.
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from server.sim.backend import SimBackend
+
+    backend = SimBackend(config)
+    signal.signal(signal.SIGTERM, lambda *_: backend.stop())
+    endpoints = ", ".join(config.bus.listen + config.bus.connect) or "(zenoh config file)"
+    print(
+        f"sim: task {backend.world.spec.task}, robots {', '.join(backend.robots)}, {backend.pacing}, bus {endpoints}",
+        flush=True,
+    )
+    try:
+        backend.run()
+    except KeyboardInterrupt:
+        backend.close()
+
+
+COMMANDS: dict[str, tuple[type, Callable[[Any], None], str]] = {
+    "sim": (SimConfig, run_sim, "run the MuJoCo two-robot simulator backend on the bus"),
+    "router": (RouterConfig, run_router, "run a Zenoh router session for multi-machine setups"),
+}
+
+
+def main(argv: list[str] | None = None) -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    choices = tuple(
+        Annotated[cls, tyro.conf.subcommand(name, description=doc)] for name, (cls, _, doc) in COMMANDS.items()
+    )
+    config = tyro.cli(Union[choices], args=argv)  # type: ignore[valid-type]  # noqa: UP007
+    for cls, run, _ in COMMANDS.values():
+        if isinstance(config, cls):
+            run(config)
+            return
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Per-dimension interventions and partner pauses during policy rollouts: issue 6."""

@@ -1,0 +1,221 @@
+"""Zenoh sessions from explicit endpoints, and typed, validating publish/subscribe/query helpers."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Generic, TypeVar
+
+import msgspec
+import zenoh
+
+from .codec import Decoder, Rejected, RejectionStats, encode
+from .messages import Header
+from .topics import Delivery, Query, Role, Topic, liveliness_key
+
+T = TypeVar("T", bound=msgspec.Struct)
+R = TypeVar("R", bound=msgspec.Struct)
+log = logging.getLogger("sai.bus")
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+@dataclass
+class BusConfig:
+    """Where a node joins the bus. With no config file: peer mode, scouting off, explicit
+    endpoints only, loopback by default. A Zenoh JSON5 config file replaces all of that
+    (for real networks, TLS, routers); `listen`/`connect` given here are then added to it."""
+
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    config_file: Path | None = None
+    mode: str = "peer"
+    # Lease of this node's links. Short for nodes whose silence must be noticed fast (robot
+    # backends): a frozen peer is seen after ~0.75 x lease (FACTS.md).
+    lease_ms: int | None = None
+    shared_memory: bool = True
+
+    def to_zenoh(self) -> zenoh.Config:
+        if self.config_file is not None:
+            config = zenoh.Config.from_file(str(self.config_file))
+            if self.listen:
+                config.insert_json5("listen/endpoints", json.dumps(self.listen))
+            if self.connect:
+                config.insert_json5("connect/endpoints", json.dumps(self.connect))
+            return config
+        doc: dict[str, Any] = {
+            "mode": self.mode,
+            "listen": {"endpoints": self.listen},
+            "connect": {"endpoints": self.connect},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}, "delay": 0},
+            "transport": {"shared_memory": {"enabled": self.shared_memory}},
+        }
+        if self.lease_ms is not None:
+            doc["transport"]["link"] = {"tx": {"lease": self.lease_ms, "keep_alive": 4}}
+        return zenoh.Config.from_json5(json.dumps(doc))
+
+
+def _qos(delivery: Delivery) -> dict[str, Any]:
+    if delivery is Delivery.PREVIEW:
+        return {"congestion_control": zenoh.CongestionControl.DROP, "priority": zenoh.Priority.DATA_LOW}
+    return {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": zenoh.Priority.DATA_HIGH}
+
+
+class SeqCounter:
+    """Per-publisher sequence numbers, starting at 0."""
+
+    def __init__(self) -> None:
+        self._next = 0
+        self._lock = threading.Lock()
+
+    def next(self) -> int:
+        with self._lock:
+            value = self._next
+            self._next += 1
+            return value
+
+
+class TypedPublisher(Generic[T]):
+    def __init__(self, session: zenoh.Session, topic: Topic[T], key: str) -> None:
+        self.topic = topic
+        self.key = key
+        self.seq = SeqCounter()
+        self._publisher = session.declare_publisher(key, **_qos(topic.delivery))
+
+    def put(self, message: T) -> None:
+        self._publisher.put(encode(message))
+
+    def put_raw(self, payload: bytes) -> None:
+        """Send bytes as they are (conformance tests use it to send malformed messages)."""
+        self._publisher.put(payload)
+
+    def close(self) -> None:
+        self._publisher.undeclare()
+
+
+class Bus:
+    """One Zenoh session plus the project's typed helpers. Close it, or use it as a context."""
+
+    def __init__(self, config: BusConfig) -> None:
+        self.config = config
+        self.session = zenoh.open(config.to_zenoh())
+        self.stats = RejectionStats()
+        self._declared: list[Any] = []
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            with contextlib.suppress(Exception):  # already gone with the session
+                entity.undeclare()
+        self._declared.clear()
+        if not self.session.is_closed():
+            self.session.close()
+
+    def publisher(self, topic: Topic[T], **parts: str) -> TypedPublisher[T]:
+        pub = TypedPublisher(self.session, topic, topic.key(**parts))
+        self._declared.append(pub._publisher)
+        return pub
+
+    def subscribe(
+        self,
+        topic: Topic[T],
+        callback: Callable[[T, str], None],
+        *,
+        key: str | None = None,
+        expected_robot: str | None = None,
+        on_reject: Callable[[str, Rejected], None] | None = None,
+        **parts: str,
+    ) -> Any:
+        """Deliver only valid messages to `callback(message, key)`; count the rest."""
+        decoder = Decoder(topic.message)
+        key_expr = key or topic.key(**parts)
+
+        def handle(sample: zenoh.Sample) -> None:
+            sample_key = str(sample.key_expr)
+            try:
+                message = decoder.decode(sample.payload.to_bytes())
+                header: Header | None = getattr(message, "header", None)
+                if expected_robot is not None and header is not None and header.robot != expected_robot:
+                    raise Rejected("wrong_robot", f"header robot {header.robot!r} on {sample_key}")
+            except Rejected as rejection:
+                self.stats.record(sample_key, rejection)
+                if on_reject is not None:
+                    on_reject(sample_key, rejection)
+                return
+            try:
+                callback(message, sample_key)
+            except Exception:
+                log.exception("subscriber callback for %s failed", sample_key)
+
+        sub = self.session.declare_subscriber(key_expr, handle)
+        self._declared.append(sub)
+        return sub
+
+    def serve(self, query: Query[T], handler: Callable[[T], msgspec.Struct], **parts: str) -> Any:
+        """Answer `query` with handler(request); invalid requests get an error reply."""
+        decoder = Decoder(query.request)
+        key_expr = query.key(**parts)
+
+        def handle(zquery: zenoh.Query) -> None:
+            payload = zquery.payload.to_bytes() if zquery.payload is not None else b""
+            try:
+                request = decoder.decode(payload)
+            except Rejected as rejection:
+                self.stats.record(key_expr, rejection)
+                zquery.reply_err(str(rejection).encode())
+                return
+            try:
+                reply = handler(request)
+            except Exception as error:
+                log.exception("query handler for %s failed", key_expr)
+                zquery.reply_err(f"handler_error: {error}".encode())
+                return
+            zquery.reply(key_expr, encode(reply))
+
+        queryable = self.session.declare_queryable(key_expr, handle)
+        self._declared.append(queryable)
+        return queryable
+
+    def request(self, query: Query[T], request: T, reply_type: type[R], timeout_s: float = 2.0, **parts: str) -> R:
+        """Send one query and return its single reply; raises BusError on no/err reply."""
+        key_expr = query.key(**parts)
+        replies = self.session.get(key_expr, payload=encode(request), timeout=timeout_s)
+        for reply in replies:
+            if reply.ok is not None:
+                return Decoder(reply_type).decode(reply.ok.payload.to_bytes())
+            error = reply.err.payload.to_bytes().decode(errors="replace") if reply.err else "?"
+            raise BusError(f"{key_expr}: {error}")
+        raise BusError(f"{key_expr}: no reply within {timeout_s} s (is the backend running?)")
+
+    def declare_alive(self, role: Role, name: str) -> Any:
+        token = self.session.liveliness().declare_token(liveliness_key(role, name))
+        self._declared.append(token)
+        return token
+
+    def alive(self, role: Role, name: str, timeout_s: float = 1.0) -> bool:
+        replies = self.session.liveliness().get(liveliness_key(role, name), timeout=timeout_s)
+        return any(reply.ok is not None for reply in replies)
+
+    def watch_alive(self, key_expr: str, callback: Callable[[str, bool], None]) -> Any:
+        """callback(key, alive) for every token matching key_expr, present ones included."""
+
+        def handle(sample: zenoh.Sample) -> None:
+            callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        sub = self.session.liveliness().declare_subscriber(key_expr, handle, history=True)
+        self._declared.append(sub)
+        return sub
+
+
+class BusError(RuntimeError):
+    pass

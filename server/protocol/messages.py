@@ -1,0 +1,267 @@
+"""Every message on the SAI bus, defined once.
+
+Messages are msgspec Structs encoded as MessagePack maps (field name -> value), so a bridge
+in any language can produce them with an ordinary msgpack library. Each carries a Header.
+Validation runs inside decoding (``__post_init__``): a message that decodes is well formed,
+finite, of the right size and within limits. Constructing an invalid message in Python raises
+the same errors, so the project cannot publish what it would reject.
+
+Error texts start with a reason tag (``wrong_size:``, ``non_finite:``, ``out_of_limits:``,
+``invalid:``) that the codec turns into a counted rejection reason.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import msgspec
+
+from .layout import ACTION_DIM, ACTION_HIGH, ACTION_LOW, DIM_NAMES, ROBOT_IDS, TORQUE_DIM
+
+SCHEMA_VERSION = 1
+ENV_ID = "env"  # Header.robot for messages that belong to no single robot
+LIMIT_TOLERANCE = 1e-9
+MAX_CAMERA_BYTES = 8 * 1024 * 1024
+CAMERA_ENCODINGS = ("jpeg", "png")
+EVENT_KINDS = (
+    "backend_started",
+    "backend_stopping",
+    "reset",
+    "hold_start",
+    "hold_end",
+    "grasp",
+    "release",
+    "rejected",
+)
+
+
+def check_vector(
+    field: str,
+    values: Sequence[float],
+    size: int,
+    low: Sequence[float] | None = None,
+    high: Sequence[float] | None = None,
+) -> None:
+    if len(values) != size:
+        raise ValueError(f"wrong_size: {field} has {len(values)} values, expected {size}")
+    for i, v in enumerate(values):
+        if not math.isfinite(v):
+            raise ValueError(f"non_finite: {field}[{i}] is {v}")
+    if low is None or high is None:
+        return
+    for i, v in enumerate(values):
+        if v < low[i] - LIMIT_TOLERANCE or v > high[i] + LIMIT_TOLERANCE:
+            name = DIM_NAMES[i] if size == ACTION_DIM else str(i)
+            raise ValueError(f"out_of_limits: {field}[{i}] ({name}) = {v:.6g} outside [{low[i]:.6g}, {high[i]:.6g}]")
+
+
+def _check_robot(robot: str, allow_env: bool) -> None:
+    if robot in ROBOT_IDS or (allow_env and robot == ENV_ID):
+        return
+    raise ValueError(f"invalid: unknown robot id {robot!r}")
+
+
+class _Base(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+class Header(_Base):
+    stamp_ns: int  # source timestamp, integer nanoseconds (the sender's clock, see docs)
+    seq: int  # per-publisher sequence number, strictly increasing
+    robot: str  # "A", "B" or "env"
+    version: int = SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        if self.version != SCHEMA_VERSION:
+            raise ValueError(f"unknown_version: schema version {self.version}, expected {SCHEMA_VERSION}")
+        if self.stamp_ns < 0 or self.seq < 0:
+            raise ValueError("invalid: stamp_ns and seq must be >= 0")
+
+
+class RobotCommand(_Base):
+    """What a robot executes: the 17-dim action (layout.py). Only the console publishes it."""
+
+    header: Header
+    action: list[float]
+
+    def __post_init__(self) -> None:
+        _check_robot(self.header.robot, allow_env=False)
+        check_vector("action", self.action, ACTION_DIM, ACTION_LOW, ACTION_HIGH)
+
+
+class RobotState(_Base):
+    """Proprio state: position = (base x, y, yaw, 14 joints), velocity = (vx, vy, omega, 14)."""
+
+    header: Header
+    position: list[float]
+    velocity: list[float]
+    holding: bool  # True while the robot holds (no fresh valid command, or reset)
+    hold_reason: str = ""  # "startup", "watchdog", "reset", "" when active
+
+    def __post_init__(self) -> None:
+        _check_robot(self.header.robot, allow_env=False)
+        check_vector("position", self.position, ACTION_DIM)
+        check_vector("velocity", self.velocity, ACTION_DIM)
+
+
+class ArmTorques(_Base):
+    """Measured arm joint torques [N m], left arm then right arm (layout.TORQUE_NAMES)."""
+
+    header: Header
+    torques: list[float]
+
+    def __post_init__(self) -> None:
+        _check_robot(self.header.robot, allow_env=False)
+        check_vector("torques", self.torques, TORQUE_DIM)
+
+
+class ExecutedCommand(_Base):
+    """The action a robot actually applied on one control tick (zeros on the base while holding)."""
+
+    header: Header
+    action: list[float]
+    command_seq: int  # seq of the RobotCommand applied, -1 while holding
+    holding: bool
+
+    def __post_init__(self) -> None:
+        _check_robot(self.header.robot, allow_env=False)
+        check_vector("action", self.action, ACTION_DIM, ACTION_LOW, ACTION_HIGH)
+
+
+class CameraFrame(_Base):
+    """One encoded image. Header.robot is the robot carrying the camera, or "env"."""
+
+    header: Header
+    camera: str
+    encoding: str  # "jpeg" (colour) or "png" (masks)
+    width: int
+    height: int
+    data: bytes
+
+    def __post_init__(self) -> None:
+        _check_robot(self.header.robot, allow_env=True)
+        if self.encoding not in CAMERA_ENCODINGS:
+            raise ValueError(f"invalid: encoding {self.encoding!r} not in {CAMERA_ENCODINGS}")
+        if not (0 < self.width <= 8192 and 0 < self.height <= 8192):
+            raise ValueError(f"invalid: image size {self.width}x{self.height}")
+        if not 0 < len(self.data) <= MAX_CAMERA_BYTES:
+            raise ValueError(f"wrong_size: image payload of {len(self.data)} bytes")
+
+
+class Grasp(_Base):
+    gripper: str  # "A/left", "B/right", "partner/left", ...
+    target: str  # what it holds: "board/A_left", "cloth/corner_0", ...
+
+
+class EnvState(_Base):
+    """Privileged environment state: for display and evaluation only, never for policies."""
+
+    header: Header
+    task: str
+    object_pose: list[float]  # board (x, y, z, qw, qx, qy, qz); empty when the task has none
+    cloth_vertices: list[float]  # flattened (x, y, z) per vertex; empty when no cloth
+    cloth_shape: list[int]  # (rows, cols) of the cloth grid; empty when no cloth
+    grasps: list[Grasp]
+
+    def __post_init__(self) -> None:
+        if self.header.robot != ENV_ID:
+            raise ValueError(f"invalid: env state must carry robot {ENV_ID!r}")
+        if self.object_pose:
+            check_vector("object_pose", self.object_pose, 7)
+        if self.cloth_vertices or self.cloth_shape:
+            if len(self.cloth_shape) != 2 or min(self.cloth_shape) <= 0:
+                raise ValueError("invalid: cloth_shape must be (rows, cols)")
+            n = 3 * self.cloth_shape[0] * self.cloth_shape[1]
+            check_vector("cloth_vertices", self.cloth_vertices, n)
+
+
+class Event(_Base):
+    header: Header
+    source: str  # the node that raised it, e.g. "sim"
+    kind: str
+    detail: dict[str, str] = {}
+
+    def __post_init__(self) -> None:
+        if not self.kind or len(self.kind) > 64:
+            raise ValueError("invalid: event kind must be 1..64 characters")
+
+
+class RobotHealth(_Base):
+    holding: bool
+    hold_reason: str
+    watchdog_holds: int  # times the watchdog has made this robot hold
+    commands_accepted: int
+    last_command_age_ms: float  # -1 when no command has been received yet
+
+
+class BackendStatus(_Base):
+    """A backend's counters, published once a second and served on request."""
+
+    header: Header
+    backend: str
+    pacing: str  # "realtime" or "lockstep"
+    tick: int
+    sim_time_ns: int
+    real_time_factor: float
+    robots: dict[str, RobotHealth]
+    rejected: dict[str, dict[str, int]]  # topic key -> reason -> count
+
+
+class ResetRequest(_Base):
+    header: Header
+    seed: int
+    perturbation: float = 1.0  # scale of the seeded random object-pose perturbation, 0 = none
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.perturbation) and 0.0 <= self.perturbation <= 1.0):
+            raise ValueError("out_of_limits: perturbation must be in [0, 1]")
+
+
+class StepRequest(_Base):
+    """Lockstep only: advance `ticks` control ticks, after commands up to `after_seq` arrived."""
+
+    header: Header
+    ticks: int = 1
+    after_seq: dict[str, int] = {}  # robot -> seq of the last command sent before this request
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.ticks <= 100_000:
+            raise ValueError("out_of_limits: ticks must be in [1, 100000]")
+
+
+class StatusRequest(_Base):
+    header: Header
+
+
+class DescriptionRequest(_Base):
+    header: Header
+
+
+class Reply(_Base):
+    """Reply to every query: ok plus a reason on failure, and the backend's tick/time."""
+
+    header: Header
+    ok: bool
+    error: str = ""
+    tick: int = 0
+    sim_time_ns: int = 0
+
+
+class RobotDescription(_Base):
+    robot: str
+    actuators: list[str]  # 17 actuator names in the order of layout.DIMS
+    state_joints: list[str]  # 17 joint names giving the state (base x, y, yaw, then arm joints)
+    cameras: list[str]
+
+
+class DescriptionReply(_Base):
+    """The scene a backend simulates or a robot has: MJCF text, its assets, the 17-dim mapping."""
+
+    header: Header
+    backend: str
+    task: str
+    mjcf: str
+    assets: dict[str, bytes]
+    robots: list[RobotDescription]
+    control_hz: float

@@ -1,0 +1,153 @@
+"""The one table of key expressions: per topic, its message type and delivery policy."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+from typing import Generic, TypeVar
+
+import msgspec
+
+from . import messages as m
+
+PREFIX = "sai/v1"
+T = TypeVar("T", bound=msgspec.Struct)
+
+
+class Delivery(enum.Enum):
+    # Commands, events and everything recorded: reliable, and a full queue blocks the sender
+    # rather than dropping (FACTS.md: the default DROP lost ~25% under load).
+    RELIABLE = "reliable"
+    # Previews (camera frames): reliable transport, but a congested link drops the frame.
+    PREVIEW = "preview"
+
+
+@dataclass(frozen=True, slots=True)
+class Topic(Generic[T]):
+    name: str
+    pattern: str  # key expression with {placeholders}
+    message: type[T]
+    delivery: Delivery
+    doc: str
+
+    def key(self, **parts: str) -> str:
+        return self.pattern.format(**parts)
+
+    def wildcard(self) -> str:
+        """The pattern with every placeholder replaced by `*` (to subscribe to all of them)."""
+        out = self.pattern
+        while "{" in out:
+            start = out.index("{")
+            out = out[:start] + "*" + out[out.index("}", start) + 1 :]
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class Query(Generic[T]):
+    name: str
+    pattern: str
+    request: type[T]
+    reply: type[msgspec.Struct]
+    doc: str
+
+    def key(self, **parts: str) -> str:
+        return self.pattern.format(**parts)
+
+
+STATE = Topic(
+    "state", f"{PREFIX}/robot/{{robot}}/state", m.RobotState, Delivery.RELIABLE, "proprio state at the control rate"
+)
+TORQUES = Topic(
+    "torques",
+    f"{PREFIX}/robot/{{robot}}/torques",
+    m.ArmTorques,
+    Delivery.RELIABLE,
+    "measured arm joint torques at the control rate",
+)
+COMMAND = Topic(
+    "command",
+    f"{PREFIX}/robot/{{robot}}/command",
+    m.RobotCommand,
+    Delivery.RELIABLE,
+    "the command a robot executes; the console is its only publisher",
+)
+EXECUTED = Topic(
+    "executed",
+    f"{PREFIX}/robot/{{robot}}/executed",
+    m.ExecutedCommand,
+    Delivery.RELIABLE,
+    "the action the robot applied on each control tick",
+)
+CAMERA = Topic(
+    "camera",
+    f"{PREFIX}/robot/{{robot}}/camera/{{camera}}",
+    m.CameraFrame,
+    Delivery.PREVIEW,
+    "camera frames of a robot's cameras (robot 'env': shared cameras)",
+)
+ENV_STATE = Topic(
+    "env_state",
+    f"{PREFIX}/env/state",
+    m.EnvState,
+    Delivery.RELIABLE,
+    "privileged object state: display and evaluation only, never policies",
+)
+EVENTS = Topic("events", f"{PREFIX}/events/{{source}}", m.Event, Delivery.RELIABLE, "discrete events from a node")
+STATUS = Topic(
+    "status", f"{PREFIX}/backend/{{backend}}/status", m.BackendStatus, Delivery.RELIABLE, "a backend's counters, 1 Hz"
+)
+
+TOPICS: dict[str, Topic[msgspec.Struct]] = {
+    t.name: t  # type: ignore[misc]
+    for t in (STATE, TORQUES, COMMAND, EXECUTED, CAMERA, ENV_STATE, EVENTS, STATUS)
+}
+
+RESET = Query(
+    "reset",
+    f"{PREFIX}/backend/{{backend}}/query/reset",
+    m.ResetRequest,
+    m.Reply,
+    "reset the scene with a seed; robots hold until commanded",
+)
+STEP = Query(
+    "step",
+    f"{PREFIX}/backend/{{backend}}/query/step",
+    m.StepRequest,
+    m.Reply,
+    "lockstep backends only: advance N control ticks",
+)
+STATUS_QUERY = Query(
+    "status_query",
+    f"{PREFIX}/backend/{{backend}}/query/status",
+    m.StatusRequest,
+    m.BackendStatus,
+    "the current BackendStatus",
+)
+DESCRIPTION = Query(
+    "description",
+    f"{PREFIX}/backend/{{backend}}/query/description",
+    m.DescriptionRequest,
+    m.DescriptionReply,
+    "scene MJCF, assets and mapping",
+)
+
+QUERIES: dict[str, Query[msgspec.Struct]] = {
+    q.name: q  # type: ignore[misc]
+    for q in (RESET, STEP, STATUS_QUERY, DESCRIPTION)
+}
+
+
+class Role(enum.Enum):
+    BACKEND = "backend"  # a simulator or a robot bridge
+    ROBOT = "robot"  # one per robot a backend drives; its loss means the robot is gone
+    CONSOLE = "console"
+    POLICY = "policy"
+    TELEOP = "teleop"
+
+
+def liveliness_key(role: Role, name: str) -> str:
+    return f"{PREFIX}/alive/{role.value}/{name}"
+
+
+def liveliness_wildcard(role: Role | None = None) -> str:
+    return f"{PREFIX}/alive/{role.value if role else '*'}/*"

@@ -1,0 +1,31 @@
+"""`sai-console router`: a Zenoh router session in Python, for multi-machine setups
+(zenohd is on neither PyPI nor Debian; FACTS.md)."""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+from dataclasses import dataclass, field
+
+from server.protocol.bus import DEFAULT_ENDPOINT, Bus, BusConfig
+
+
+@dataclass
+class RouterConfig:
+    bus: BusConfig = field(default_factory=lambda: BusConfig(listen=[DEFAULT_ENDPOINT], mode="router"))
+    duration_s: float = 0.0
+    """Stop after this long; 0 runs until interrupted."""
+
+
+def run_router(config: RouterConfig) -> None:
+    config.bus.mode = "router"
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with Bus(config.bus) as bus:
+        print(
+            f"zenoh router {bus.session.zid()} listening on {', '.join(config.bus.listen) or '(config file)'}",
+            flush=True,
+        )
+        with contextlib.suppress(KeyboardInterrupt):
+            stop.wait(config.duration_s if config.duration_s > 0 else None)

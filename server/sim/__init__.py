@@ -1,0 +1,1 @@
+"""The MuJoCo two-robot simulator backend."""

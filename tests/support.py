@@ -1,0 +1,268 @@
+"""Test support: start real backends as processes on free loopback ports, and a bus client
+that records what it hears. Nothing here is imported by production code."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from server.protocol import messages as m
+from server.protocol import topics as t
+from server.protocol.bus import Bus, BusConfig, TypedPublisher
+from server.protocol.layout import ACTION_DIM
+
+START_TIMEOUT_S = 60.0
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class BackendProcess:
+    endpoint: str
+    name: str
+    process: subprocess.Popen[bytes] | None
+    log_path: str
+
+    def log(self) -> str:
+        with open(self.log_path, errors="replace") as f:
+            return f.read()
+
+
+@contextlib.contextmanager
+def sim_process(*args: str, name: str = "sim", tmp_path: str = "/tmp") -> Iterator[BackendProcess]:
+    """`sai-console sim ARGS` on a free port; terminated (SIGTERM, then SIGKILL) on exit."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    log_path = os.path.join(tmp_path, f"sim-{port}.log")
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    with open(log_path, "wb") as log:
+        process = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "server.cli",
+                "sim",
+                "--name",
+                name,
+                "--bus.listen",
+                endpoint,
+                "--no-status-line",
+                *args,
+            ],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
+    backend = BackendProcess(endpoint, name, process, log_path)
+    try:
+        yield backend
+    finally:
+        stop_process(process)
+
+
+def stop_process(process: subprocess.Popen[bytes]) -> None:
+    if process.poll() is None:
+        process.send_signal(signal.SIGCONT)
+        process.terminate()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(timeout=10)
+
+
+def client_bus(endpoint: str) -> Bus:
+    return Bus(BusConfig(connect=[endpoint]))
+
+
+def wait_until(predicate, timeout_s: float, interval_s: float = 0.005) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval_s)
+    return bool(predicate())
+
+
+@dataclass
+class Received:
+    """Everything a client heard, per robot, in arrival order, with receipt times."""
+
+    states: dict[str, list[tuple[float, m.RobotState]]] = field(default_factory=lambda: defaultdict(list))
+    executed: dict[str, list[m.ExecutedCommand]] = field(default_factory=lambda: defaultdict(list))
+    torques: dict[str, list[m.ArmTorques]] = field(default_factory=lambda: defaultdict(list))
+    env: list[m.EnvState] = field(default_factory=list)
+    events: list[m.Event] = field(default_factory=list)
+    frames: dict[str, list[m.CameraFrame]] = field(default_factory=lambda: defaultdict(list))
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def latest_state(self, robot: str) -> m.RobotState | None:
+        with self.lock:
+            items = self.states.get(robot)
+            return items[-1][1] if items else None
+
+
+class RobotClient:
+    """A test's view of a backend: subscriptions to everything, command publishers, queries."""
+
+    def __init__(self, backend: BackendProcess, robots: tuple[str, ...] = ("A", "B")) -> None:
+        self.backend = backend
+        self.bus = client_bus(backend.endpoint)
+        self.robots = robots
+        self.rx = Received()
+        self.alive: dict[str, bool] = {}
+        self.bus.watch_alive(t.liveliness_wildcard(), self._on_alive)
+        for robot in robots:
+            self.bus.subscribe(t.STATE, self._on_state, robot=robot)
+            self.bus.subscribe(t.EXECUTED, self._on_executed, robot=robot)
+            self.bus.subscribe(t.TORQUES, self._on_torques, robot=robot)
+        self.bus.subscribe(t.ENV_STATE, self._on_env)
+        self.bus.subscribe(t.EVENTS, self._on_event, key=t.EVENTS.wildcard())
+        self.bus.subscribe(t.CAMERA, self._on_frame, key=t.CAMERA.wildcard())
+        self.commands: dict[str, TypedPublisher[m.RobotCommand]] = {
+            r: self.bus.publisher(t.COMMAND, robot=r) for r in robots
+        }
+
+    def close(self) -> None:
+        self.bus.close()
+
+    # ------------------------------------------------------------ callbacks
+    def _on_alive(self, key: str, alive: bool) -> None:
+        self.alive[key] = alive
+
+    def _on_state(self, msg: m.RobotState, _key: str) -> None:
+        with self.rx.lock:
+            self.rx.states[msg.header.robot].append((time.monotonic(), msg))
+
+    def _on_executed(self, msg: m.ExecutedCommand, _key: str) -> None:
+        with self.rx.lock:
+            self.rx.executed[msg.header.robot].append(msg)
+
+    def _on_torques(self, msg: m.ArmTorques, _key: str) -> None:
+        with self.rx.lock:
+            self.rx.torques[msg.header.robot].append(msg)
+
+    def _on_env(self, msg: m.EnvState, _key: str) -> None:
+        with self.rx.lock:
+            self.rx.env.append(msg)
+
+    def _on_event(self, msg: m.Event, _key: str) -> None:
+        with self.rx.lock:
+            self.rx.events.append(msg)
+
+    def _on_frame(self, msg: m.CameraFrame, key: str) -> None:
+        with self.rx.lock:
+            self.rx.frames[key].append(msg)
+
+    # ------------------------------------------------------------ helpers
+    def wait_ready(self, timeout_s: float = START_TIMEOUT_S, need_state: bool = True) -> None:
+        """Wait on liveliness (and a first state per robot), never on fixed sleeps."""
+        keys = [t.liveliness_key(t.Role.ROBOT, r) for r in self.robots]
+        ok = wait_until(
+            lambda: (
+                all(self.alive.get(k) for k in keys)
+                and (not need_state or all(self.rx.latest_state(r) for r in self.robots))
+            ),
+            timeout_s,
+        )
+        if not ok:
+            log = self.backend.log() if self.backend.process else ""
+            raise AssertionError(f"backend not ready within {timeout_s} s; alive={self.alive}\n{log[-3000:]}")
+
+    def command(self, robot: str, action: np.ndarray | list[float], stamp_ns: int | None = None) -> int:
+        pub = self.commands[robot]
+        seq = pub.seq.next()
+        pub.put(
+            m.RobotCommand(
+                header=m.Header(stamp_ns=stamp_ns if stamp_ns is not None else time.time_ns(), seq=seq, robot=robot),
+                action=list(map(float, action)),
+            )
+        )
+        return seq
+
+    def hold_pose_action(self, robot: str) -> np.ndarray:
+        """A command that keeps the robot where it is (base still, arms at measured pose)."""
+        state = self.rx.latest_state(robot)
+        assert state is not None
+        action = np.array(state.position, dtype=float)
+        action[0:3] = 0.0
+        return action
+
+    def status(self) -> m.BackendStatus:
+        request = m.StatusRequest(header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID))
+        return self.bus.request(t.STATUS_QUERY, request, m.BackendStatus, backend=self.backend.name)
+
+    def reset(self, seed: int, perturbation: float = 1.0) -> m.Reply:
+        request = m.ResetRequest(
+            header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID), seed=seed, perturbation=perturbation
+        )
+        return self.bus.request(t.RESET, request, m.Reply, timeout_s=10.0, backend=self.backend.name)
+
+    def description(self) -> m.DescriptionReply:
+        request = m.DescriptionRequest(header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID))
+        return self.bus.request(t.DESCRIPTION, request, m.DescriptionReply, timeout_s=10.0, backend=self.backend.name)
+
+    def rejected(self, reason: str, robot: str = "A") -> int:
+        key = t.COMMAND.key(robot=robot)
+        return self.status().rejected.get(key, {}).get(reason, 0)
+
+
+class LockstepDriver:
+    """Drives a --lockstep backend tick by tick: command each robot, then step."""
+
+    def __init__(self, client: RobotClient) -> None:
+        self.client = client
+        self._seq = 0
+        client.wait_ready(need_state=False)
+        self.step()  # a lockstep backend publishes state only when it steps
+
+    def step(self, actions: dict[str, np.ndarray] | None = None, ticks: int = 1) -> m.Reply:
+        after: dict[str, int] = {}
+        for robot, action in (actions or {}).items():
+            sim_ns = self.sim_time_ns()
+            after[robot] = self.client.command(robot, action, stamp_ns=sim_ns)
+        request = m.StepRequest(
+            header=m.Header(stamp_ns=time.time_ns(), seq=self._seq, robot=m.ENV_ID), ticks=ticks, after_seq=after
+        )
+        self._seq += 1
+        reply = self.client.bus.request(t.STEP, request, m.Reply, timeout_s=30.0, backend=self.client.backend.name)
+        assert reply.ok, reply.error
+        # States are published before the reply, on another key: wait until they are in.
+        ok = wait_until(
+            lambda: all(
+                (s := self.client.rx.latest_state(r)) is not None and s.header.stamp_ns >= reply.sim_time_ns
+                for r in self.client.robots
+            ),
+            5.0,
+            interval_s=0.0002,
+        )
+        assert ok, "state for the stepped tick never arrived"
+        return reply
+
+    def sim_time_ns(self) -> int:
+        state = self.client.rx.latest_state(self.client.robots[0])
+        return state.header.stamp_ns if state else 0
+
+    def state(self, robot: str) -> np.ndarray:
+        state = self.client.rx.latest_state(robot)
+        assert state is not None
+        return np.array(state.position)
+
+
+def zeros_action() -> np.ndarray:
+    return np.zeros(ACTION_DIM)

@@ -1,0 +1,1 @@
+"""viser panels: one class per panel, each a view over the console core: issue 3."""
