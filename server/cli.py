@@ -13,6 +13,7 @@ import tyro
 
 from server.router import RouterConfig, run_router
 from server.sim.config import SimConfig
+from server.sim.export import ExportSceneConfig, export_scene
 
 
 def run_sim(config: SimConfig) -> None:
@@ -33,9 +34,10 @@ def run_sim(config: SimConfig) -> None:
         backend.close()
 
 
-COMMANDS: dict[str, tuple[type, Callable[[Any], None], str]] = {
+COMMANDS: dict[str, tuple[type, Callable[[Any], object], str]] = {
     "sim": (SimConfig, run_sim, "run the MuJoCo two-robot simulator backend on the bus"),
     "router": (RouterConfig, run_router, "run a Zenoh router session for multi-machine setups"),
+    "export-scene": (ExportSceneConfig, export_scene, "write a built-in scene as MJCF + 17-dim mapping JSON"),
 }
 
 
@@ -47,7 +49,10 @@ def main(argv: list[str] | None = None) -> None:
     config = tyro.cli(Union[choices], args=argv)  # type: ignore[valid-type]  # noqa: UP007
     for cls, run, _ in COMMANDS.values():
         if isinstance(config, cls):
-            run(config)
+            try:
+                run(config)
+            except (ValueError, FileNotFoundError) as error:  # bad input: a clear message, no traceback
+                raise SystemExit(f"sai-console: error: {error}") from None
             return
 
 

@@ -44,26 +44,19 @@ class BackendProcess:
 
 
 @contextlib.contextmanager
-def sim_process(*args: str, name: str = "sim", tmp_path: str = "/tmp") -> Iterator[BackendProcess]:
-    """`sai-console sim ARGS` on a free port; terminated (SIGTERM, then SIGKILL) on exit."""
+def sim_process(
+    *args: str, name: str = "sim", tmp_path: str = "/tmp", endpoint: str | None = None
+) -> Iterator[BackendProcess]:
+    """`sai-console sim ARGS` listening on `endpoint` (default: a free loopback port);
+    terminated (SIGTERM, then SIGKILL) on exit. With endpoint="" it listens nowhere."""
     port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"tcp/127.0.0.1:{port}" if endpoint is None else endpoint
+    listen = ["--bus.listen", endpoint] if endpoint else ["--bus.listen"]
     log_path = os.path.join(tmp_path, f"sim-{port}.log")
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     with open(log_path, "wb") as log:
         process = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "server.cli",
-                "sim",
-                "--name",
-                name,
-                "--bus.listen",
-                endpoint,
-                "--no-status-line",
-                *args,
-            ],
+            [sys.executable, "-m", "server.cli", "sim", "--name", name, *listen, "--no-status-line", *args],
             stdout=log,
             stderr=subprocess.STDOUT,
             env=env,
@@ -86,8 +79,8 @@ def stop_process(process: subprocess.Popen[bytes]) -> None:
             process.wait(timeout=10)
 
 
-def client_bus(endpoint: str) -> Bus:
-    return Bus(BusConfig(connect=[endpoint]))
+def client_bus(endpoint: str, mode: str = "peer") -> Bus:
+    return Bus(BusConfig(connect=[endpoint], mode=mode))
 
 
 def wait_until(predicate, timeout_s: float, interval_s: float = 0.005) -> bool:
@@ -120,9 +113,9 @@ class Received:
 class RobotClient:
     """A test's view of a backend: subscriptions to everything, command publishers, queries."""
 
-    def __init__(self, backend: BackendProcess, robots: tuple[str, ...] = ("A", "B")) -> None:
+    def __init__(self, backend: BackendProcess, robots: tuple[str, ...] = ("A", "B"), mode: str = "peer") -> None:
         self.backend = backend
-        self.bus = client_bus(backend.endpoint)
+        self.bus = client_bus(backend.endpoint, mode)
         self.robots = robots
         self.rx = Received()
         self.alive: dict[str, bool] = {}

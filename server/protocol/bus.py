@@ -119,7 +119,10 @@ class Bus:
                 entity.undeclare()
         self._declared.clear()
         if not self.session.is_closed():
-            self.session.close()
+            try:
+                self.session.close()
+            except zenoh.ZError as error:  # a frozen peer can stall the close handshake
+                log.warning("zenoh session close: %s", error)
 
     def publisher(self, topic: Topic[T], **parts: str) -> TypedPublisher[T]:
         pub = TypedPublisher(self.session, topic, topic.key(**parts))

@@ -23,6 +23,39 @@ ARM_SLOTS = (*range(3, 3 + ARM_DOF), *range(10, 10 + ARM_DOF))  # action indices
 GRIPPER_SLOTS = (LEFT_GRIPPER, RIGHT_GRIPPER)
 
 
+def check_spec_names(model: mujoco.MjModel, spec: SceneSpec) -> None:
+    """Every name the mapping uses must exist in the model: one clear error listing the missing."""
+    wanted: list[tuple[mujoco.mjtObj, str]] = []
+    for rs in spec.robots.values():
+        if len(rs.actuators) != ACTION_DIM or len(rs.base_joints) != 3 or len(rs.arm_joints) != 2 * ARM_DOF:
+            raise ValueError(
+                f"robot {rs.robot}: the mapping needs 17 actuators, 3 base joints and 12 arm joints "
+                f"(got {len(rs.actuators)}, {len(rs.base_joints)}, {len(rs.arm_joints)})"
+            )
+        if len(rs.grippers) != 2 or len(rs.home) != ACTION_DIM or len(rs.initial_base) != 3:
+            raise ValueError(f"robot {rs.robot}: the mapping needs 2 grippers, a 17-dim home and a 3-dim initial_base")
+        wanted += [(mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in rs.actuators]
+        wanted += [(mujoco.mjtObj.mjOBJ_JOINT, j) for j in (*rs.base_joints, *rs.arm_joints)]
+        for g in rs.grippers:
+            wanted += [
+                (mujoco.mjtObj.mjOBJ_SITE, g.site),
+                (mujoco.mjtObj.mjOBJ_BODY, g.body),
+                (mujoco.mjtObj.mjOBJ_JOINT, g.joint),
+            ]
+        wanted += [(mujoco.mjtObj.mjOBJ_CAMERA, c) for c in rs.cameras.values()]
+    wanted += [(mujoco.mjtObj.mjOBJ_CAMERA, c) for c in spec.shared_cameras.values()]
+    wanted += [(mujoco.mjtObj.mjOBJ_EQUALITY, g.equality) for g in spec.grasp_slots]
+    if spec.object_joint:
+        wanted.append((mujoco.mjtObj.mjOBJ_JOINT, spec.object_joint))
+    missing = [
+        f"{kind.name.removeprefix('mjOBJ_').lower()} {name!r}"
+        for kind, name in wanted
+        if mujoco.mj_name2id(model, kind, name) < 0
+    ]
+    if missing:
+        raise ValueError(f"the scene mapping names what the MJCF does not have: {', '.join(missing)}")
+
+
 @dataclass
 class _RobotIndex:
     spec: RobotSpec
@@ -45,6 +78,7 @@ class SimWorld:
         self.spec = spec
         self.xml = xml
         self.model = mujoco.MjModel.from_xml_string(xml, assets or {})
+        check_spec_names(self.model, spec)
         self.data = mujoco.MjData(self.model)
         self.control_dt = 1.0 / control_hz
         self.n_substeps = max(1, round(self.control_dt / self.model.opt.timestep))
@@ -59,8 +93,6 @@ class SimWorld:
     # ---------------------------------------------------------------- setup
     def _index(self, rs: RobotSpec) -> _RobotIndex:
         m = self.model
-        if len(rs.actuators) != ACTION_DIM:
-            raise ValueError(f"robot {rs.robot}: {len(rs.actuators)} actuators, expected {ACTION_DIM}")
         joints = [m.joint(j) for j in rs.base_joints]
         arm = [m.joint(j) for j in rs.arm_joints]
         grippers = [m.joint(g.joint) for g in rs.grippers]

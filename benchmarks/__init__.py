@@ -1,0 +1,1 @@
+"""Benchmarks: `python -m benchmarks` (all) or `python -m benchmarks sim|latency`."""

@@ -1,0 +1,25 @@
+"""Run the benchmarks: `python -m benchmarks [sim] [latency]` (default: all)."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from benchmarks import latency, sim_speed
+
+SUITES = {"sim": sim_speed.run, "latency": latency.run}
+
+
+def main() -> None:
+    chosen = sys.argv[1:] or list(SUITES)
+    unknown = [name for name in chosen if name not in SUITES]
+    if unknown:
+        raise SystemExit(f"unknown benchmark {unknown}; choose from {sorted(SUITES)}")
+    for name in chosen:
+        SUITES[name]()
+
+
+if __name__ == "__main__":
+    main()
