@@ -12,13 +12,10 @@ from typing import Annotated, Any, Union
 import tyro
 
 from server.router import RouterConfig, run_router
-from server.sim.config import SimConfig
-from server.sim.export import ExportSceneConfig, export_scene
+from server.sim.config import ExportSceneConfig, SimConfig
 
 
 def run_sim(config: SimConfig) -> None:
-    # Offscreen rendering needs its GL backend chosen before mujoco creates a context.
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from server.sim.backend import SimBackend
 
     backend = SimBackend(config)
@@ -34,14 +31,23 @@ def run_sim(config: SimConfig) -> None:
         backend.close()
 
 
+def run_export_scene(config: ExportSceneConfig) -> None:
+    from server.sim.export import export_scene
+
+    export_scene(config)
+
+
 COMMANDS: dict[str, tuple[type, Callable[[Any], object], str]] = {
     "sim": (SimConfig, run_sim, "run the MuJoCo two-robot simulator backend on the bus"),
     "router": (RouterConfig, run_router, "run a Zenoh router session for multi-machine setups"),
-    "export-scene": (ExportSceneConfig, export_scene, "write a built-in scene as MJCF + 17-dim mapping JSON"),
+    "export-scene": (ExportSceneConfig, run_export_scene, "write a built-in scene as MJCF + 17-dim mapping JSON"),
 }
 
 
 def main(argv: list[str] | None = None) -> None:
+    # Offscreen rendering: mujoco picks its GL backend when first imported, so choose it before
+    # any subcommand imports mujoco (this module imports only config classes).
+    os.environ.setdefault("MUJOCO_GL", "egl")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     choices = tuple(
         Annotated[cls, tyro.conf.subcommand(name, description=doc)] for name, (cls, _, doc) in COMMANDS.items()

@@ -45,7 +45,7 @@ class BackendProcess:
 
 @contextlib.contextmanager
 def sim_process(
-    *args: str, name: str = "sim", tmp_path: str = "/tmp", endpoint: str | None = None
+    *args: str, name: str = "sim", tmp_path: str = "/tmp", endpoint: str | None = None, gl: str | None = None
 ) -> Iterator[BackendProcess]:
     """`sai-console sim ARGS` listening on `endpoint` (default: a free loopback port);
     terminated (SIGTERM, then SIGKILL) on exit. With endpoint="" it listens nowhere."""
@@ -53,7 +53,7 @@ def sim_process(
     endpoint = f"tcp/127.0.0.1:{port}" if endpoint is None else endpoint
     listen = ["--bus.listen", endpoint] if endpoint else ["--bus.listen"]
     log_path = os.path.join(tmp_path, f"sim-{port}.log")
-    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    env = dict(os.environ, MUJOCO_GL=gl or os.environ.get("MUJOCO_GL", "egl"))
     with open(log_path, "wb") as log:
         process = subprocess.Popen(
             [sys.executable, "-m", "server.cli", "sim", "--name", name, *listen, "--no-status-line", *args],

@@ -156,3 +156,19 @@ def test_protocol_package_imports_nothing_else_of_the_project() -> None:
             if isinstance(node, ast.Import):
                 for alias in node.names:
                     assert alias.name.split(".")[0] not in {"web_panels", "policies", "datastore"}
+
+
+def test_protocol_doc_matches_the_code() -> None:
+    """docs/protocol.md is what bridge writers read: every key, dim, limit and reason must be there."""
+    import pathlib
+
+    doc = (pathlib.Path(__file__).parents[1] / "docs" / "protocol.md").read_text()
+    for topic in t.TOPICS.values():
+        assert f"`{topic.pattern}`" in doc, topic.pattern
+    for query in t.QUERIES.values():
+        assert f"`{query.pattern}`" in doc, query.pattern
+    for dim in layout.DIMS:
+        assert f"| {dim.index} | `{dim.name}` | {dim.group} | {dim.unit} | {dim.low:g} | {dim.high:g} |" in doc
+    for reason in codec.REASONS:
+        assert f"| `{reason}` |" in doc, reason
+    assert f"schema version {m.SCHEMA_VERSION}" in doc

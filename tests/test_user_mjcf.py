@@ -8,7 +8,8 @@ import sys
 
 import numpy as np
 
-from server.sim.export import ExportSceneConfig, export_scene
+from server.sim.config import ExportSceneConfig
+from server.sim.export import export_scene
 from tests.support import LockstepDriver, RobotClient, sim_process
 
 

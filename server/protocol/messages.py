@@ -206,6 +206,9 @@ class BackendStatus(_Base):
     real_time_factor: float
     robots: dict[str, RobotHealth]
     rejected: dict[str, dict[str, int]]  # topic key -> reason -> count
+    frames_published: int = 0  # camera frames rendered and published since start
+    frames_dropped: int = 0  # camera frames skipped because the renderer was still busy
+    camera_error: str = ""  # why cameras are off, when rendering failed
 
 
 class ResetRequest(_Base):

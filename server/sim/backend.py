@@ -239,6 +239,9 @@ class SimBackend:
             real_time_factor=self._rtf,
             robots=robots,
             rejected=self.bus.stats.snapshot(),
+            frames_published=self.cameras.rendered,
+            frames_dropped=self.cameras.dropped,
+            camera_error=self.cameras.error or "",
         )
 
     def description(self) -> m.DescriptionReply:
@@ -416,7 +419,7 @@ class SimBackend:
                     next_status = now + 1.0
                     status = self.status()
                     self.status_pub.put(status)
-                    self.status_line.show(status, self.cameras.rendered, self.cameras.dropped)
+                    self.status_line.show(status)
         finally:
             self.close()
 

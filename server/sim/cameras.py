@@ -8,6 +8,7 @@ counted (camera frames are previews; DESIGN.md principle 4).
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -68,6 +69,7 @@ class CameraWorker:
         self.dropped = 0
         self.rendered = 0
         self.failed = 0
+        self.error: str | None = None  # set when rendering cannot work at all (no GL context)
         self._thread = threading.Thread(target=self._run, name="camera-render", daemon=True)
 
     def start(self) -> None:
@@ -75,6 +77,8 @@ class CameraWorker:
 
     def submit(self, snapshot: Snapshot) -> None:
         """Never blocks. A snapshot not yet picked up is replaced (and counted as dropped)."""
+        if self.error is not None:
+            return
         with self._cond:
             if self._slot is not None:
                 self.dropped += len(self._slot.streams)
@@ -84,7 +88,9 @@ class CameraWorker:
     def wait_idle(self, timeout_s: float = 10.0) -> bool:
         """Block until every submitted snapshot is rendered (lockstep: frames never drop)."""
         with self._cond:
-            return self._cond.wait_for(lambda: (self._slot is None and not self._busy) or self._stop, timeout_s)
+            return self._cond.wait_for(
+                lambda: (self._slot is None and not self._busy) or self._stop or self.error is not None, timeout_s
+            )
 
     def stop(self) -> None:
         with self._cond:
@@ -115,7 +121,13 @@ class CameraWorker:
                 for stream in snapshot.streams:
                     size = (stream.width, stream.height)
                     if size not in renderers:
-                        renderers[size] = mujoco.Renderer(self._model, stream.height, stream.width)
+                        try:
+                            renderers[size] = mujoco.Renderer(self._model, stream.height, stream.width)
+                        except Exception as error:  # no usable GL: cameras are off, control goes on
+                            self._fail(
+                                f"offscreen rendering unavailable (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {error}"
+                            )
+                            return
                     try:
                         self._render(renderers[size], data, stream, snapshot.stamp_ns)
                     except Exception:
@@ -124,6 +136,13 @@ class CameraWorker:
         finally:
             for renderer in renderers.values():
                 renderer.close()
+
+    def _fail(self, reason: str) -> None:
+        log.error("cameras disabled: %s", reason)
+        with self._cond:
+            self.error = reason
+            self._slot = None
+            self._cond.notify_all()
 
     def _render(self, renderer: mujoco.Renderer, data: mujoco.MjData, stream: CameraStream, stamp_ns: int) -> None:
         renderer.disable_segmentation_rendering()

@@ -52,3 +52,11 @@ class SimConfig:
     status_line: bool = True
     cameras: CameraConfig = field(default_factory=CameraConfig)
     bus: BusConfig = field(default_factory=lambda: BusConfig(listen=[DEFAULT_ENDPOINT], lease_ms=BACKEND_LEASE_MS))
+
+
+@dataclass
+class ExportSceneConfig:
+    out: Path
+    """Folder to write scene.xml and mapping.json into (created if missing)."""
+    task: Literal["painting", "tablecloth"] = "painting"
+    partner: Literal["robot", "human"] = "robot"

@@ -3,21 +3,12 @@ for pointing the simulator at your own model (`sai-console sim --mjcf X --mappin
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import msgspec
 
+from .config import ExportSceneConfig
 from .scenes import build_scene
-
-
-@dataclass
-class ExportSceneConfig:
-    out: Path
-    """Folder to write scene.xml and mapping.json into (created if missing)."""
-    task: Literal["painting", "tablecloth"] = "painting"
-    partner: Literal["robot", "human"] = "robot"
 
 
 def export_scene(config: ExportSceneConfig) -> tuple[Path, Path]:

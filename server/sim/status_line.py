@@ -10,7 +10,7 @@ from server.protocol.messages import BackendStatus
 NON_TTY_INTERVAL_S = 5.0
 
 
-def format_status(status: BackendStatus, frames: int, dropped: int) -> str:
+def format_status(status: BackendStatus) -> str:
     robots = []
     for robot, health in sorted(status.robots.items()):
         mode = f"hold({health.hold_reason})" if health.holding else "active"
@@ -20,7 +20,12 @@ def format_status(status: BackendStatus, frames: int, dropped: int) -> str:
         f"{status.backend} {status.pacing} | t {status.sim_time_ns / 1e9:7.1f} s"
         f" | rtf {status.real_time_factor:4.2f} | "
         + " | ".join(robots)
-        + f" | rejected {rejected} | frames {frames} dropped {dropped}"
+        + f" | rejected {rejected} | "
+        + (
+            f"cameras OFF ({status.camera_error[:60]})"
+            if status.camera_error
+            else f"frames {status.frames_published} dropped {status.frames_dropped}"
+        )
     )
 
 
@@ -33,10 +38,10 @@ class StatusLine:
         self._last = 0.0
         self._shown = False
 
-    def show(self, status: BackendStatus, frames: int, dropped: int) -> None:
+    def show(self, status: BackendStatus) -> None:
         if not self.enabled:
             return
-        line = format_status(status, frames, dropped)
+        line = format_status(status)
         if self._tty:
             sys.stderr.write("\r\x1b[2K" + line)
             sys.stderr.flush()

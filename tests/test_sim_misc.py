@@ -1,0 +1,56 @@
+"""Camera failure handling, the status line, and the CLI front door."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+from server.protocol import messages as m
+from server.sim.status_line import format_status
+from tests.support import RobotClient, sim_process, wait_until
+
+
+def test_without_a_gl_context_cameras_go_off_and_control_goes_on(tmp_path) -> None:
+    # glfw needs an X display, which this machine does not have: rendering cannot start.
+    with sim_process(gl="glfw", tmp_path=str(tmp_path)) as backend:
+        client = RobotClient(backend)
+        try:
+            client.wait_ready()
+            assert wait_until(lambda: client.status().camera_error != "", 10.0, 0.1)
+            t0 = time.monotonic()
+            time.sleep(0.5)
+            with client.rx.lock:
+                recent = [s for when, s in client.rx.states["A"] if when >= t0]
+            assert len(recent) >= 20, "the control loop keeps its rate without cameras"
+            assert "cameras disabled" in backend.log()
+        finally:
+            client.close()
+
+
+def test_status_line_shows_rates_holds_rejections_and_cameras() -> None:
+    health = m.RobotHealth(
+        holding=True, hold_reason="watchdog", watchdog_holds=2, commands_accepted=10, last_command_age_ms=250.0
+    )
+    status = m.BackendStatus(
+        header=m.Header(stamp_ns=0, seq=0, robot="env"),
+        backend="sim",
+        pacing="realtime",
+        tick=50,
+        sim_time_ns=1_000_000_000,
+        real_time_factor=0.98,
+        robots={"A": health},
+        rejected={"sai/v1/robot/A/command": {"non_finite": 3, "stale": 1}},
+        frames_published=7,
+        frames_dropped=1,
+    )
+    line = format_status(status)
+    for part in ("rtf 0.98", "A: hold(watchdog) cmds 10 holds 2", "rejected 4", "frames 7 dropped 1"):
+        assert part in line, line
+
+
+def test_cli_lists_its_subcommands() -> None:
+    result = subprocess.run([sys.executable, "-m", "server.cli", "--help"], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0
+    for command in ("sim", "router", "export-scene"):
+        assert command in result.stdout
