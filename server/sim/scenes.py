@@ -206,6 +206,66 @@ def _grippers_of(robots: dict[str, RobotSpec]) -> list[tuple[str, GripperSpec]]:
     return [(r, g) for r, spec in robots.items() for g in spec.grippers]
 
 
+def _grasp_equality(kind: str, name: str, body1: str, body2: str, active: bool) -> str:
+    anchor = ' anchor="0 0 0"' if kind == "connect" else ""
+    flag = "" if active else ' active="false"'
+    solref = "0.01 1" if not active else "0.02 1"
+    return f'<{kind} name="{name}" body1="{body1}" body2="{body2}"{anchor}{flag} solref="{solref}"/>'
+
+
+def _robot_grasp_slots(
+    robots: dict[str, RobotSpec], kind: str, targets: list[tuple[str, str, str]], equalities: list[str]
+) -> list[GraspSlot]:
+    """One inactive equality per (gripper, grasp target): any gripper may take any target."""
+    slots = []
+    for robot, gripper in _grippers_of(robots):
+        for target, body, site in targets:
+            eq = f"grasp_{robot}_{gripper.name}__{target.replace('/', '_')}"
+            equalities.append(_grasp_equality(kind, eq, gripper.body, body, active=False))
+            slots.append(
+                GraspSlot(
+                    equality=eq,
+                    kind=kind,
+                    gripper=f"{robot}/{gripper.name}",
+                    target=target,
+                    target_site=site,
+                    target_body=body,
+                )
+            )
+    return slots
+
+
+def _add_partner(
+    robot_x: float,
+    hand_points: list[tuple[float, float, float]],
+    kind: str,
+    held: list[tuple[str, str, str, str]],
+    mirror: list[str],
+    bodies: list[str],
+    actuators: list[str],
+    equalities: list[str],
+) -> PartnerSpec:
+    """The Stage-1 partner at B's place, holding `held` (side, target, body, site) from the start."""
+    body, acts = _partner(robot_x, hand_points)
+    bodies.append(body)
+    actuators.append(acts)
+    grasps = []
+    for side, target, target_body, site in held:
+        eq = f"partner_{side}__{target.replace('/', '_')}"
+        equalities.append(_grasp_equality(kind, eq, f"partner_{side}_hand", target_body, active=True))
+        grasps.append(
+            GraspSlot(
+                equality=eq,
+                kind=kind,
+                gripper=f"partner/{side}",
+                target=target,
+                target_site=site,
+                target_body=target_body,
+            )
+        )
+    return _partner_spec(grasps, mirror)
+
+
 def build_painting(partner: bool = False) -> SceneBuild:
     reach = arm_reach()
     length, width, thick = BOARD_SIZE
@@ -229,44 +289,15 @@ def build_painting(partner: bool = False) -> SceneBuild:
       <geom type="box" size="{length / 2 - 0.04} {width / 2 - 0.04} 0.002" pos="0 0 {thick / 2}" rgba="0.25 0.45 0.65 1" class="visual"/>
       {sites}
     </body>""")
-    slots: list[GraspSlot] = []
-    for robot, gripper in _grippers_of(robots):
-        for handle in handles:
-            eq = f"grasp_{robot}_{gripper.name}__board_{handle}"
-            equalities.append(
-                f'<weld name="{eq}" body1="{gripper.body}" body2="board" active="false" solref="0.01 1"/>'
-            )
-            slots.append(
-                GraspSlot(
-                    equality=eq,
-                    kind="weld",
-                    gripper=f"{robot}/{gripper.name}",
-                    target=f"board/{handle}",
-                    target_site=f"board_{handle}",
-                    target_body="board",
-                )
-            )
+    targets = [(f"board/{h}", "board", f"board_{h}") for h in handles]
+    slots = _robot_grasp_slots(robots, "weld", targets, equalities)
     partner_spec = None
     if partner:
         points = [(half_span, -reach.lateral, board_z), (half_span, reach.lateral, board_z)]
-        body, acts = _partner(robot_x, points)
-        bodies.append(body)
-        actuators.append(acts)
-        grasps = []
-        for side, handle in (("left", "B_left"), ("right", "B_right")):
-            eq = f"partner_{side}__board_{handle}"
-            equalities.append(f'<weld name="{eq}" body1="partner_{side}_hand" body2="board" solref="0.02 1"/>')
-            grasps.append(
-                GraspSlot(
-                    equality=eq,
-                    kind="weld",
-                    gripper=f"partner/{side}",
-                    target=f"board/{handle}",
-                    target_site=f"board_{handle}",
-                    target_body="board",
-                )
-            )
-        partner_spec = _partner_spec(grasps, ["board_A_left", "board_A_right"])
+        held = [("left", "board/B_left", "board", "board_B_left"), ("right", "board/B_right", "board", "board_B_right")]
+        partner_spec = _add_partner(
+            robot_x, points, "weld", held, ["board_A_left", "board_A_right"], bodies, actuators, equalities
+        )
     table_top = board_z - thick / 2
     xml = _scene_xml("".join(bodies), "\n    ".join(actuators), "\n    ".join(equalities), table_top, (0.32, 0.36))
     spec = SceneSpec(
@@ -297,41 +328,16 @@ def build_tablecloth(partner: bool = False) -> SceneBuild:
       <edge equality="true" damping="0.02"/>
       <contact condim="3" selfcollide="none" solref="0.01 1" friction="0.6"/>
     </flexcomp>""")
-    slots: list[GraspSlot] = []
-    for robot, gripper in _grippers_of(robots):
-        for corner, index in corners.items():
-            eq = f"grasp_{robot}_{gripper.name}__cloth_{corner}"
-            equalities.append(
-                f'<connect name="{eq}" body1="{gripper.body}" body2="cloth_{index}" anchor="0 0 0" active="false" solref="0.01 1"/>'
-            )
-            slots.append(
-                GraspSlot(
-                    equality=eq,
-                    kind="connect",
-                    gripper=f"{robot}/{gripper.name}",
-                    target=f"cloth/{corner}",
-                    target_body=f"cloth_{index}",
-                )
-            )
+    targets = [(f"cloth/{c}", f"cloth_{i}", "") for c, i in corners.items()]
+    slots = _robot_grasp_slots(robots, "connect", targets, equalities)
     partner_spec = None
     if partner:
         points = [(half_span, -reach.lateral, cloth_z), (half_span, reach.lateral, cloth_z)]
-        body, acts = _partner(robot_x, points)
-        bodies.append(body)
-        actuators.append(acts)
-        grasps = []
-        for side, corner in (("left", "B_left"), ("right", "B_right")):
-            eq = f"partner_{side}__cloth_{corner}"
-            body = f"cloth_{corners[corner]}"
-            equalities.append(
-                f'<connect name="{eq}" body1="partner_{side}_hand" body2="{body}" anchor="0 0 0" solref="0.02 1"/>'
-            )
-            grasps.append(
-                GraspSlot(
-                    equality=eq, kind="connect", gripper=f"partner/{side}", target=f"cloth/{corner}", target_body=body
-                )
-            )
-        partner_spec = _partner_spec(grasps, [f"cloth_{corners['A_left']}", f"cloth_{corners['A_right']}"])
+        held = [
+            (side, f"cloth/{c}", f"cloth_{corners[c]}", "") for side, c in (("left", "B_left"), ("right", "B_right"))
+        ]
+        mirror = [f"cloth_{corners['A_left']}", f"cloth_{corners['A_right']}"]
+        partner_spec = _add_partner(robot_x, points, "connect", held, mirror, bodies, actuators, equalities)
     table_top = cloth_z - radius
     xml = _scene_xml(
         "".join(bodies),
