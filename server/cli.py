@@ -11,6 +11,7 @@ from typing import Annotated, Any, Union
 
 import tyro
 
+from server.console.config import ConsoleConfig, DemoConfig
 from server.router import RouterConfig, run_router
 from server.sim.config import ExportSceneConfig, SimConfig
 
@@ -31,6 +32,45 @@ def run_sim(config: SimConfig) -> None:
         backend.close()
 
 
+def run_serve(config: ConsoleConfig) -> None:
+    from server.console.app import ConsoleApp
+
+    app = ConsoleApp(config)
+    signal.signal(signal.SIGTERM, lambda *_: app.stop())
+    try:
+        app.run()
+    except KeyboardInterrupt:
+        app.close()
+
+
+def run_demo(config: DemoConfig) -> None:
+    """The simulator in a child process and the console here; Ctrl-C stops both."""
+    import subprocess
+
+    sim = config.sim_config()
+    args = [
+        sys.executable,
+        "-m",
+        "server.cli",
+        "sim",
+        "--task",
+        sim.task,
+        "--bus.listen",
+        *sim.bus.listen,
+        "--duration-s",
+        str(sim.duration_s),
+    ]
+    child = subprocess.Popen(args)
+    try:
+        run_serve(config.console_config())
+    finally:
+        child.terminate()
+        try:
+            child.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            child.kill()
+
+
 def run_export_scene(config: ExportSceneConfig) -> None:
     from server.sim.export import export_scene
 
@@ -38,6 +78,8 @@ def run_export_scene(config: ExportSceneConfig) -> None:
 
 
 COMMANDS: dict[str, tuple[type, Callable[[Any], object], str]] = {
+    "demo": (DemoConfig, run_demo, "the simulator and the console together; prints the URL to open"),
+    "serve": (ConsoleConfig, run_serve, "the console: web UI, control lock, teleop routing, operator API"),
     "sim": (SimConfig, run_sim, "run the MuJoCo two-robot simulator backend on the bus"),
     "router": (RouterConfig, run_router, "run a Zenoh router session for multi-machine setups"),
     "export-scene": (ExportSceneConfig, run_export_scene, "write a built-in scene as MJCF + 17-dim mapping JSON"),

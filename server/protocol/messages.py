@@ -256,6 +256,10 @@ class RobotDescription(_Base):
     actuators: list[str]  # 17 actuator names in the order of layout.DIMS
     state_joints: list[str]  # 17 joint names giving the state (base x, y, yaw, then arm joints)
     cameras: list[str]
+    grip_sites: list[str] = msgspec.field(default_factory=list)  # MJCF sites of the hands, left then right
+    # Gripper joints' qpos at closure 0 (open) and 1 (closed), left then right: to pose a model.
+    gripper_qpos_open: list[float] = msgspec.field(default_factory=lambda: [0.0, 0.0])
+    gripper_qpos_closed: list[float] = msgspec.field(default_factory=lambda: [0.0, 0.0])
 
 
 class DescriptionReply(_Base):
@@ -268,3 +272,62 @@ class DescriptionReply(_Base):
     assets: dict[str, bytes]
     robots: list[RobotDescription]
     control_hz: float
+
+
+# ---------------------------------------------------------------------------- console side
+
+
+class TeleopCommand(_Base):
+    """A teleop device's joint-space 17-dim command (whole-body rig, leader arms, a script).
+    The console routes it to the robot the operator holds, through its limits; it is never
+    executed directly."""
+
+    header: Header  # header.robot: the robot the device is meant for
+    action: list[float]
+
+    def __post_init__(self) -> None:
+        _check_robot(self.header.robot, allow_env=False)
+        check_vector("action", self.action, ACTION_DIM, ACTION_LOW, ACTION_HIGH)
+
+
+class ConsoleStatus(_Base):
+    """Who holds which robot, e-stop, the active teleop source; published at 10 Hz and in
+    every operator API reply."""
+
+    header: Header
+    console: str
+    holder_client: str  # "" when nobody holds control
+    holder_operator: str
+    held_robot: str  # "A", "B" or ""
+    source: str  # "bus:<device>", "browser", "replay:<name>", or ""
+    estop: bool
+    input_fresh: bool  # the held robot's source delivered input within its timeout
+    robots_online: list[str]
+    clamped: dict[str, int]  # dim name -> commands clamped on that dim since start
+    token_required: bool
+
+
+class OperatorRequest(_Base):
+    """One operator API call. `client` names the caller; it should hold the liveliness token
+    sai/v1/alive/operator/<client> so that the console releases its control if it dies."""
+
+    header: Header
+    client: str
+    operator: str = ""  # the person's name, shown and recorded (take_control)
+    robot: str = ""  # take_control
+    force: bool = False  # take_control: take over from another holder
+    token: str = ""  # take_control when the console requires an operator token
+    source: str = ""  # select_source
+
+    def __post_init__(self) -> None:
+        if not 0 < len(self.client) <= 128:
+            raise ValueError("invalid: client must be 1..128 characters")
+        if self.robot and self.robot not in ROBOT_IDS:
+            raise ValueError(f"invalid: unknown robot id {self.robot!r}")
+
+
+class OperatorReply(_Base):
+    header: Header
+    ok: bool
+    error: str  # "" on success, else "<code>: <explanation>"
+    status: ConsoleStatus

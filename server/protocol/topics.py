@@ -97,9 +97,24 @@ STATUS = Topic(
     "status", f"{PREFIX}/backend/{{backend}}/status", m.BackendStatus, Delivery.RELIABLE, "a backend's counters, 1 Hz"
 )
 
+TELEOP = Topic(
+    "teleop",
+    f"{PREFIX}/teleop/{{device}}/command",
+    m.TeleopCommand,
+    Delivery.RELIABLE,
+    "a teleop device's 17-dim command, routed by the console to the held robot",
+)
+CONSOLE_STATUS = Topic(
+    "console_status",
+    f"{PREFIX}/console/{{console}}/status",
+    m.ConsoleStatus,
+    Delivery.RELIABLE,
+    "control lock, e-stop and source, 10 Hz",
+)
+
 TOPICS: dict[str, Topic[msgspec.Struct]] = {
     t.name: t  # type: ignore[misc]
-    for t in (STATE, TORQUES, COMMAND, EXECUTED, CAMERA, ENV_STATE, EVENTS, STATUS)
+    for t in (STATE, TORQUES, COMMAND, EXECUTED, CAMERA, ENV_STATE, EVENTS, STATUS, TELEOP, CONSOLE_STATUS)
 }
 
 RESET = Query(
@@ -131,9 +146,21 @@ DESCRIPTION = Query(
     "scene MJCF, assets and mapping",
 )
 
+OPERATOR_ACTIONS = ("take_control", "release", "estop", "reset_estop", "select_source", "status")
+OPERATOR_API = {
+    action: Query(
+        f"operator_{action}",
+        f"{PREFIX}/console/{{console}}/api/{action}",
+        m.OperatorRequest,
+        m.OperatorReply,
+        f"operator API: {action}",
+    )
+    for action in OPERATOR_ACTIONS
+}
+
 QUERIES: dict[str, Query[msgspec.Struct]] = {
     q.name: q  # type: ignore[misc]
-    for q in (RESET, STEP, STATUS_QUERY, DESCRIPTION)
+    for q in (RESET, STEP, STATUS_QUERY, DESCRIPTION, *OPERATOR_API.values())
 }
 
 
@@ -143,6 +170,7 @@ class Role(enum.Enum):
     CONSOLE = "console"
     POLICY = "policy"
     TELEOP = "teleop"
+    OPERATOR = "operator"  # an operator API client (script, test rig); its loss releases its control
 
 
 def liveliness_key(role: Role, name: str) -> str:

@@ -258,6 +258,9 @@ class SimBackend:
                     rs.grippers[1].joint,
                 ],
                 cameras=sorted(rs.cameras),
+                grip_sites=[g.site for g in rs.grippers],
+                gripper_qpos_open=[g.qpos_open for g in rs.grippers],
+                gripper_qpos_closed=[g.qpos_closed for g in rs.grippers],
             )
             for r, rs in spec.robots.items()
         ]

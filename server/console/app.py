@@ -1,0 +1,146 @@
+"""`sai-console serve`: the console node plus its viser web UI."""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+import secrets
+import threading
+import time
+
+import viser
+
+from server.teleop.inputs import ReplayInput
+from web_panels.cameras import CameraPanel
+from web_panels.control import ControlPanel
+from web_panels.estop import EStopPanel, browser_client_id
+from web_panels.health import HealthPanel
+from web_panels.teleop import TeleopPanel
+
+from .config import ConsoleConfig
+from .core import ConsoleCore
+from .gizmos import HandGizmos
+from .node import ConsoleNode
+from .scene_view import ConsoleScene
+
+log = logging.getLogger("sai.console")
+SCENE_HZ = 30.0
+PANEL_EVERY = 10  # panels refresh every 10th scene update (3 Hz)
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def operator_token(config: ConsoleConfig) -> str | None:
+    """Off loopback, taking control needs a token: the user's, or one made and printed now."""
+    if config.token:
+        return config.token
+    if is_loopback(config.host):
+        return None
+    return secrets.token_urlsafe(9)
+
+
+class ConsoleApp:
+    def __init__(self, config: ConsoleConfig) -> None:
+        self.config = config
+        self.token = operator_token(config)
+        self.core = ConsoleCore(token=self.token)
+        for path in config.replay:
+            self.core.add_replay(ReplayInput.load(path))
+        self.node = ConsoleNode(config, self.core)
+        self.server = viser.ViserServer(host=config.host, port=config.port, verbose=False)
+        self.server.gui.configure_theme(control_width="large")
+        self.status_md = self.server.gui.add_markdown("Waiting for the robot backend's scene description ...")
+        self.estop_panel = EStopPanel(self.server, self.core)
+        self.teleop_panel = TeleopPanel(self.server, self.core)
+        self.camera_panel = CameraPanel(self.server)
+        self.health_panel = HealthPanel(self.server, self.node.monitor, self.node.bus)
+        self.control_panels: dict[str, ControlPanel] = {}
+        self.scene: ConsoleScene | None = None
+        self.gizmos: HandGizmos | None = None
+        self._stop = threading.Event()
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.config.host}:{self.server.get_port()}"
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        client_id = browser_client_id(client)
+        self.core.client_connected(client_id, "browser")
+        self.control_panels[client_id] = ControlPanel(client, self.core, client_id, self.token is not None)
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        client_id = browser_client_id(client)
+        self.control_panels.pop(client_id, None)
+        self.core.client_gone(client_id)  # a closed tab or dead browser releases its robot now
+
+    def start(self) -> None:
+        self.node.start()
+        threading.Thread(target=self._ui_loop, name="console-ui", daemon=True).start()
+
+    def _ensure_scene(self) -> bool:
+        if self.scene is not None:
+            return True
+        description = self.node.description(timeout_s=1.0)
+        if description is None:
+            return False
+        self.scene = ConsoleScene(self.server, description)
+        self.gizmos = HandGizmos(self.server, self.scene, self.core, description)
+        self.status_md.content = f"Task **{description.task}** from backend `{description.backend}`."
+        return True
+
+    def _ui_loop(self) -> None:
+        period = 1.0 / SCENE_HZ
+        count = 0
+        while not self._stop.is_set():
+            start = time.monotonic()
+            if not self._ensure_scene():
+                self._stop.wait(0.5)
+                continue
+            assert self.scene is not None and self.gizmos is not None
+            try:
+                self.scene.update(dict(self.node.states), self.node.env)
+                if count % PANEL_EVERY == 0:
+                    self._refresh_panels()
+            except Exception:
+                log.exception("UI refresh failed")
+            count += 1
+            self._stop.wait(max(0.0, period - (time.monotonic() - start)))
+
+    def _refresh_panels(self) -> None:
+        assert self.gizmos is not None
+        self.gizmos.refresh()
+        self.estop_panel.refresh()
+        self.teleop_panel.refresh()
+        for panel in list(self.control_panels.values()):
+            panel.refresh()
+        self.camera_panel.refresh(dict(self.node.frames))
+        self.health_panel.refresh(dict(self.node.states), self.node.backend_status)
+
+    def run(self) -> None:
+        self.start()
+        print(f"console: open {self.url}", flush=True)
+        if self.token:
+            print(f"console: operator token {self.token}", flush=True)
+        deadline = time.monotonic() + self.config.duration_s if self.config.duration_s > 0 else float("inf")
+        try:
+            while not self._stop.is_set() and time.monotonic() < deadline:
+                self._stop.wait(0.2)
+        finally:
+            self.close()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def close(self) -> None:
+        self._stop.set()
+        self.node.close()
+        self.server.stop()

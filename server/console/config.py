@@ -1,0 +1,46 @@
+"""Configuration of `sai-console serve` and `sai-console demo`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from server.protocol.bus import DEFAULT_ENDPOINT, BusConfig
+from server.sim.config import SimConfig
+
+
+@dataclass
+class ConsoleConfig:
+    name: str = "console"
+    """Console name in key expressions (sai/v1/console/NAME/...)."""
+    backend: str = "sim"
+    """The backend whose scene description to show."""
+    host: str = "127.0.0.1"
+    """Address the web UI binds to. Anything but loopback requires an operator token."""
+    port: int = 8080
+    token: str | None = None
+    """Operator token needed to take control; generated and printed when binding off loopback."""
+    control_hz: float = 50.0
+    duration_s: float = 0.0
+    """Stop after this long; 0 runs until interrupted."""
+    replay: list[Path] = field(default_factory=list)
+    """Command files (.npy/.npz/.csv, N x 17 at 50 Hz) offered as teleop sources replay:<file name>."""
+    bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))
+
+
+@dataclass
+class DemoConfig:
+    """The simulator and the console in one command."""
+
+    task: str = "painting"
+    port: int = 8080
+    endpoint: str = DEFAULT_ENDPOINT
+    duration_s: float = 0.0
+
+    def sim_config(self) -> SimConfig:
+        sim = SimConfig(task=self.task, duration_s=self.duration_s)  # type: ignore[arg-type]
+        sim.bus.listen = [self.endpoint]
+        return sim
+
+    def console_config(self) -> ConsoleConfig:
+        return ConsoleConfig(port=self.port, duration_s=self.duration_s, bus=BusConfig(connect=[self.endpoint]))

@@ -1,0 +1,268 @@
+"""The console core: the control lock, teleop routing, limits and e-stop, as a plain object.
+
+The viser panels and the Zenoh operator API both call these methods, so a browser, a script
+and a test do the same thing the same way. No viser, no Zenoh here: the node (node.py) feeds
+states and inputs in, calls tick() at the control rate and publishes what it returns.
+
+Rules: at most one holder at a time, of one robot; taking it from someone needs force=True;
+a holder's control ends when its client goes; commands pass CommandLimiter; e-stop stops both
+robots and latches until reset_estop(). A robot nobody holds gets no commands (it holds).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from server.protocol.layout import ACTION_DIM, BASE, ROBOT_IDS
+from server.teleop.inputs import BrowserInput, BusDeviceInput, ReplayInput, stop_action
+
+from .limits import CommandLimiter
+
+BROWSER = "browser"
+
+
+@dataclass(frozen=True)
+class Holder:
+    client: str
+    operator: str
+    robot: str
+    since_s: float
+
+
+@dataclass(frozen=True)
+class CoreEvent:
+    kind: str
+    detail: dict[str, str]
+
+
+class ControlError(Exception):
+    """A refused operator action; `code` is stable for scripts, the message is for people."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+
+
+class ConsoleCore:
+    def __init__(
+        self,
+        robots: tuple[str, ...] = ROBOT_IDS,
+        token: str | None = None,
+        limiter: CommandLimiter | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.robots = robots
+        self.token = token
+        self.limiter = limiter or CommandLimiter()
+        self.clock = clock
+        self._lock = threading.RLock()
+        self.holder: Holder | None = None
+        self.estop = False
+        self.clients: dict[str, str] = {}  # client id -> kind ("browser", "api")
+        self.online: set[str] = set()
+        self.measured: dict[str, np.ndarray] = {}
+        self.source = BROWSER
+        self.devices: dict[str, BusDeviceInput] = {}
+        self.browser = BrowserInput()
+        self.replays: dict[str, ReplayInput] = {}
+        self.last_command: dict[str, np.ndarray] = {}
+        self._pending_stop: set[str] = set()
+        self._events: list[CoreEvent] = []
+
+    # ------------------------------------------------------------------ clients
+    def client_connected(self, client: str, kind: str) -> None:
+        with self._lock:
+            self.clients[client] = kind
+
+    def client_gone(self, client: str) -> None:
+        with self._lock:
+            self.clients.pop(client, None)
+            if self.holder is not None and self.holder.client == client:
+                self._release("client_gone")
+
+    # ------------------------------------------------------------------ robots
+    def robot_online(self, robot: str, online: bool) -> None:
+        with self._lock:
+            if online:
+                self.online.add(robot)
+                return
+            self.online.discard(robot)
+            self.measured.pop(robot, None)
+            if self.holder is not None and self.holder.robot == robot:
+                self._release("robot_offline")
+
+    def update_state(self, robot: str, position: np.ndarray) -> None:
+        with self._lock:
+            self.measured[robot] = np.asarray(position, dtype=float)
+
+    # ------------------------------------------------------------------ control lock
+    def take_control(self, client: str, robot: str, operator: str, token: str = "", force: bool = False) -> Holder:
+        with self._lock:
+            if client not in self.clients:
+                raise ControlError("unknown_client", f"client {client!r} is not connected")
+            if robot not in self.robots:
+                raise ControlError("unknown_robot", f"no robot {robot!r}; robots: {', '.join(self.robots)}")
+            if not operator.strip():
+                raise ControlError("no_operator", "name yourself to take control")
+            if self.token is not None and token != self.token:
+                raise ControlError("bad_token", "this console needs an operator token to take control")
+            if robot not in self.online or robot not in self.measured:
+                raise ControlError("robot_offline", f"robot {robot} is not on the bus")
+            current = self.holder
+            if current is not None and current.client != client and not force:
+                raise ControlError("held", f"robot {current.robot} is held by {current.operator}; force to take over")
+            if current is not None:
+                self._stop_robot(current.robot)
+                if current.client != client:
+                    self._emit(
+                        "control_forced",
+                        robot=current.robot,
+                        from_operator=current.operator,
+                        to_operator=operator.strip(),
+                    )
+            self.holder = Holder(client, operator.strip(), robot, self.clock())
+            start = self.measured[robot].copy()
+            start[list(BASE)] = 0.0  # from the robot's current pose, base still: no jump
+            self.last_command[robot] = start
+            self._pending_stop.discard(robot)
+            self.browser.reset_to(start)
+            for replay in self.replays.values():
+                replay.started_s = None
+            self._emit("control_taken", robot=robot, operator=self.holder.operator, client=client, source=self.source)
+            return self.holder
+
+    def release(self, client: str) -> None:
+        with self._lock:
+            self._require_holder(client)
+            self._release("released")
+
+    def _release(self, reason: str) -> None:
+        holder = self.holder
+        if holder is None:
+            return
+        self.holder = None
+        self._stop_robot(holder.robot)
+        self._emit("control_released", robot=holder.robot, operator=holder.operator, reason=reason)
+
+    def _require_holder(self, client: str) -> Holder:
+        if self.holder is None or self.holder.client != client:
+            who = f"held by {self.holder.operator}" if self.holder else "not held"
+            raise ControlError("not_holder", f"you do not hold control ({who})")
+        return self.holder
+
+    def _stop_robot(self, robot: str) -> None:
+        """Send one command that stops the base where the arms are, then nothing (the robot's
+        own watchdog then holds it)."""
+        if robot in self.last_command:
+            self._pending_stop.add(robot)
+
+    # ------------------------------------------------------------------ e-stop
+    def estop_all(self, client: str, reason: str = "operator") -> None:
+        with self._lock:
+            already = self.estop
+            self.estop = True
+            for robot in self.robots:
+                self._stop_robot(robot)
+            if not already:
+                self._emit("estop", client=client, reason=reason)
+
+    def reset_estop(self, client: str) -> None:
+        with self._lock:
+            if not self.estop:
+                return
+            self.estop = False
+            if self.holder is not None and self.holder.robot in self.measured:
+                start = self.measured[self.holder.robot].copy()
+                start[list(BASE)] = 0.0
+                self.last_command[self.holder.robot] = start
+                self.browser.reset_to(start)
+            self._emit("estop_reset", client=client)
+
+    # ------------------------------------------------------------------ sources
+    def select_source(self, client: str, source: str) -> None:
+        with self._lock:
+            self._require_holder(client)
+            if source == BROWSER:
+                pass
+            elif source.startswith("bus:") and len(source) > 4:
+                self.devices.setdefault(source[4:], BusDeviceInput(source[4:]))
+            elif source.startswith("replay:") and source[7:] in self.replays:
+                self.replays[source[7:]].start(self.clock())
+            else:
+                known = [BROWSER, *(f"bus:{d}" for d in self.devices), *(f"replay:{r}" for r in self.replays)]
+                raise ControlError("unknown_source", f"{source!r}; known: {', '.join(known)}")
+            self.source = source
+            self._emit("source_selected", source=source, client=client)
+
+    def add_replay(self, replay: ReplayInput) -> None:
+        with self._lock:
+            self.replays[replay.name] = replay
+
+    def offer_device_command(self, device: str, robot: str, action: np.ndarray) -> None:
+        """A teleop device's command; used only if the device is the source of the held robot."""
+        with self._lock:
+            entry = self.devices.setdefault(device, BusDeviceInput(device))
+            if self.holder is not None and robot == self.holder.robot:
+                entry.offer(action, self.clock())
+
+    def browser_targets(self, client: str, indices: list[int], values: np.ndarray) -> None:
+        with self._lock:
+            self._require_holder(client)
+            self.browser.set_targets(indices, np.asarray(values, dtype=float))
+
+    def browser_nudge(self, client: str, velocity: np.ndarray, duration_s: float = 0.3) -> None:
+        with self._lock:
+            self._require_holder(client)
+            self.browser.set_nudge(np.asarray(velocity, dtype=float), self.clock(), duration_s)
+
+    def _input(self) -> BrowserInput | BusDeviceInput | ReplayInput:
+        if self.source.startswith("bus:"):
+            return self.devices[self.source[4:]]
+        if self.source.startswith("replay:"):
+            return self.replays[self.source[7:]]
+        return self.browser
+
+    # ------------------------------------------------------------------ the control tick
+    def tick(self) -> dict[str, np.ndarray]:
+        """The commands to publish now, per robot. Robots not in the result get nothing."""
+        with self._lock:
+            now = self.clock()
+            out: dict[str, np.ndarray] = {}
+            for robot in sorted(self._pending_stop):
+                out[robot] = stop_action(self.last_command[robot])
+                self.last_command[robot] = out[robot]
+            self._pending_stop.clear()
+            holder = self.holder
+            if holder is None or self.estop or holder.robot in out:
+                return out
+            previous = self.last_command[holder.robot]
+            desired = self._input().desired(previous, now)
+            command = self.limiter.apply(desired, previous)
+            self.last_command[holder.robot] = command
+            out[holder.robot] = command
+            return out
+
+    # ------------------------------------------------------------------ views
+    def input_fresh(self) -> bool:
+        with self._lock:
+            if self.holder is None:
+                return False
+            source = self._input()
+            return True if isinstance(source, BrowserInput) else source.fresh(self.clock())
+
+    def drain_events(self) -> list[CoreEvent]:
+        with self._lock:
+            events, self._events = self._events, []
+            return events
+
+    def _emit(self, kind: str, **detail: str) -> None:
+        self._events.append(CoreEvent(kind, detail))
+
+
+def zero_action() -> np.ndarray:
+    return np.zeros(ACTION_DIM)

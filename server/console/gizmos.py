@@ -1,0 +1,81 @@
+"""A transform gizmo per hand of the held robot; dragging one solves IK for that arm and sets the
+arm's joint targets in the core (position targets: the arm stops where the gizmo is left)."""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+
+import numpy as np
+import viser
+
+from server.protocol import messages as m
+from server.protocol.layout import LEFT_ARM, RIGHT_ARM
+from server.teleop.arm_ik import ArmChain, ArmIK
+from web_panels.estop import browser_client_id
+
+from .core import ConsoleCore, ControlError
+from .scene_view import ConsoleScene
+
+SIDES = (("left", LEFT_ARM), ("right", RIGHT_ARM))
+
+
+class HandGizmos:
+    def __init__(
+        self, server: viser.ViserServer, scene: ConsoleScene, core: ConsoleCore, description: m.DescriptionReply
+    ) -> None:
+        self.scene = scene
+        self.core = core
+        self.ik = ArmIK(scene.model)
+        self._lock = threading.Lock()
+        self.chains: dict[tuple[str, str], ArmChain] = {}
+        for robot in description.robots:
+            if len(robot.grip_sites) != 2:
+                continue
+            for (side, dims), site in zip(SIDES, robot.grip_sites, strict=True):
+                joints = tuple(robot.state_joints[i] for i in dims)
+                self.chains[(robot.robot, side)] = ArmChain(site=site, joints=joints)
+        self.handles: dict[str, viser.TransformControlsHandle] = {}
+        self._dragging: set[str] = set()
+        self._shown_for: str | None = None
+        for side, dims in SIDES:
+            handle = server.scene.add_transform_controls(
+                f"/gizmo/{side}_hand", scale=0.18, visible=False, disable_sliders=True
+            )
+            handle.on_update(lambda event, s=side, d=dims: self._on_drag(event, s, list(d)))
+            self.handles[side] = handle
+        self.last_residual = float("nan")
+
+    def _on_drag(self, event: viser.TransformControlsEvent, side: str, dims: list[int]) -> None:
+        holder = self.core.holder
+        if holder is None or (holder.robot, side) not in self.chains:
+            return
+        if event.phase == "start":
+            self._dragging.add(side)
+        elif event.phase == "end":
+            self._dragging.discard(side)
+        target = event.target
+        with self._lock:
+            q, residual = self.ik.solve(
+                self.scene.qpos(), self.chains[(holder.robot, side)], np.array(target.position), np.array(target.wxyz)
+            )
+        self.last_residual = residual
+        with contextlib.suppress(ControlError):  # somebody else's drag: only the holder steers
+            self.core.browser_targets(browser_client_id(event.client), dims, q)
+
+    def refresh(self) -> None:
+        holder = self.core.holder
+        robot = holder.robot if holder else None
+        for side, handle in self.handles.items():
+            chain = self.chains.get((robot, side)) if robot else None
+            if chain is None:
+                if handle.visible:
+                    handle.visible = False
+                continue
+            if side not in self._dragging:
+                position, wxyz = self.scene.site_pose(chain.site)
+                handle.position = position
+                handle.wxyz = wxyz
+            if not handle.visible:
+                handle.visible = True
+        self._shown_for = robot

@@ -1,0 +1,45 @@
+"""The limits every command passes: per-dim bounds and a per-tick change clamp (like LeRobot's
+max_relative_target), applied relative to the previous command the console sent."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from server.protocol.layout import ACTION_DIM, ACTION_HIGH, ACTION_LOW, BASE, DIM_NAMES, GROUPS
+
+CONTROL_HZ = 50.0
+
+
+def default_max_step() -> np.ndarray:
+    """Largest change per 50 Hz tick: base 2.5 m/s^2 (5 rad/s^2 turning), arms 2.5 rad/s,
+    grippers fully open to closed in 0.2 s."""
+    step = np.empty(ACTION_DIM)
+    step[list(BASE[:2])] = 0.05
+    step[BASE[2]] = 0.1
+    for group in ("left_arm", "right_arm"):
+        step[list(GROUPS[group])] = 0.05
+    for group in ("left_gripper", "right_gripper"):
+        step[list(GROUPS[group])] = 0.1
+    return step
+
+
+@dataclass
+class CommandLimiter:
+    max_step: np.ndarray = field(default_factory=default_max_step)
+    low: np.ndarray = field(default_factory=lambda: np.array(ACTION_LOW))
+    high: np.ndarray = field(default_factory=lambda: np.array(ACTION_HIGH))
+    clamped: np.ndarray = field(default_factory=lambda: np.zeros(ACTION_DIM, dtype=np.int64))
+
+    def apply(self, desired: np.ndarray, previous: np.ndarray) -> np.ndarray:
+        """Bounds first, then the step clamp; counts every clamped dim. NaN never passes."""
+        desired = np.where(np.isfinite(desired), desired, previous)
+        bounded = np.clip(desired, self.low, self.high)
+        stepped = np.clip(bounded, previous - self.max_step, previous + self.max_step)
+        out = np.clip(stepped, self.low, self.high)
+        self.clamped += np.abs(out - desired) > 1e-12
+        return out
+
+    def clamp_counts(self) -> dict[str, int]:
+        return {name: int(n) for name, n in zip(DIM_NAMES, self.clamped, strict=True) if n}

@@ -1,0 +1,178 @@
+"""The console on the bus: feeds the core with robot states, liveliness and teleop devices, runs
+the 50 Hz command loop (the only publisher of robot commands) and serves the operator API."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from server.protocol import messages as m
+from server.protocol import topics as t
+from server.protocol.bus import Bus, BusError, TypedPublisher
+
+from .config import ConsoleConfig
+from .core import ConsoleCore
+from .health import StreamMonitor
+from .operator_api import OperatorApi
+
+log = logging.getLogger("sai.console")
+ROBOT_PREFIX = t.liveliness_key(t.Role.ROBOT, "")
+
+
+class ConsoleNode:
+    def __init__(self, config: ConsoleConfig, core: ConsoleCore) -> None:
+        self.config = config
+        self.core = core
+        self.bus = Bus(config.bus)
+        self.monitor = StreamMonitor()
+        self.states: dict[str, m.RobotState] = {}
+        self.env: m.EnvState | None = None
+        self.backend_status: m.BackendStatus | None = None
+        self.frames: dict[str, m.CameraFrame] = {}
+        self._listeners: list[Callable[[], None]] = []
+        self._commands: dict[str, TypedPublisher[m.RobotCommand]] = {
+            robot: self.bus.publisher(t.COMMAND, robot=robot) for robot in core.robots
+        }
+        self._events = self.bus.publisher(t.EVENTS, source=config.name)
+        self._status = self.bus.publisher(t.CONSOLE_STATUS, console=config.name)
+        self.api = OperatorApi(self.bus, core, config.name, self.status)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="console-control", daemon=True)
+        self.ticks = 0
+        self.loop_overruns = 0
+
+    # ------------------------------------------------------------------ bus inputs
+    def start(self) -> None:
+        self.bus.watch_alive(t.liveliness_wildcard(t.Role.ROBOT), self._on_robot_alive)
+        for robot in self.core.robots:
+            self.bus.subscribe(t.STATE, self._on_state, robot=robot, expected_robot=robot)
+        self.bus.subscribe(t.ENV_STATE, self._on_env)
+        self.bus.subscribe(t.TELEOP, self._on_teleop, key=t.TELEOP.wildcard())
+        self.bus.subscribe(t.CAMERA, self._on_frame, key=t.CAMERA.wildcard())
+        self.bus.subscribe(t.STATUS, self._on_backend_status, backend=self.config.backend)
+        self.api.start()
+        self.bus.declare_alive(t.Role.CONSOLE, self.config.name)
+        self._thread.start()
+
+    def _on_robot_alive(self, key: str, alive: bool) -> None:
+        robot = key.removeprefix(ROBOT_PREFIX)
+        if robot in self.core.robots:
+            self.core.robot_online(robot, alive)
+            if not alive:
+                self.states.pop(robot, None)
+
+    def _on_state(self, state: m.RobotState, key: str) -> None:
+        self.monitor.seen(key, state.header.stamp_ns)
+        self.states[state.header.robot] = state
+        self.core.update_state(state.header.robot, np.array(state.position))
+
+    def _on_env(self, env: m.EnvState, key: str) -> None:
+        self.monitor.seen(key, env.header.stamp_ns)
+        self.env = env
+
+    def _on_teleop(self, command: m.TeleopCommand, key: str) -> None:
+        self.monitor.seen(key, command.header.stamp_ns)
+        device = key.split("/")[-2]
+        self.core.offer_device_command(device, command.header.robot, np.array(command.action))
+
+    def _on_frame(self, frame: m.CameraFrame, key: str) -> None:
+        self.monitor.seen(key, frame.header.stamp_ns)
+        self.frames[key] = frame
+
+    def _on_backend_status(self, status: m.BackendStatus, key: str) -> None:
+        self.backend_status = status
+
+    def on_tick(self, listener: Callable[[], None]) -> None:
+        """Called after every control tick, on the control thread (keep it short)."""
+        self._listeners.append(listener)
+
+    # ------------------------------------------------------------------ outputs
+    def status(self) -> m.ConsoleStatus:
+        core = self.core
+        holder = core.holder
+        return m.ConsoleStatus(
+            header=m.Header(stamp_ns=time.time_ns(), seq=self._status.seq.next(), robot=m.ENV_ID),
+            console=self.config.name,
+            holder_client=holder.client if holder else "",
+            holder_operator=holder.operator if holder else "",
+            held_robot=holder.robot if holder else "",
+            source=core.source if holder else "",
+            estop=core.estop,
+            input_fresh=core.input_fresh(),
+            robots_online=sorted(core.online),
+            clamped=core.limiter.clamp_counts(),
+            token_required=core.token is not None,
+        )
+
+    def _publish_events(self) -> None:
+        for event in self.core.drain_events():
+            log.info("%s %s", event.kind, event.detail)
+            self._events.put(
+                m.Event(
+                    header=m.Header(stamp_ns=time.time_ns(), seq=self._events.seq.next(), robot=m.ENV_ID),
+                    source=self.config.name,
+                    kind=event.kind,
+                    detail=event.detail,
+                )
+            )
+
+    def _loop(self) -> None:
+        period = 1.0 / self.config.control_hz
+        next_tick = time.monotonic()
+        status_every = max(1, round(self.config.control_hz / 10))
+        while not self._stop.is_set():
+            for robot, action in self.core.tick().items():
+                pub = self._commands[robot]
+                pub.put(
+                    m.RobotCommand(
+                        header=m.Header(stamp_ns=time.time_ns(), seq=pub.seq.next(), robot=robot),
+                        action=action.tolist(),
+                    )
+                )
+            self._publish_events()
+            self.ticks += 1
+            if self.ticks % status_every == 0:
+                self._status.put(self.status())
+            for listener in self._listeners:
+                try:
+                    listener()
+                except Exception:
+                    log.exception("tick listener failed")
+            next_tick += period
+            delay = next_tick - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                self.loop_overruns += 1
+                if delay < -0.25:
+                    next_tick = time.monotonic()
+
+    def description(self, timeout_s: float = 2.0) -> m.DescriptionReply | None:
+        request = m.DescriptionRequest(header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID))
+        try:
+            return self.bus.request(
+                t.DESCRIPTION, request, m.DescriptionReply, timeout_s=timeout_s, backend=self.config.backend
+            )
+        except BusError as error:
+            log.info("no scene description yet: %s", error)
+            return None
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+        # Leave nothing moving: one stop command for whatever was commanded last.
+        self.core.estop_all("console", reason="console_stopping")
+        for robot, action in self.core.tick().items():
+            pub = self._commands[robot]
+            pub.put(
+                m.RobotCommand(
+                    header=m.Header(stamp_ns=time.time_ns(), seq=pub.seq.next(), robot=robot), action=action.tolist()
+                )
+            )
+        self._publish_events()
+        self.bus.close()

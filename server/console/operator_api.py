@@ -1,0 +1,81 @@
+"""The operator API on the bus: one queryable per GUI action, calling the same core methods.
+
+Request: OperatorRequest; reply: OperatorReply (ok, "code: reason" on refusal, the console
+status after the call). A caller must hold the liveliness token sai/v1/alive/operator/<client>
+to take control, so that the console notices when it dies and releases its robot.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+from server.protocol import messages as m
+from server.protocol import topics as t
+from server.protocol.bus import Bus
+
+from .core import ConsoleCore, ControlError
+
+OPERATOR_PREFIX = t.liveliness_key(t.Role.OPERATOR, "")
+
+
+class OperatorApi:
+    def __init__(self, bus: Bus, core: ConsoleCore, console: str, status: Callable[[], m.ConsoleStatus]) -> None:
+        self.bus = bus
+        self.core = core
+        self.console = console
+        self.status = status
+        self._alive: set[str] = set()
+        self._lock = threading.Lock()
+
+    def start(self) -> None:
+        self.bus.watch_alive(t.liveliness_wildcard(t.Role.OPERATOR), self._on_alive)
+        handlers: dict[str, Callable[[m.OperatorRequest], None]] = {
+            "take_control": self._take_control,
+            "release": lambda r: self.core.release(r.client),
+            "estop": lambda r: self.core.estop_all(r.client),
+            "reset_estop": lambda r: self.core.reset_estop(r.client),
+            "select_source": lambda r: self.core.select_source(r.client, r.source),
+            "status": lambda r: None,
+        }
+        for action, handler in handlers.items():
+            self.bus.serve(t.OPERATOR_API[action], self._wrap(handler), console=self.console)
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        client = key.removeprefix(OPERATOR_PREFIX)
+        with self._lock:
+            if alive:
+                self._alive.add(client)
+            else:
+                self._alive.discard(client)
+        if alive:
+            self.core.client_connected(client, "api")
+        else:
+            self.core.client_gone(client)
+
+    def _take_control(self, request: m.OperatorRequest) -> None:
+        with self._lock:
+            alive = request.client in self._alive
+        if not alive:
+            raise ControlError(
+                "no_liveliness",
+                f"declare the liveliness token {OPERATOR_PREFIX}{request.client} before taking control",
+            )
+        self.core.take_control(request.client, request.robot, request.operator, request.token, request.force)
+
+    def _wrap(self, handler: Callable[[m.OperatorRequest], None]) -> Callable[[m.OperatorRequest], m.OperatorReply]:
+        def serve(request: m.OperatorRequest) -> m.OperatorReply:
+            error = ""
+            try:
+                handler(request)
+            except ControlError as refused:
+                error = str(refused)
+            return m.OperatorReply(
+                header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID),
+                ok=not error,
+                error=error,
+                status=self.status(),
+            )
+
+        return serve

@@ -1,0 +1,101 @@
+"""The 3D view: the backend's own MJCF (from its description query), posed from the bus.
+
+Robots are posed from their RobotState through the description's 17 state joints; the board
+from EnvState.object_pose; the cloth drawn from EnvState.cloth_vertices. Geometry and batched
+pose updates come from mjviser (one batched handle per mesh group, FACTS.md: per-node updates
+do not reach 25 Hz in a software-WebGL browser).
+"""
+
+from __future__ import annotations
+
+import threading
+
+import mujoco
+import numpy as np
+import viser
+from mjviser import ViserMujocoScene
+
+from server.protocol import messages as m
+from server.protocol.layout import LEFT_GRIPPER, RIGHT_GRIPPER
+
+CLOTH_COLOR = (235, 235, 245)
+
+
+class RobotPoser:
+    """Writes bus states into a model's qpos via the description's joint mapping."""
+
+    def __init__(self, model: mujoco.MjModel, description: m.DescriptionReply) -> None:
+        self.model = model
+        self._qadr: dict[str, np.ndarray] = {}
+        self._grip: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for robot in description.robots:
+            self._qadr[robot.robot] = np.array([model.joint(j).qposadr[0] for j in robot.state_joints])
+            self._grip[robot.robot] = (np.array(robot.gripper_qpos_open), np.array(robot.gripper_qpos_closed))
+        free = [j for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+        self._object_qadr = int(model.jnt_qposadr[free[0]]) if free else -1
+
+    @property
+    def robots(self) -> list[str]:
+        return list(self._qadr)
+
+    def qpos_for(self, robot: str) -> np.ndarray:
+        return self._qadr[robot]
+
+    def pose(self, data: mujoco.MjData, states: dict[str, m.RobotState], env: m.EnvState | None) -> None:
+        for robot, qadr in self._qadr.items():
+            state = states.get(robot)
+            if state is None:
+                continue
+            position = np.array(state.position)
+            opened, closed = self._grip[robot]
+            grippers = position[[LEFT_GRIPPER, RIGHT_GRIPPER]]
+            position[[LEFT_GRIPPER, RIGHT_GRIPPER]] = opened + grippers * (closed - opened)
+            data.qpos[qadr] = position
+        if env is not None and env.object_pose and self._object_qadr >= 0:
+            data.qpos[self._object_qadr : self._object_qadr + 7] = env.object_pose
+        mujoco.mj_kinematics(self.model, data)
+
+
+class ConsoleScene:
+    def __init__(self, server: viser.ViserServer, description: m.DescriptionReply) -> None:
+        self.server = server
+        self.model = mujoco.MjModel.from_xml_string(description.mjcf, description.assets)
+        self.data = mujoco.MjData(self.model)
+        self.poser = RobotPoser(self.model, description)
+        mujoco.mj_kinematics(self.model, self.data)
+        self.view = ViserMujocoScene(server, self.model, num_envs=1)
+        self.view.camera_tracking_enabled = False  # a fixed world frame: gizmos live in it
+        self._cloth: viser.PointCloudHandle | None = None
+        self._lock = threading.Lock()
+        self.updates = 0
+        server.scene.set_up_direction("+z")
+        server.initial_camera.position = (0.0, -2.6, 2.0)
+        server.initial_camera.look_at = (0.0, 0.0, 0.6)
+
+    def update(self, states: dict[str, m.RobotState], env: m.EnvState | None) -> None:
+        with self._lock:
+            self.poser.pose(self.data, states, env)
+            with self.server.atomic():
+                self.view.update_from_mjdata(self.data)
+                if env is not None and env.cloth_vertices:
+                    self._update_cloth(np.array(env.cloth_vertices, dtype=np.float32).reshape(-1, 3))
+            self.updates += 1
+
+    def _update_cloth(self, vertices: np.ndarray) -> None:
+        if self._cloth is None:
+            self._cloth = self.server.scene.add_point_cloud(
+                "/cloth", points=vertices, colors=CLOTH_COLOR, point_size=0.03, point_shape="circle"
+            )
+        else:
+            self._cloth.points = vertices
+
+    def site_pose(self, site: str) -> tuple[np.ndarray, np.ndarray]:
+        """World position and wxyz of a site in the currently posed model."""
+        with self._lock:
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, self.data.site(site).xmat)
+            return self.data.site(site).xpos.copy(), quat
+
+    def qpos(self) -> np.ndarray:
+        with self._lock:
+            return self.data.qpos.copy()

@@ -1,0 +1,212 @@
+"""The console core on its own: the control lock, routing, limits, e-stop (no bus, no GUI)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from server.console.core import ConsoleCore, ControlError
+from server.console.limits import CommandLimiter
+from server.protocol.layout import ACTION_DIM, BASE, LEFT_ARM
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def ready_core(token: str | None = None) -> tuple[ConsoleCore, Clock]:
+    clock = Clock()
+    core = ConsoleCore(token=token, clock=clock)
+    for robot in ("A", "B"):
+        core.robot_online(robot, True)
+        core.update_state(robot, np.full(ACTION_DIM, 0.1))
+    for client in ("alice", "bob"):
+        core.client_connected(client, "api")
+    return core, clock
+
+
+def test_one_holder_and_takeover_needs_force() -> None:
+    core, _ = ready_core()
+    core.take_control("alice", "A", "Alice")
+    with pytest.raises(ControlError) as refused:
+        core.take_control("bob", "A", "Bob")
+    assert refused.value.code == "held" and "Alice" in str(refused.value)
+    with pytest.raises(ControlError):
+        core.take_control("bob", "B", "Bob")  # not both robots either
+    core.take_control("bob", "A", "Bob", force=True)
+    assert core.holder is not None and core.holder.operator == "Bob"
+    kinds = [e.kind for e in core.drain_events()]
+    assert kinds == ["control_taken", "control_forced", "control_taken"]
+
+
+def test_takeover_starts_from_the_measured_pose_with_the_base_still() -> None:
+    core, _ = ready_core()
+    core.take_control("alice", "A", "Alice")
+    command = core.tick()["A"]
+    expected = np.full(ACTION_DIM, 0.1)
+    expected[list(BASE)] = 0.0
+    np.testing.assert_allclose(command, expected)
+
+
+def test_nobody_holding_means_no_commands_and_release_sends_one_stop() -> None:
+    core, _ = ready_core()
+    assert core.tick() == {}
+    core.take_control("alice", "A", "Alice")
+    core.browser_nudge("alice", np.array([0.3, 0.0, 0.0]))
+    moving = core.tick()["A"]
+    for _ in range(9):
+        moving = core.tick()["A"]
+    assert moving[0] > 0.2
+    core.release("alice")
+    stop = core.tick()
+    assert stop["A"][0] == 0.0 and np.allclose(stop["A"][3:], moving[3:])
+    assert core.tick() == {}
+
+
+def test_client_gone_releases_and_stops() -> None:
+    core, _ = ready_core()
+    core.take_control("alice", "A", "Alice")
+    core.client_gone("alice")
+    assert core.holder is None
+    assert core.tick()["A"][0] == 0.0
+    assert core.tick() == {}
+
+
+def test_browser_nudges_expire_and_targets_persist() -> None:
+    core, clock = ready_core()
+    core.take_control("alice", "A", "Alice")
+    core.browser_nudge("alice", np.array([0.2, 0.0, 0.0]), duration_s=0.3)
+    core.browser_targets("alice", [LEFT_ARM[0]], np.array([0.3]))
+    command = core.tick()["A"]
+    for _ in range(10):
+        clock.now += 0.02
+        command = core.tick()["A"]
+    assert command[0] == pytest.approx(0.2) and command[LEFT_ARM[0]] == pytest.approx(0.3)
+    for _ in range(20):  # 0.4 s later the nudge has expired; the base ramps down to zero
+        clock.now += 0.02
+        command = core.tick()["A"]
+    assert command[0] == 0.0 and command[LEFT_ARM[0]] == pytest.approx(0.3)
+    with pytest.raises(ValueError):
+        core.browser_targets("alice", [0], np.array([0.5]))
+    with pytest.raises(ControlError):
+        core.browser_nudge("bob", np.array([0.2, 0.0, 0.0]))  # only the holder steers
+
+
+def test_a_silent_bus_device_leaves_the_robot_stopped() -> None:
+    core, clock = ready_core()
+    core.take_control("alice", "A", "Alice")
+    core.select_source("alice", "bus:rig")
+    action = np.full(ACTION_DIM, 0.1)
+    action[0] = 0.1
+    speeds = []
+    for _ in range(5):
+        clock.now += 0.02
+        core.offer_device_command("rig", "A", action)
+        speeds.append(core.tick()["A"][0])
+    assert speeds == pytest.approx([0.05, 0.1, 0.1, 0.1, 0.1])  # ramps at the step limit
+    assert core.input_fresh()
+    clock.now += 0.25  # silent for more than 200 ms
+    assert core.tick()["A"][0] == pytest.approx(0.05)  # ramping down at the step limit
+    assert core.tick()["A"][0] == 0.0
+    assert not core.input_fresh()
+
+
+def test_commands_beyond_limits_are_clamped_and_counted() -> None:
+    core, _ = ready_core()
+    core.take_control("alice", "A", "Alice")
+    core.select_source("alice", "bus:rig")
+    wild = np.full(ACTION_DIM, 0.1)
+    wild[LEFT_ARM[0]] = 2.9  # far from the current 0.1 rad: one tick may move 0.05 rad
+    core.offer_device_command("rig", "A", wild)
+    command = core.tick()["A"]
+    assert command[LEFT_ARM[0]] == pytest.approx(0.15)
+    assert core.limiter.clamp_counts()["left_waist"] == 1
+    nan = wild.copy()
+    nan[4] = np.nan
+    np.testing.assert_allclose(CommandLimiter().apply(nan, command)[4], command[4])
+
+
+def test_estop_holds_both_and_latches_until_reset() -> None:
+    core, _ = ready_core()
+    core.take_control("alice", "A", "Alice")
+    core.tick()
+    core.estop_all("bob")
+    out = core.tick()
+    assert set(out) == {"A"} and out["A"][0] == 0.0  # B had no command yet: nothing to stop
+    for _ in range(5):
+        assert core.tick() == {}
+    core.reset_estop("alice")
+    assert "A" in core.tick()
+    assert [e.kind for e in core.drain_events()][-2:] == ["estop", "estop_reset"]
+
+
+def test_token_required_off_loopback() -> None:
+    core, _ = ready_core(token="s3cret")
+    with pytest.raises(ControlError) as refused:
+        core.take_control("alice", "A", "Alice")
+    assert refused.value.code == "bad_token"
+    core.take_control("alice", "A", "Alice", token="s3cret")
+
+
+def test_an_offline_robot_cannot_be_taken_and_going_offline_releases() -> None:
+    core, _ = ready_core()
+    core.robot_online("B", False)
+    with pytest.raises(ControlError) as refused:
+        core.take_control("alice", "B", "Alice")
+    assert refused.value.code == "robot_offline"
+    core.take_control("alice", "A", "Alice")
+    core.robot_online("A", False)
+    assert core.holder is None
+
+
+ACTIONS = st.lists(
+    st.tuples(
+        st.sampled_from(["take", "force", "release", "gone", "connect", "estop", "reset", "tick"]),
+        st.sampled_from(["c0", "c1", "c2"]),
+        st.sampled_from(["A", "B"]),
+    ),
+    max_size=60,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(ACTIONS)
+def test_no_interleaving_ever_finds_two_holders_or_a_gone_holder(steps: list[tuple[str, str, str]]) -> None:
+    core, _ = ready_core()
+    connected = {"c0", "c1", "c2"}
+    for client in connected:
+        core.client_connected(client, "browser")
+    for action, client, robot in steps:
+        try:
+            if action in ("take", "force"):
+                core.take_control(client, robot, client.upper(), force=action == "force")
+            elif action == "release":
+                core.release(client)
+            elif action == "gone":
+                core.client_gone(client)
+                connected.discard(client)
+            elif action == "connect":
+                core.client_connected(client, "browser")
+                connected.add(client)
+            elif action == "estop":
+                core.estop_all(client)
+            elif action == "reset":
+                core.reset_estop(client)
+            else:
+                out = core.tick()
+                assert len([r for r in out if core.holder and r == core.holder.robot]) <= 1
+                if core.estop:
+                    assert all(cmd[0] == 0.0 for cmd in out.values())
+        except ControlError:
+            pass
+        holder = core.holder
+        assert holder is None or holder.client in connected, "a gone client still holds control"
+        # One holder slot by construction; check nobody else believes they hold it.
+        holders = [c for c in connected if holder is not None and holder.client == c]
+        assert len(holders) <= 1

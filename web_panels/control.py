@@ -1,0 +1,55 @@
+"""Control panel (one per browser tab): name yourself, take or release a robot, see who holds it."""
+
+from __future__ import annotations
+
+import viser
+
+from server.console.core import ConsoleCore, ControlError
+
+
+class ControlPanel:
+    def __init__(self, client: viser.ClientHandle, core: ConsoleCore, client_id: str, token_required: bool) -> None:
+        self.core = core
+        self.client_id = client_id
+        gui = client.gui
+        with gui.add_folder("Control", order=0):
+            self.holder_text = gui.add_markdown("**Nobody holds control.**")
+            self.operator = gui.add_text("Operator", initial_value="")
+            self.token = gui.add_text("Operator token", initial_value="", visible=token_required)
+            self.robot = gui.add_dropdown("Robot", options=list(core.robots), initial_value=core.robots[0])
+            self.take = gui.add_button("Take control", color="green")
+            self.force = gui.add_checkbox("Confirm take-over from another operator", initial_value=False)
+            self.release = gui.add_button("Release control")
+            self.message = gui.add_markdown("")
+        self.take.on_click(lambda _event: self._take())
+        self.release.on_click(lambda _event: self._release())
+
+    def _take(self) -> None:
+        try:
+            self.core.take_control(
+                self.client_id, self.robot.value, self.operator.value, self.token.value, force=self.force.value
+            )
+            self.message.content = ""
+        except ControlError as refused:
+            self.message.content = f"**Refused:** {refused}"
+        self.force.value = False
+
+    def _release(self) -> None:
+        try:
+            self.core.release(self.client_id)
+            self.message.content = ""
+        except ControlError as refused:
+            self.message.content = f"**Refused:** {refused}"
+
+    def refresh(self) -> None:
+        holder = self.core.holder
+        if holder is None:
+            text = "**Nobody holds control.** Robots hold still."
+        elif holder.client == self.client_id:
+            text = f"**You ({holder.operator}) hold robot {holder.robot}.**"
+        else:
+            text = f"**Robot {holder.robot} is held by {holder.operator}.**"
+        if self.core.estop:
+            text += "  \n**E-STOP latched**: reset it to move."
+        if self.holder_text.content != text:
+            self.holder_text.content = text

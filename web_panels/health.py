@@ -1,0 +1,51 @@
+"""Health panel: per-stream rate, age, latency and rejections; each robot's hold state."""
+
+from __future__ import annotations
+
+import math
+
+import viser
+
+from server.console.health import StreamMonitor
+from server.protocol import messages as m
+from server.protocol.bus import Bus
+
+
+def _fmt(value: float, unit: str) -> str:
+    return "-" if not math.isfinite(value) else f"{value:.0f} {unit}"
+
+
+class HealthPanel:
+    def __init__(self, server: viser.ViserServer, monitor: StreamMonitor, bus: Bus) -> None:
+        self.monitor = monitor
+        self.bus = bus
+        with server.gui.add_folder("Health", order=4, expand_by_default=False):
+            self.robots = server.gui.add_markdown("waiting for robots ...")
+            self.table = server.gui.add_markdown("")
+
+    def refresh(self, states: dict[str, m.RobotState], backend: m.BackendStatus | None) -> None:
+        lines = []
+        for robot in ("A", "B"):
+            state = states.get(robot)
+            if state is None:
+                lines.append(f"- Robot {robot}: **offline**")
+                continue
+            mode = f"holding ({state.hold_reason})" if state.holding else "moving on commands"
+            holds = backend.robots[robot].watchdog_holds if backend and robot in backend.robots else 0
+            lines.append(f"- Robot {robot}: {mode}, watchdog holds {holds}")
+        if backend is not None:
+            rejected = sum(sum(r.values()) for r in backend.rejected.values())
+            lines.append(f"- Backend {backend.backend}: rtf {backend.real_time_factor:.2f}, rejected {rejected}")
+        robots = "\n".join(lines)
+        if robots != self.robots.content:
+            self.robots.content = robots
+        rejected_here = self.bus.stats.snapshot()
+        rows = ["| stream | rate | age | latency | rejected |", "|---|---|---|---|---|"]
+        for health in self.monitor.snapshot():
+            short = health.key.removeprefix("sai/v1/")
+            bad = sum(rejected_here.get(health.key, {}).values())
+            rows.append(
+                f"| {short} | {health.rate_hz:.0f} Hz | {_fmt(health.age_s * 1e3, 'ms')} | "
+                f"{_fmt(health.latency_ms, 'ms')} | {bad} |"
+            )
+        self.table.content = "\n".join(rows)
