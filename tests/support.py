@@ -259,3 +259,105 @@ class LockstepDriver:
 
 def zeros_action() -> np.ndarray:
     return np.zeros(ACTION_DIM)
+
+
+@dataclass
+class ConsoleProcess:
+    name: str
+    url: str
+    process: subprocess.Popen[bytes]
+    log_path: str
+
+    def log(self) -> str:
+        with open(self.log_path, errors="replace") as f:
+            return f.read()
+
+
+@contextlib.contextmanager
+def console_process(
+    backend: BackendProcess, *args: str, tmp_path: str = "/tmp", host: str = "127.0.0.1"
+) -> Iterator[ConsoleProcess]:
+    """`sai-console serve` connected to `backend`, web UI on a free port; waits for its URL line."""
+    port = free_port()
+    log_path = os.path.join(tmp_path, f"console-{port}.log")
+    with open(log_path, "wb") as log:
+        process = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "server.cli",
+                "serve",
+                "--bus.connect",
+                backend.endpoint,
+                "--port",
+                str(port),
+                "--host",
+                host,
+                "--backend",
+                backend.name,
+                *args,
+            ],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+    console = ConsoleProcess("console", f"http://127.0.0.1:{port}", process, log_path)
+    try:
+        if not wait_until(
+            lambda: "console: open" in console.log() or process.poll() is not None, START_TIMEOUT_S, 0.05
+        ):
+            raise AssertionError(f"console did not start:\n{console.log()[-3000:]}")
+        if process.poll() is not None:
+            raise AssertionError(f"console exited:\n{console.log()[-3000:]}")
+        yield console
+    finally:
+        stop_process(process)
+
+
+class OperatorClient:
+    """A headless operator: liveliness token, operator API calls, an optional teleop device."""
+
+    def __init__(self, bus: Bus, client: str, console: str = "console") -> None:
+        self.bus = bus
+        self.client = client
+        self.console = console
+        self.token = bus.declare_alive(t.Role.OPERATOR, client)
+        self._teleop: dict[str, TypedPublisher[m.TeleopCommand]] = {}
+
+    def call(
+        self, action: str, robot: str = "", operator: str = "", force: bool = False, token: str = "", source: str = ""
+    ) -> m.OperatorReply:
+        request = m.OperatorRequest(
+            header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID),
+            client=self.client,
+            robot=robot,
+            operator=operator,
+            force=force,
+            token=token,
+            source=source,
+        )
+        return self.bus.request(t.OPERATOR_API[action], request, m.OperatorReply, timeout_s=5.0, console=self.console)
+
+    def wait_console(self, timeout_s: float = START_TIMEOUT_S) -> m.OperatorReply:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                reply = self.call("status")
+                if reply.status.robots_online:
+                    return reply
+            except Exception:
+                if time.monotonic() > deadline:
+                    raise
+            if time.monotonic() > deadline:
+                raise AssertionError("console never saw a robot")
+            time.sleep(0.1)
+
+    def teleop(self, device: str, robot: str, action: np.ndarray) -> None:
+        pub = self._teleop.get(device)
+        if pub is None:
+            pub = self._teleop[device] = self.bus.publisher(t.TELEOP, device=device)
+        pub.put(
+            m.TeleopCommand(
+                header=m.Header(stamp_ns=time.time_ns(), seq=pub.seq.next(), robot=robot),
+                action=list(map(float, action)),
+            )
+        )

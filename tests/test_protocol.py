@@ -166,7 +166,12 @@ def test_protocol_doc_matches_the_code() -> None:
     for topic in t.TOPICS.values():
         assert f"`{topic.pattern}`" in doc, topic.pattern
     for query in t.QUERIES.values():
+        if query.name.startswith("operator_"):
+            continue
         assert f"`{query.pattern}`" in doc, query.pattern
+    assert "`sai/v1/console/{console}/api/{action}`" in doc
+    for action in t.OPERATOR_ACTIONS:
+        assert f"`{action}`" in doc, action
     for dim in layout.DIMS:
         assert f"| {dim.index} | `{dim.name}` | {dim.group} | {dim.unit} | {dim.low:g} | {dim.high:g} |" in doc
     for reason in codec.REASONS:

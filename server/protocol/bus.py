@@ -23,6 +23,7 @@ R = TypeVar("R", bound=msgspec.Struct)
 log = logging.getLogger("sai.bus")
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+EPHEMERAL_LISTEN = "tcp/127.0.0.1:0"  # a free loopback port, advertised to peers by gossip
 
 
 @dataclass
@@ -39,6 +40,10 @@ class BusConfig:
     # backends): a frozen peer is seen after ~0.75 x lease (FACTS.md).
     lease_ms: int | None = None
     shared_memory: bool = True
+    # Gossip (over existing links only; multicast stays off) lets peers that met through a
+    # common peer connect to each other directly, so a script connected to the simulator
+    # reaches the console too. It needs every peer to listen: EPHEMERAL_LISTEN when none given.
+    gossip: bool = True
 
     def to_zenoh(self) -> zenoh.Config:
         if self.config_file is not None:
@@ -48,11 +53,14 @@ class BusConfig:
             if self.connect:
                 config.insert_json5("connect/endpoints", json.dumps(self.connect))
             return config
+        listen = self.listen
+        if not listen and self.mode == "peer" and self.gossip:
+            listen = [EPHEMERAL_LISTEN]
         doc: dict[str, Any] = {
             "mode": self.mode,
-            "listen": {"endpoints": self.listen},
+            "listen": {"endpoints": listen},
             "connect": {"endpoints": self.connect},
-            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}, "delay": 0},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": self.gossip}, "delay": 0},
             "transport": {"shared_memory": {"enabled": self.shared_memory}},
         }
         if self.lease_ms is not None:

@@ -1,0 +1,238 @@
+"""The real console against the real simulator, driven headless over Zenoh (no browser)."""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from tests.support import (
+    BackendProcess,
+    ConsoleProcess,
+    OperatorClient,
+    RobotClient,
+    console_process,
+    sim_process,
+    stop_process,
+    wait_until,
+)
+
+
+@dataclass
+class Rig:
+    backend: BackendProcess
+    console: ConsoleProcess
+    robots: RobotClient  # watches the robots' own topics
+    alice: OperatorClient
+    bob: OperatorClient
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
+    tmp = str(tmp_path_factory.mktemp("console"))
+    with (
+        sim_process("--cameras.no-enabled", tmp_path=tmp) as backend,
+        console_process(backend, tmp_path=tmp) as console,
+    ):
+        robots = RobotClient(backend)
+        try:
+            robots.wait_ready()
+            alice = OperatorClient(robots.bus, "alice")
+            bob = OperatorClient(robots.bus, "bob")
+            alice.wait_console()
+            yield Rig(backend, console, robots, alice, bob)
+        finally:
+            robots.close()
+
+
+@pytest.fixture(autouse=True)
+def nobody_holds(rig: Rig) -> Iterator[None]:
+    yield
+    for client in (rig.alice, rig.bob):
+        client.call("reset_estop")
+        client.call("release")
+    wait_until(lambda: all(rig.robots.rx.latest_state(r).holding for r in "AB"), 2.0)  # type: ignore[union-attr]
+
+
+def drive(client: OperatorClient, robot: str, action: np.ndarray, seconds: float, device: str = "rig") -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        client.teleop(device, robot, action)
+        time.sleep(0.02)
+
+
+def measured(rig: Rig, robot: str) -> np.ndarray:
+    state = rig.robots.rx.latest_state(robot)
+    assert state is not None
+    return np.array(state.position)
+
+
+def state_delta(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a - b with the yaw difference wrapped (B faces +-pi, where the wrap flips sign)."""
+    delta = a - b
+    delta[2] = (delta[2] + np.pi) % (2 * np.pi) - np.pi
+    return delta
+
+
+def forward_action(rig: Rig, robot: str, vx: float) -> np.ndarray:
+    action = rig.robots.hold_pose_action(robot)
+    action[0] = vx
+    return action
+
+
+def test_take_a_drive_it_from_the_bus_device_and_b_holds(rig: Rig) -> None:
+    reply = rig.alice.call("take_control", robot="A", operator="Alice")
+    assert reply.ok, reply.error
+    assert reply.status.held_robot == "A" and reply.status.holder_operator == "Alice"
+    assert rig.alice.call("select_source", source="bus:rig").ok
+    a0, b0 = measured(rig, "A"), measured(rig, "B")
+    drive(rig.alice, "A", forward_action(rig, "A", 0.2), 1.0)
+    a1, b1 = measured(rig, "A"), measured(rig, "B")
+    assert a1[0] - a0[0] > 0.1, "A drove forward (+x) on the device's commands"
+    assert np.abs(state_delta(b1, b0)).max() < 1e-3 and rig.robots.rx.latest_state("B").holding  # type: ignore[union-attr]
+
+
+def test_a_second_client_needs_force_to_take_over(rig: Rig) -> None:
+    assert rig.alice.call("take_control", robot="A", operator="Alice").ok
+    refused = rig.bob.call("take_control", robot="A", operator="Bob")
+    assert not refused.ok and refused.error.startswith("held:") and "Alice" in refused.error
+    assert not rig.bob.call("take_control", robot="B", operator="Bob").ok, "one robot at a time"
+    forced = rig.bob.call("take_control", robot="A", operator="Bob", force=True)
+    assert forced.ok and forced.status.holder_operator == "Bob"
+    assert not rig.alice.call("release").ok  # alice no longer holds anything
+
+
+def time_until_base_stops_and_holds(rig: Rig, since_ns: int) -> tuple[float, float]:
+    """(s until the executed base command is zero, s until the robot reports holding)."""
+
+    def first(predicate) -> float:
+        assert wait_until(lambda: any(predicate(e) for e in list(rig.robots.rx.executed["A"])), 3.0)
+        stamp = min(e.header.stamp_ns for e in list(rig.robots.rx.executed["A"]) if predicate(e))
+        return (stamp - since_ns) / 1e9
+
+    stopped = first(lambda e: e.header.stamp_ns > since_ns and e.action[0] == 0.0)
+    holding = first(lambda e: e.header.stamp_ns > since_ns and e.holding)
+    return stopped, holding
+
+
+def test_release_stops_at_once_and_the_robot_holds_within_300_ms(rig: Rig) -> None:
+    assert rig.alice.call("take_control", robot="A", operator="Alice").ok
+    assert rig.alice.call("select_source", source="bus:rig").ok
+    drive(rig.alice, "A", forward_action(rig, "A", 0.2), 0.5)
+    released_ns = time.time_ns()
+    assert rig.alice.call("release").ok
+    stopped, holding = time_until_base_stops_and_holds(rig, released_ns)
+    print(f"release: base stopped after {stopped * 1e3:.0f} ms, holding after {holding * 1e3:.0f} ms")
+    assert stopped < 0.06 and holding < 0.3
+
+
+def test_a_silent_teleop_device_stops_the_robot(rig: Rig) -> None:
+    assert rig.alice.call("take_control", robot="A", operator="Alice").ok
+    assert rig.alice.call("select_source", source="bus:rig").ok
+    drive(rig.alice, "A", forward_action(rig, "A", 0.2), 0.5)
+    last_ns = time.time_ns()  # the device falls silent now
+    assert wait_until(
+        lambda: any(e.header.stamp_ns > last_ns and e.action[0] == 0.0 for e in list(rig.robots.rx.executed["A"])), 2.0
+    )
+    stop_ns = min(
+        e.header.stamp_ns
+        for e in list(rig.robots.rx.executed["A"])
+        if e.header.stamp_ns > last_ns and e.action[0] == 0.0
+    )
+    delay = (stop_ns - last_ns) / 1e9
+    print(f"silent device: base at zero after {delay * 1e3:.0f} ms")
+    # 200 ms device timeout, then the base ramps down at the step limit (0.2 m/s -> 0 in 4 ticks).
+    assert 0.18 < delay < 0.2 + 5 * 0.02 + 0.03
+    assert not rig.alice.call("status").status.input_fresh
+
+
+def test_estop_holds_both_and_stays_latched(rig: Rig) -> None:
+    assert rig.alice.call("take_control", robot="A", operator="Alice").ok
+    assert rig.alice.call("select_source", source="bus:rig").ok
+    drive(rig.alice, "A", forward_action(rig, "A", 0.1), 0.3)
+    assert rig.bob.call("estop").ok  # anyone may press e-stop
+    assert wait_until(lambda: all(rig.robots.rx.latest_state(r).holding for r in "AB"), 0.5)  # type: ignore[union-attr]
+    a0 = measured(rig, "A")
+    drive(rig.alice, "A", forward_action(rig, "A", 0.2), 1.0)  # the device keeps pushing
+    assert rig.robots.rx.latest_state("A").holding, "latched"  # type: ignore[union-attr]
+    assert np.abs(measured(rig, "A")[:2] - a0[:2]).max() < 2e-3
+    assert rig.alice.call("status").status.estop
+    assert rig.alice.call("reset_estop").ok
+    drive(rig.alice, "A", forward_action(rig, "A", 0.2), 0.5)
+    assert not rig.robots.rx.latest_state("A").holding  # type: ignore[union-attr]
+
+
+def test_commands_beyond_limits_are_clamped(rig: Rig) -> None:
+    assert rig.alice.call("take_control", robot="A", operator="Alice").ok
+    assert rig.alice.call("select_source", source="bus:rig").ok
+    action = rig.robots.hold_pose_action("A")
+    start = action[3]
+    action[3] = start + 1.5  # waist: far away in one jump
+    since = time.time_ns()
+    drive(rig.alice, "A", action, 0.6)
+    executed = [e.action[3] for e in list(rig.robots.rx.executed["A"]) if e.header.stamp_ns > since]
+    steps = np.abs(np.diff(executed))
+    assert steps.max() <= 0.05 + 1e-9, "at most 0.05 rad per tick"
+    assert executed[-1] > start + 0.5, "but it gets there"
+    assert rig.alice.call("status").status.clamped.get("left_waist", 0) > 0
+
+
+KILLABLE_CLIENT = textwrap.dedent("""
+    import sys, time
+    import numpy as np
+    from tests.support import OperatorClient, client_bus
+    bus = client_bus(sys.argv[1])
+    client = OperatorClient(bus, "doomed")
+    client.wait_console()
+    assert client.call("take_control", robot="A", operator="Doomed").ok
+    assert client.call("select_source", source="bus:doomed").ok
+    action = np.array([float(x) for x in sys.argv[2].split(",")])
+    print("driving", flush=True)
+    while True:
+        client.teleop("doomed", "A", action)
+        time.sleep(0.02)
+""")
+
+
+def test_killing_the_client_that_holds_control_stops_the_robot(rig: Rig, tmp_path) -> None:
+    action = forward_action(rig, "A", -0.15)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KILLABLE_CLIENT, rig.backend.endpoint, ",".join(map(str, action))],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == b"driving"
+        assert wait_until(lambda: not rig.robots.rx.latest_state("A").holding, 5.0)  # type: ignore[union-attr]
+        time.sleep(0.3)
+        killed_ns = time.time_ns()
+        proc.send_signal(signal.SIGKILL)
+        stopped, holding = time_until_base_stops_and_holds(rig, killed_ns)
+        print(f"killed client: base stopped after {stopped * 1e3:.0f} ms, holding after {holding * 1e3:.0f} ms")
+        assert stopped < 0.1 and holding < 0.35
+        assert rig.alice.call("status").status.holder_client == ""
+    finally:
+        stop_process(proc)
+
+
+def test_off_loopback_taking_control_needs_the_printed_token(rig: Rig, tmp_path) -> None:
+    with console_process(rig.backend, "--name", "public", tmp_path=str(tmp_path), host="0.0.0.0") as public:
+        token = re.search(r"operator token (\S+)", public.log())
+        assert token, public.log()
+        intruder = OperatorClient(rig.robots.bus, "intruder", console="public")
+        intruder.wait_console()
+        refused = intruder.call("take_control", robot="B", operator="Mallory")
+        assert not refused.ok and refused.error.startswith("bad_token")
+        assert refused.status.token_required
+        granted = intruder.call("take_control", robot="B", operator="Trusted", token=token.group(1))
+        assert granted.ok, granted.error
+        assert intruder.call("release").ok
