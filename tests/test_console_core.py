@@ -210,3 +210,12 @@ def test_no_interleaving_ever_finds_two_holders_or_a_gone_holder(steps: list[tup
         # One holder slot by construction; check nobody else believes they hold it.
         holders = [c for c in connected if holder is not None and holder.client == c]
         assert len(holders) <= 1
+
+
+def test_a_new_holder_starts_on_the_browser_source() -> None:
+    core, _ = ready_core()
+    core.take_control("alice", "A", "Alice")
+    core.select_source("alice", "bus:rig")
+    core.release("alice")
+    core.take_control("bob", "A", "Bob")
+    assert core.source == "browser", "Alice's device must not drive Bob's robot"

@@ -125,6 +125,8 @@ class ConsoleCore:
                         from_operator=current.operator,
                         to_operator=operator.strip(),
                     )
+            if current is None or current.client != client:
+                self.source = BROWSER  # each holder picks their own device; the browser is the default
             self.holder = Holder(client, operator.strip(), robot, self.clock())
             start = self.measured[robot].copy()
             start[list(BASE)] = 0.0  # from the robot's current pose, base still: no jump

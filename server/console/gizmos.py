@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import threading
 
+import mujoco
 import numpy as np
 import viser
 
@@ -18,6 +19,17 @@ from .core import ConsoleCore, ControlError
 from .scene_view import ConsoleScene
 
 SIDES = (("left", LEFT_ARM), ("right", RIGHT_ARM))
+GIZMO_SCALE = 0.3
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.zeros(4)
+    mujoco.mju_mulQuat(out, a, b)
+    return out
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    return np.array([q[0], -q[1], -q[2], -q[3]])
 
 
 class HandGizmos:
@@ -37,10 +49,11 @@ class HandGizmos:
                 self.chains[(robot.robot, side)] = ArmChain(site=site, joints=joints)
         self.handles: dict[str, viser.TransformControlsHandle] = {}
         self._dragging: set[str] = set()
+        self._grab: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # side -> (gizmo, hand) wxyz at grab
         self._shown_for: str | None = None
         for side, dims in SIDES:
             handle = server.scene.add_transform_controls(
-                f"/gizmo/{side}_hand", scale=0.18, visible=False, disable_sliders=True
+                f"/gizmo/{side}_hand", scale=GIZMO_SCALE, visible=False, disable_sliders=True
             )
             handle.on_update(lambda event, s=side, d=dims: self._on_drag(event, s, list(d)))
             self.handles[side] = handle
@@ -50,15 +63,20 @@ class HandGizmos:
         holder = self.core.holder
         if holder is None or (holder.robot, side) not in self.chains:
             return
-        if event.phase == "start":
-            self._dragging.add(side)
-        elif event.phase == "end":
-            self._dragging.discard(side)
+        chain = self.chains[(holder.robot, side)]
         target = event.target
+        if event.phase == "start" or side not in self._grab:
+            # The gizmo is drawn world-aligned; its rotation is applied relative to the hand's
+            # orientation at the moment it was grabbed.
+            self._grab[side] = (np.array(target.wxyz, dtype=float), self.scene.site_pose(chain.site)[1])
+            self._dragging.add(side)
+        gizmo_start, hand_start = self._grab[side]
+        hand_target = quat_mul(quat_mul(np.array(target.wxyz, dtype=float), quat_conj(gizmo_start)), hand_start)
+        if event.phase == "end":
+            self._dragging.discard(side)
+            self._grab.pop(side, None)
         with self._lock:
-            q, residual = self.ik.solve(
-                self.scene.qpos(), self.chains[(holder.robot, side)], np.array(target.position), np.array(target.wxyz)
-            )
+            q, residual = self.ik.solve(self.scene.qpos(), chain, np.array(target.position), hand_target)
         self.last_residual = residual
         with contextlib.suppress(ControlError):  # somebody else's drag: only the holder steers
             self.core.browser_targets(browser_client_id(event.client), dims, q)
@@ -73,9 +91,8 @@ class HandGizmos:
                     handle.visible = False
                 continue
             if side not in self._dragging:
-                position, wxyz = self.scene.site_pose(chain.site)
-                handle.position = position
-                handle.wxyz = wxyz
+                handle.position = self.scene.site_pose(chain.site)[0]
+                handle.wxyz = (1.0, 0.0, 0.0, 0.0)
             if not handle.visible:
                 handle.visible = True
         self._shown_for = robot

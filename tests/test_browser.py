@@ -1,0 +1,193 @@
+"""The console in a real browser: Debian's chromium driven by playwright (no browser download)."""
+
+from __future__ import annotations
+
+import io
+import shutil
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from server.console.app import ConsoleApp
+from server.console.config import ConsoleConfig
+from server.protocol.bus import BusConfig
+from server.protocol.layout import LEFT_ARM
+from tests.support import BackendProcess, OperatorClient, RobotClient, free_port, sim_process, wait_until
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+VIEWPORT = {"width": 1280, "height": 800}
+
+pytestmark = pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian chromium is not installed")
+
+
+@dataclass
+class Stack:
+    backend: BackendProcess
+    app: ConsoleApp
+    robots: RobotClient
+    operator: OperatorClient
+    url: str
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    tmp = str(tmp_path_factory.mktemp("browser"))
+    with sim_process("--cameras.top-hz", "5", "--cameras.wrist-hz", "0", tmp_path=tmp) as backend:
+        config = ConsoleConfig(port=free_port(), bus=BusConfig(connect=[backend.endpoint]))
+        app = ConsoleApp(config)
+        app.start()
+        robots = RobotClient(backend)
+        try:
+            robots.wait_ready()
+            operator = OperatorClient(robots.bus, "script")
+            operator.wait_console()
+            assert wait_until(lambda: app.scene is not None, 30.0, 0.1), "console never got the scene"
+            yield Stack(backend, app, robots, operator, app.url)
+        finally:
+            robots.close()
+            app.close()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[object]:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        chromium = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        try:
+            yield chromium
+        finally:
+            chromium.close()
+
+
+def open_page(browser, url: str):
+    page = browser.new_page(viewport=VIEWPORT)
+    page.goto(url)
+    # Ready when the control panel is there and the scene has drawn (SwiftShader is slow at first).
+    page.get_by_role("button", name="Take control").wait_for(timeout=60_000)
+    page.locator("canvas").first.wait_for(timeout=60_000)
+    return page
+
+
+def canvas_image(page) -> np.ndarray:
+    from PIL import Image
+
+    png = page.locator("canvas").first.screenshot()
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
+
+
+def settle(page, seconds: float = 2.0) -> np.ndarray:
+    time.sleep(seconds)
+    return canvas_image(page)
+
+
+def test_the_page_shows_both_robots_and_the_view_follows_a_robot(stack: Stack, browser) -> None:
+    page = open_page(browser, stack.url)
+    try:
+        before = settle(page, 6.0)
+        # Robot A is blue, robot B orange (robot_mjcf.ROBOT_COLORS): both must be on screen.
+        r, g, b = before[..., 0], before[..., 1], before[..., 2]
+        blue = ((b > 150) & (b - r > 60)).sum()
+        orange = ((r > 180) & (r - b > 80) & (g > 80)).sum()
+        assert blue > 300 and orange > 300, f"blue {blue} px, orange {orange} px"
+        assert before.std() > 10, "the canvas is not blank"
+        assert stack.operator.call("take_control", robot="A", operator="Script").ok
+        assert stack.operator.call("select_source", source="bus:script").ok
+        action = stack.robots.hold_pose_action("A")
+        action[0] = -0.3  # back away from the table
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:
+            stack.operator.teleop("script", "A", action)
+            time.sleep(0.02)
+        after = settle(page, 3.0)
+        changed = (np.abs(after - before).sum(axis=2) > 60).mean()
+        assert changed > 0.002, f"only {changed:.4f} of the canvas changed when robot A moved"
+    finally:
+        stack.operator.call("release")
+        page.close()
+
+
+def test_take_control_in_the_browser_holds_it_server_side_and_a_second_page_sees_it(stack: Stack, browser) -> None:
+    first = open_page(browser, stack.url)
+    second = open_page(browser, stack.url)
+    try:
+        first.locator("input.mantine-TextInput-input:visible").first.fill("Grace")
+        first.get_by_role("button", name="Take control").click()
+        assert wait_until(lambda: stack.operator.call("status").status.holder_operator == "Grace", 30.0, 0.2)
+        status = stack.operator.call("status").status
+        assert status.held_robot == "A" and status.holder_client.startswith("browser:")
+        second.get_by_text("Robot A is held by Grace").wait_for(timeout=30_000)
+        refused = stack.operator.call("take_control", robot="A", operator="Script")
+        assert not refused.ok and "Grace" in refused.error
+        first.close()  # a closed tab releases its robot
+        assert wait_until(lambda: stack.operator.call("status").status.holder_client == "", 3.0, 0.05)
+    finally:
+        if not first.is_closed():
+            first.close()
+        second.close()
+
+
+def project(app: ConsoleApp, point: np.ndarray) -> tuple[float, float]:
+    """Pixel of a world point in the (only) browser client's camera (OpenCV convention)."""
+    clients = app.server.get_clients()
+    client = clients[max(clients)]  # the newest page: earlier ones may not have gone yet
+    camera = client.camera
+    w, x, y, z = camera.wxyz
+    rot = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    p = rot.T @ (np.asarray(point) - np.asarray(camera.position))
+    focal = (VIEWPORT["height"] / 2) / np.tan(camera.fov / 2)
+    return VIEWPORT["width"] / 2 + focal * p[0] / p[2], VIEWPORT["height"] / 2 + focal * p[1] / p[2]
+
+
+def test_dragging_a_hand_gizmo_moves_the_simulated_arm(stack: Stack, browser) -> None:
+    page = open_page(browser, stack.url)
+    try:
+        page.locator("input.mantine-TextInput-input:visible").first.fill("Ada")
+        page.get_by_role("button", name="Take control").click()
+        assert wait_until(lambda: stack.operator.call("status").status.holder_operator == "Ada", 30.0, 0.2)
+        gizmos = stack.app.gizmos
+        assert gizmos is not None
+        assert wait_until(lambda: gizmos.handles["left"].visible, 10.0, 0.1)
+        time.sleep(2.0)  # the gizmo is drawn and the camera state has reached the server
+        hand = np.array(gizmos.handles["left"].position)
+        start_joints = np.array(stack.robots.rx.latest_state("A").position)[list(LEFT_ARM)]  # type: ignore[union-attr]
+        # Grab the gizmo's z arrow a little above the hand and pull it upwards on screen.
+        x0, y0 = project(stack.app, hand + np.array([0.0, 0.0, 0.18]))
+        page.mouse.move(x0, y0)
+        page.mouse.down()
+        for step in range(1, 16):
+            page.mouse.move(x0, y0 - 6 * step)
+            time.sleep(0.05)
+        page.mouse.up()
+
+        def arm_moved() -> bool:
+            joints = np.array(stack.robots.rx.latest_state("A").position)[list(LEFT_ARM)]  # type: ignore[union-attr]
+            return float(np.abs(joints - start_joints).max()) > 0.05
+
+        assert wait_until(arm_moved, 20.0, 0.1), "the simulated left arm did not follow the gizmo"
+        site = stack.app.scene.site_pose(gizmos.chains[("A", "left")].site)[0]  # type: ignore[union-attr]
+        assert site[2] > hand[2] + 0.02, "the hand went up, as the gizmo was pulled"
+    finally:
+        stack.operator.call(
+            "release",
+        )
+        page.close()
