@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import io
 import shutil
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -15,7 +17,15 @@ from server.console.app import ConsoleApp
 from server.console.config import ConsoleConfig
 from server.protocol.bus import BusConfig
 from server.protocol.layout import LEFT_ARM
-from tests.support import BackendProcess, OperatorClient, RobotClient, free_port, sim_process, wait_until
+from tests.support import (
+    BackendProcess,
+    OperatorClient,
+    RobotClient,
+    free_port,
+    sim_process,
+    stop_process,
+    wait_until,
+)
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 FLAGS = [
@@ -99,9 +109,7 @@ def test_the_page_shows_both_robots_and_the_view_follows_a_robot(stack: Stack, b
     try:
         before = settle(page, 6.0)
         # Robot A is blue, robot B orange (robot_mjcf.ROBOT_COLORS): both must be on screen.
-        r, g, b = before[..., 0], before[..., 1], before[..., 2]
-        blue = ((b > 150) & (b - r > 60)).sum()
-        orange = ((r > 180) & (r - b > 80) & (g > 80)).sum()
+        blue, orange = robot_pixels(before)
         assert blue > 300 and orange > 300, f"blue {blue} px, orange {orange} px"
         assert before.std() > 10, "the canvas is not blank"
         assert stack.operator.call("take_control", robot="A", operator="Script").ok
@@ -191,3 +199,72 @@ def test_dragging_a_hand_gizmo_moves_the_simulated_arm(stack: Stack, browser) ->
             "release",
         )
         page.close()
+
+
+def robot_pixels(image: np.ndarray) -> tuple[int, int]:
+    """(blue robot A pixels, orange robot B pixels) of a canvas image."""
+    r, g, b = image[..., 0], image[..., 1], image[..., 2]
+    return int(((b > 150) & (b - r > 60)).sum()), int(((r > 180) & (r - b > 80) & (g > 80)).sum())
+
+
+def test_a_frozen_tab_cannot_keep_its_robot_moving(stack: Stack, browser) -> None:
+    page = open_page(browser, stack.url)
+    try:
+        page.locator("input.mantine-TextInput-input:visible").first.fill("Frozen")
+        page.get_by_role("button", name="Take control").click()
+        assert wait_until(lambda: stack.operator.call("status").status.holder_operator == "Frozen", 30.0, 0.2)
+        executed = stack.robots.rx.executed["A"]
+        since_ns = time.time_ns()
+        # One click on "Forward", then the tab's JavaScript hangs for good 100 ms later.
+        page.evaluate("""() => {
+            const forward = [...document.querySelectorAll('button')].find(b => b.textContent.trim() === 'Forward');
+            forward.click();
+            setTimeout(() => { for (;;) {} }, 100);
+        }""")
+        assert wait_until(lambda: any(e.header.stamp_ns > since_ns and e.action[0] > 0.1 for e in list(executed)), 20.0)
+        moving_ns = min(e.header.stamp_ns for e in list(executed) if e.header.stamp_ns > since_ns and e.action[0] > 0)
+        assert wait_until(
+            lambda: any(e.header.stamp_ns > moving_ns and e.action[0] == 0.0 for e in list(executed)), 3.0
+        )
+        stop_ns = min(e.header.stamp_ns for e in list(executed) if e.header.stamp_ns > moving_ns and e.action[0] == 0.0)
+        print(f"frozen tab: the base moved for {(stop_ns - moving_ns) / 1e6:.0f} ms and stopped on its own")
+        assert (stop_ns - moving_ns) / 1e9 < 0.3 + 0.1 + 0.05  # nudge expiry + ramp-down + a tick
+        # The console cannot tell yet that the tab is frozen (its websocket is open), but anyone
+        # can e-stop or take over with confirmation.
+        assert stack.operator.call("status").status.holder_operator == "Frozen"
+        assert stack.operator.call("take_control", robot="A", operator="Rescuer", force=True).ok
+    finally:
+        stack.operator.call("release")
+        page.close()
+
+
+def test_the_demo_command_starts_everything_and_shows_both_robots(browser, tmp_path) -> None:
+    port, bus_port = free_port(), free_port()
+    log_path = tmp_path / "demo.log"
+    with open(log_path, "wb") as log:
+        demo = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "server.cli",
+                "demo",
+                "--port",
+                str(port),
+                "--endpoint",
+                f"tcp/127.0.0.1:{bus_port}",
+            ],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+    try:
+        assert wait_until(lambda: b"console: open http://127.0.0.1:" in log_path.read_bytes(), 60.0, 0.1)
+        page = open_page(browser, f"http://127.0.0.1:{port}")
+        try:
+            page.get_by_text("Task painting").wait_for(timeout=60_000)
+            blue, orange = robot_pixels(settle(page, 5.0))
+            assert blue > 300 and orange > 300, (blue, orange)
+        finally:
+            page.close()
+    finally:
+        stop_process(demo)
+        assert demo.returncode is not None

@@ -236,3 +236,44 @@ def test_off_loopback_taking_control_needs_the_printed_token(rig: Rig, tmp_path)
         granted = intruder.call("take_control", robot="B", operator="Trusted", token=token.group(1))
         assert granted.ok, granted.error
         assert intruder.call("release").ok
+
+
+def test_scripted_replay_of_a_command_file_drives_the_held_robot(rig: Rig, tmp_path) -> None:
+    start = rig.robots.hold_pose_action("B")
+    ramp = np.linspace(0.0, 0.4, 50)  # 1 s of waist motion at 50 Hz, then hold
+    actions = np.repeat(start[None, :], 75, axis=0)
+    actions[:50, 3] = start[3] + ramp
+    actions[50:, 3] = start[3] + 0.4
+    path = tmp_path / "wave.npy"
+    np.save(path, actions)
+    with console_process(rig.backend, "--name", "replayer", "--replay", str(path), tmp_path=str(tmp_path)):
+        operator = OperatorClient(rig.robots.bus, "replay-operator", console="replayer")
+        operator.wait_console()
+        assert operator.call("take_control", robot="B", operator="Replay").ok
+        assert operator.call("select_source", source="replay:wave.npy").ok
+        assert wait_until(lambda: abs(measured(rig, "B")[3] - (start[3] + 0.4)) < 0.02, 5.0, 0.05)
+        assert not operator.call("select_source", source="replay:missing.npy").ok
+        assert operator.call("release").ok
+
+
+def test_a_bad_command_file_is_refused_at_start(rig: Rig, tmp_path) -> None:
+    path = tmp_path / "bad.csv"
+    path.write_text("1,2,3\n")
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "server.cli",
+            "serve",
+            "--bus.connect",
+            rig.backend.endpoint,
+            "--replay",
+            str(path),
+            "--port",
+            "0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode != 0 and "expected an (N, 17) array" in result.stderr
