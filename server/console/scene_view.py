@@ -19,6 +19,7 @@ from server.protocol import messages as m
 from server.protocol.layout import LEFT_GRIPPER, RIGHT_GRIPPER
 
 CLOTH_COLOR = (235, 235, 245)
+MOTION_EPS = 1e-5  # [m, rad]: smaller changes are not worth a browser redraw
 
 
 class RobotPoser:
@@ -65,21 +66,40 @@ class ConsoleScene:
         mujoco.mj_kinematics(self.model, self.data)
         self.view = ViserMujocoScene(server, self.model, num_envs=1)
         self.view.camera_tracking_enabled = False  # a fixed world frame: gizmos live in it
+        # Operators' browsers often draw with software WebGL (no GPU): shadow maps are what costs
+        # most there, so the console draws without them.
+        server.scene.configure_default_lights(enabled=True, cast_shadow=False)
+        server.scene.configure_environment_map(hdri=None)
         self._cloth: viser.PointCloudHandle | None = None
         self._lock = threading.Lock()
+        self._last_qpos: np.ndarray | None = None
+        self._last_cloth = np.zeros(0)
         self.updates = 0
         server.scene.set_up_direction("+z")
         server.initial_camera.position = (0.0, -2.6, 2.0)
         server.initial_camera.look_at = (0.0, 0.0, 0.6)
 
-    def update(self, states: dict[str, m.RobotState], env: m.EnvState | None) -> None:
+    def update(self, states: dict[str, m.RobotState], env: m.EnvState | None) -> bool:
+        """Pose the model and send it; sends nothing when nothing moved (idle browsers stay idle).
+        Returns whether an update was sent."""
         with self._lock:
             self.poser.pose(self.data, states, env)
+            cloth = np.array(env.cloth_vertices) if env is not None and env.cloth_vertices else np.zeros(0)
+            if (
+                self._last_qpos is not None
+                and np.abs(self.data.qpos - self._last_qpos).max(initial=0.0) < MOTION_EPS
+                and cloth.shape == self._last_cloth.shape
+                and np.abs(cloth - self._last_cloth).max(initial=0.0) < MOTION_EPS
+            ):
+                return False
+            self._last_qpos = self.data.qpos.copy()
+            self._last_cloth = cloth
             with self.server.atomic():
                 self.view.update_from_mjdata(self.data)
                 if env is not None and env.cloth_vertices:
                     self._update_cloth(np.array(env.cloth_vertices, dtype=np.float32).reshape(-1, 3))
             self.updates += 1
+            return True
 
     def _update_cloth(self, vertices: np.ndarray) -> None:
         if self._cloth is None:
