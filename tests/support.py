@@ -337,18 +337,19 @@ class OperatorClient:
         )
         return self.bus.request(t.OPERATOR_API[action], request, m.OperatorReply, timeout_s=5.0, console=self.console)
 
-    def wait_console(self, timeout_s: float = START_TIMEOUT_S) -> m.OperatorReply:
+    def wait_console(self, timeout_s: float = START_TIMEOUT_S, robots: tuple[str, ...] = ("A", "B")) -> m.OperatorReply:
+        """Wait until the console answers and can hand out control of `robots`."""
         deadline = time.monotonic() + timeout_s
         while True:
             try:
                 reply = self.call("status")
-                if reply.status.robots_online:
+                if set(robots) <= set(reply.status.robots_online):
                     return reply
             except Exception:
                 if time.monotonic() > deadline:
                     raise
             if time.monotonic() > deadline:
-                raise AssertionError("console never saw a robot")
+                raise AssertionError(f"console never had {robots} ready")
             time.sleep(0.1)
 
     def teleop(self, device: str, robot: str, action: np.ndarray) -> None:

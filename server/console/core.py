@@ -96,6 +96,11 @@ class ConsoleCore:
             if self.holder is not None and self.holder.robot == robot:
                 self._release("robot_offline")
 
+    def ready_robots(self) -> list[str]:
+        """Robots that can be taken: on the bus (liveliness) with a state received."""
+        with self._lock:
+            return sorted(r for r in self.online if r in self.measured)
+
     def update_state(self, robot: str, position: np.ndarray) -> None:
         with self._lock:
             self.measured[robot] = np.asarray(position, dtype=float)
@@ -111,8 +116,10 @@ class ConsoleCore:
                 raise ControlError("no_operator", "name yourself to take control")
             if self.token is not None and token != self.token:
                 raise ControlError("bad_token", "this console needs an operator token to take control")
-            if robot not in self.online or robot not in self.measured:
+            if robot not in self.online:
                 raise ControlError("robot_offline", f"robot {robot} is not on the bus")
+            if robot not in self.measured:
+                raise ControlError("robot_offline", f"no state received from robot {robot} yet")
             current = self.holder
             if current is not None and current.client != client and not force:
                 raise ControlError("held", f"robot {current.robot} is held by {current.operator}; force to take over")

@@ -103,7 +103,7 @@ class ConsoleNode:
             source=core.source if holder else "",
             estop=core.estop,
             input_fresh=core.input_fresh(),
-            robots_online=sorted(core.online),
+            robots_online=core.ready_robots(),
             clamped=core.limiter.clamp_counts(),
             token_required=core.token is not None,
         )

@@ -302,7 +302,7 @@ class ConsoleStatus(_Base):
     source: str  # "bus:<device>", "browser", "replay:<name>", or ""
     estop: bool
     input_fresh: bool  # the held robot's source delivered input within its timeout
-    robots_online: list[str]
+    robots_online: list[str]  # robots on the bus whose state the console has: the ones that can be taken
     clamped: dict[str, int]  # dim name -> commands clamped on that dim since start
     token_required: bool
 
