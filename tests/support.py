@@ -235,15 +235,18 @@ class LockstepDriver:
         self._seq += 1
         reply = self.client.bus.request(t.STEP, request, m.Reply, timeout_s=30.0, backend=self.client.backend.name)
         assert reply.ok, reply.error
-        # States are published before the reply, on another key: wait until they are in.
-        ok = wait_until(
-            lambda: all(
+
+        # States and env state are published before the reply, on other keys: wait until they are in.
+        def arrived() -> bool:
+            states = all(
                 (s := self.client.rx.latest_state(r)) is not None and s.header.stamp_ns >= reply.sim_time_ns
                 for r in self.client.robots
-            ),
-            5.0,
-            interval_s=0.0002,
-        )
+            )
+            with self.client.rx.lock:
+                env = bool(self.client.rx.env) and self.client.rx.env[-1].header.stamp_ns >= reply.sim_time_ns
+            return states and env
+
+        ok = wait_until(arrived, 5.0, interval_s=0.0002)
         assert ok, "state for the stepped tick never arrived"
         return reply
 
