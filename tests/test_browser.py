@@ -16,6 +16,7 @@ import pytest
 
 from server.console.app import ConsoleApp
 from server.console.config import ConsoleConfig
+from server.console.tab_lease import MISSES_TO_RELEASE, PERIOD_S, TIMEOUT_S
 from server.protocol.bus import BusConfig
 from server.protocol.layout import LEFT_ARM
 from tests.support import (
@@ -217,6 +218,7 @@ def test_a_frozen_tab_cannot_keep_its_robot_moving(stack: Stack, browser) -> Non
         executed = stack.robots.rx.executed["A"]
         since_ns = time.time_ns()
         # One click on "Forward", then the tab's JavaScript hangs for good 100 ms later.
+        frozen_ns = time.time_ns() + 100_000_000
         page.evaluate("""() => {
             const forward = [...document.querySelectorAll('button')].find(b => b.textContent.trim() === 'Forward');
             forward.click();
@@ -230,10 +232,13 @@ def test_a_frozen_tab_cannot_keep_its_robot_moving(stack: Stack, browser) -> Non
         stop_ns = min(e.header.stamp_ns for e in list(executed) if e.header.stamp_ns > moving_ns and e.action[0] == 0.0)
         print(f"frozen tab: the base moved for {(stop_ns - moving_ns) / 1e6:.0f} ms and stopped on its own")
         assert (stop_ns - moving_ns) / 1e9 < 0.3 + 0.1 + 0.05  # nudge expiry + ramp-down + a tick
-        # The console cannot tell yet that the tab is frozen (its websocket is open), but anyone
-        # can e-stop or take over with confirmation.
+        # Its websocket stays open, but it no longer answers the console's heartbeat: released.
         assert stack.operator.call("status").status.holder_operator == "Frozen"
-        assert stack.operator.call("take_control", robot="A", operator="Rescuer", force=True).ok
+        assert wait_until(lambda: stack.operator.call("status").status.holder_client == "", 6.0, 0.05)
+        released_s = (time.time_ns() - frozen_ns) / 1e9
+        print(f"frozen tab: control released {released_s:.2f} s after the freeze")
+        assert released_s < PERIOD_S + MISSES_TO_RELEASE * (TIMEOUT_S + 0.1) + 0.5
+        assert stack.operator.call("take_control", robot="A", operator="Rescuer").ok, "no force needed now"
     finally:
         stack.operator.call("release")
         page.close()

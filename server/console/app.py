@@ -22,6 +22,7 @@ from .core import ConsoleCore
 from .gizmos import HandGizmos
 from .node import ConsoleNode
 from .scene_view import ConsoleScene
+from .tab_lease import TabLease
 
 log = logging.getLogger("sai.console")
 SCENE_HZ = 30.0
@@ -65,6 +66,7 @@ class ConsoleApp:
         self.scene: ConsoleScene | None = None
         self.gizmos: HandGizmos | None = None
         self._stop = threading.Event()
+        self.tab_lease = TabLease(self.server, self.core, browser_client_id)
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
 
@@ -84,6 +86,7 @@ class ConsoleApp:
 
     def start(self) -> None:
         self.node.start()
+        self.tab_lease.start()
         threading.Thread(target=self._ui_loop, name="console-ui", daemon=True).start()
 
     def _ensure_scene(self) -> bool:
@@ -142,5 +145,6 @@ class ConsoleApp:
 
     def close(self) -> None:
         self._stop.set()
+        self.tab_lease.stop()
         self.node.close()
         self.server.stop()

@@ -79,11 +79,18 @@ class ConsoleCore:
         with self._lock:
             self.clients[client] = kind
 
-    def client_gone(self, client: str) -> None:
+    def client_gone(self, client: str, reason: str = "client_gone") -> None:
         with self._lock:
             self.clients.pop(client, None)
             if self.holder is not None and self.holder.client == client:
-                self._release("client_gone")
+                self._release(reason)
+
+    def client_unresponsive(self, client: str) -> None:
+        """The client is connected but stopped answering (a frozen tab): it loses control, and
+        may take it again once it answers."""
+        with self._lock:
+            if self.holder is not None and self.holder.client == client:
+                self._release("client_unresponsive")
 
     # ------------------------------------------------------------------ robots
     def robot_online(self, robot: str, online: bool) -> None:
