@@ -41,6 +41,8 @@ FLAGS = [
     "--disable-sync",
 ]
 VIEWPORT: Final = {"width": 1280, "height": 800}
+# The control panel's first text input; viser's connection popover has one holding the ws:// URL.
+OPERATOR_INPUT = "input.mantine-TextInput-input:visible:not([value^='ws://'])"
 
 pytestmark = pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian chromium is not installed")
 
@@ -134,7 +136,7 @@ def test_take_control_in_the_browser_holds_it_server_side_and_a_second_page_sees
     first = open_page(browser, stack.url)
     second = open_page(browser, stack.url)
     try:
-        first.locator("input.mantine-TextInput-input:visible").first.fill("Grace")
+        first.locator(OPERATOR_INPUT).first.fill("Grace")
         first.get_by_role("button", name="Take control").click()
         assert wait_until(lambda: stack.operator.call("status").status.holder_operator == "Grace", 30.0, 0.2)
         status = stack.operator.call("status").status
@@ -171,7 +173,7 @@ def project(app: ConsoleApp, point: np.ndarray) -> tuple[float, float]:
 def test_dragging_a_hand_gizmo_moves_the_simulated_arm(stack: Stack, browser) -> None:
     page = open_page(browser, stack.url)
     try:
-        page.locator("input.mantine-TextInput-input:visible").first.fill("Ada")
+        page.locator(OPERATOR_INPUT).first.fill("Ada")
         page.get_by_role("button", name="Take control").click()
         assert wait_until(lambda: stack.operator.call("status").status.holder_operator == "Ada", 30.0, 0.2)
         gizmos = stack.app.gizmos
@@ -212,7 +214,7 @@ def robot_pixels(image: np.ndarray) -> tuple[int, int]:
 def test_a_frozen_tab_cannot_keep_its_robot_moving(stack: Stack, browser) -> None:
     page = open_page(browser, stack.url)
     try:
-        page.locator("input.mantine-TextInput-input:visible").first.fill("Frozen")
+        page.locator(OPERATOR_INPUT).first.fill("Frozen")
         page.get_by_role("button", name="Take control").click()
         assert wait_until(lambda: stack.operator.call("status").status.holder_operator == "Frozen", 30.0, 0.2)
         executed = stack.robots.rx.executed["A"]

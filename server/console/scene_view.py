@@ -14,11 +14,15 @@ import mujoco
 import numpy as np
 import viser
 from mjviser import ViserMujocoScene
+from mjviser.conversions import get_body_name
 
 from server.protocol import messages as m
 from server.protocol.layout import LEFT_GRIPPER, RIGHT_GRIPPER
 
 CLOTH_COLOR = (235, 235, 245)
+FLOOR_HALF = 4.0  # [m]
+FLOOR_SPACING = 0.5  # [m]
+FLOOR_COLOR = (175, 180, 188)
 MOTION_EPS = 1e-5  # [m, rad]: smaller changes are not worth a browser redraw
 
 
@@ -69,7 +73,10 @@ class ConsoleScene:
         # Operators' browsers often draw with software WebGL (no GPU): shadow maps are what costs
         # most there, so the console draws without them.
         server.scene.configure_default_lights(enabled=True, cast_shadow=False)
-        server.scene.configure_environment_map(hdri=None)
+        server.scene.configure_environment_map(hdri=None)  # image-based lighting is costly there too
+        server.scene.add_light_ambient("/lights/ambient", intensity=1.6)
+        server.scene.add_light_directional("/lights/sun", intensity=1.8, position=(1.0, -2.0, 4.0))
+        self._replace_floor_grids()
         self._cloth: viser.PointCloudHandle | None = None
         self._lock = threading.Lock()
         self._last_qpos: np.ndarray | None = None
@@ -78,6 +85,28 @@ class ConsoleScene:
         server.scene.set_up_direction("+z")
         server.initial_camera.position = (0.0, -2.6, 2.0)
         server.initial_camera.look_at = (0.0, 0.0, 0.6)
+
+    def _replace_floor_grids(self) -> None:
+        """mjviser draws MJCF planes as an infinite grid, a per-pixel shader over most of the view
+        that halves the frame rate of a software-WebGL browser; thin lines cost almost nothing."""
+        ticks = np.arange(-FLOOR_HALF, FLOOR_HALF + 1e-9, FLOOR_SPACING)
+        lines = [[[x, -FLOOR_HALF, 0.0], [x, FLOOR_HALF, 0.0]] for x in ticks]
+        lines += [[[-FLOOR_HALF, y, 0.0], [FLOOR_HALF, y, 0.0]] for y in ticks]
+        segments = np.array(lines, dtype=np.float32)
+        for geom in range(self.model.ngeom):
+            if self.model.geom_type[geom] != mujoco.mjtGeom.mjGEOM_PLANE:
+                continue
+            name = f"/fixed_bodies/{get_body_name(self.model, int(self.model.geom_bodyid[geom]))}/"
+            name += mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, geom) or f"geom_{geom}"
+            self.server.scene.add_line_segments(
+                name,
+                points=segments,
+                colors=FLOOR_COLOR,
+                thickness=1.0,
+                thickness_units="screen",
+                position=self.model.geom_pos[geom],
+                wxyz=self.model.geom_quat[geom],
+            )
 
     def update(self, states: dict[str, m.RobotState], env: m.EnvState | None) -> bool:
         """Pose the model and send it; sends nothing when nothing moved (idle browsers stay idle).

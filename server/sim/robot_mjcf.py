@@ -1,5 +1,8 @@
 """Procedural MJCF of one bimanual mobile manipulator (our own model, no downloaded assets).
 
+Visual geoms are boxes, cylinders and spheres, not capsules: a capsule becomes ~4,000 triangles
+in the browser view and software-WebGL browsers draw the whole scene several times slower.
+
 A holonomic base (planar slide x, slide y, hinge yaw, driven by velocity actuators), a torso,
 two 6-joint arms (joint names and limits from protocol.layout) and two parallel grippers, each
 with a wrist camera. 17 actuators in the order of the 17-dim action.
@@ -58,14 +61,16 @@ def _arm(prefix: str, side: str, sign: int, colors: RobotColors) -> str:
         <geom type="cylinder" size="0.045 0.03" rgba="{colors.accent}" class="visual" mass="0.6"/>
         <body name="{p}shoulder_link" pos="0 0 0.05" gravcomp="1">
           <joint name="{j["shoulder"]}" axis="0 1 0" range="{_range("shoulder")}" class="arm"/>
-          <geom type="capsule" fromto="0 0 0 {UPPER_ARM} 0 0" size="0.032" rgba="{colors.body}" class="visual" mass="1.2"/>
+          <geom type="cylinder" fromto="0 0 0 {UPPER_ARM} 0 0" size="0.032" rgba="{colors.body}" class="visual" mass="1.2"/>
+          <geom type="sphere" size="0.036" rgba="{colors.accent}" class="visual" mass="0.05"/>
           <body name="{p}elbow_link" pos="{UPPER_ARM} 0 0" gravcomp="1">
             <joint name="{j["elbow"]}" axis="0 1 0" range="{_range("elbow")}" class="arm"/>
-            <geom type="capsule" fromto="0 0 0 {FOREARM} 0 0" size="0.028" rgba="{colors.accent}" class="visual" mass="0.9"/>
+            <geom type="cylinder" fromto="0 0 0 {FOREARM} 0 0" size="0.028" rgba="{colors.accent}" class="visual" mass="0.9"/>
+            <geom type="sphere" size="0.034" rgba="{colors.body}" class="visual" mass="0.05"/>
             <joint name="{j["forearm_roll"]}" axis="1 0 0" range="{_range("forearm_roll")}" class="arm"/>
             <body name="{p}wrist_link" pos="{FOREARM} 0 0" gravcomp="1">
               <joint name="{j["wrist_angle"]}" axis="0 1 0" range="{_range("wrist_angle")}" class="arm"/>
-              <geom type="capsule" fromto="0 0 0 {WRIST} 0 0" size="0.025" rgba="{colors.body}" class="visual" mass="0.3"/>
+              <geom type="cylinder" fromto="0 0 0 {WRIST} 0 0" size="0.025" rgba="{colors.body}" class="visual" mass="0.3"/>
               <body name="{p}gripper" pos="{WRIST} 0 0" gravcomp="1">
                 <joint name="{j["wrist_rotate"]}" axis="1 0 0" range="{_range("wrist_rotate")}" class="arm"/>
                 <geom type="box" size="0.02 0.045 0.02" pos="0.02 0 0" rgba="{colors.accent}" class="visual" mass="0.3"/>

@@ -107,7 +107,7 @@ def _partner(base_x: float, hand_points: list[tuple[float, float, float]]) -> tu
           <joint name="partner_{side}_hy" type="slide" axis="0 1 0" stiffness="150" damping="40"/>
           <joint name="partner_{side}_hz" type="slide" axis="0 0 1" damping="40"/>
           <geom type="sphere" size="0.045" rgba="{skin}" class="visual" mass="0.5"/>
-          <geom type="capsule" fromto="0 0 0 {-lx * 0.9 - 0.1} {-ly * 0.4} {1.35 - hz}" size="0.04" rgba="{shirt}" class="visual" mass="0.5"/>
+          <geom type="cylinder" fromto="0 0 0 {-lx * 0.9 - 0.1} {-ly * 0.4} {1.35 - hz}" size="0.04" rgba="{shirt}" class="visual" mass="0.5"/>
         </body>""")
         hand_acts.append(
             f'<position name="partner_{side}_hz_act" joint="partner_{side}_hz" kp="800" forcerange="-200 200"/>'
@@ -117,9 +117,9 @@ def _partner(base_x: float, hand_points: list[tuple[float, float, float]]) -> tu
       <joint name="partner_x" type="slide" axis="1 0 0" damping="30"/>
       <joint name="partner_y" type="slide" axis="0 1 0" damping="30"/>
       <joint name="partner_yaw" type="hinge" axis="0 0 1" damping="30"/>
-      <geom type="capsule" fromto="0.05 0.1 0.05 0.05 0.1 0.85" size="0.065" rgba="0.2 0.22 0.35 1" class="visual" mass="10"/>
-      <geom type="capsule" fromto="0.05 -0.1 0.05 0.05 -0.1 0.85" size="0.065" rgba="0.2 0.22 0.35 1" class="visual" mass="10"/>
-      <geom type="capsule" fromto="0.05 0 0.95 0.05 0 1.35" size="0.17" rgba="{shirt}" class="visual" mass="30"/>
+      <geom type="cylinder" fromto="0.05 0.1 0.05 0.05 0.1 0.85" size="0.065" rgba="0.2 0.22 0.35 1" class="visual" mass="10"/>
+      <geom type="cylinder" fromto="0.05 -0.1 0.05 0.05 -0.1 0.85" size="0.065" rgba="0.2 0.22 0.35 1" class="visual" mass="10"/>
+      <geom type="cylinder" fromto="0.05 0 0.80 0.05 0 1.50" size="0.17" rgba="{shirt}" class="visual" mass="30"/>
       <geom type="sphere" size="0.11" pos="0.05 0 1.68" rgba="{skin}" class="visual" mass="5"/>
       {"".join(hands)}
     </body>"""
