@@ -96,6 +96,13 @@ def open_page(browser, url: str):
     return page
 
 
+def take_control_in(page, stack: Stack, operator: str) -> None:
+    """Name yourself and click "Take control" of robot A, as an operator would; wait until held."""
+    page.locator(OPERATOR_INPUT).first.fill(operator)
+    page.get_by_role("button", name="Take control").click()
+    assert wait_until(lambda: stack.operator.call("status").status.holder_operator == operator, 30.0, 0.2)
+
+
 def canvas_image(page) -> np.ndarray:
     from PIL import Image
 
@@ -136,9 +143,7 @@ def test_take_control_in_the_browser_holds_it_server_side_and_a_second_page_sees
     first = open_page(browser, stack.url)
     second = open_page(browser, stack.url)
     try:
-        first.locator(OPERATOR_INPUT).first.fill("Grace")
-        first.get_by_role("button", name="Take control").click()
-        assert wait_until(lambda: stack.operator.call("status").status.holder_operator == "Grace", 30.0, 0.2)
+        take_control_in(first, stack, "Grace")
         status = stack.operator.call("status").status
         assert status.held_robot == "A" and status.holder_client.startswith("browser:")
         second.get_by_text("Robot A is held by Grace").wait_for(timeout=30_000)
@@ -173,9 +178,7 @@ def project(app: ConsoleApp, point: np.ndarray) -> tuple[float, float]:
 def test_dragging_a_hand_gizmo_moves_the_simulated_arm(stack: Stack, browser) -> None:
     page = open_page(browser, stack.url)
     try:
-        page.locator(OPERATOR_INPUT).first.fill("Ada")
-        page.get_by_role("button", name="Take control").click()
-        assert wait_until(lambda: stack.operator.call("status").status.holder_operator == "Ada", 30.0, 0.2)
+        take_control_in(page, stack, "Ada")
         gizmos = stack.app.gizmos
         assert gizmos is not None
         assert wait_until(lambda: gizmos.handles["left"].visible, 10.0, 0.1)
@@ -214,9 +217,7 @@ def robot_pixels(image: np.ndarray) -> tuple[int, int]:
 def test_a_frozen_tab_cannot_keep_its_robot_moving(stack: Stack, browser) -> None:
     page = open_page(browser, stack.url)
     try:
-        page.locator(OPERATOR_INPUT).first.fill("Frozen")
-        page.get_by_role("button", name="Take control").click()
-        assert wait_until(lambda: stack.operator.call("status").status.holder_operator == "Frozen", 30.0, 0.2)
+        take_control_in(page, stack, "Frozen")
         executed = stack.robots.rx.executed["A"]
         since_ns = time.time_ns()
         # One click on "Forward", then the tab's JavaScript hangs for good 100 ms later.
