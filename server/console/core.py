@@ -11,6 +11,7 @@ robots and latches until reset_estop(). A robot nobody holds gets no commands (i
 
 from __future__ import annotations
 
+import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -121,7 +122,7 @@ class ConsoleCore:
                 raise ControlError("unknown_robot", f"no robot {robot!r}; robots: {', '.join(self.robots)}")
             if not operator.strip():
                 raise ControlError("no_operator", "name yourself to take control")
-            if self.token is not None and token != self.token:
+            if self.token is not None and not secrets.compare_digest(token.encode(), self.token.encode()):
                 raise ControlError("bad_token", "this console needs an operator token to take control")
             if robot not in self.online:
                 raise ControlError("robot_offline", f"robot {robot} is not on the bus")
