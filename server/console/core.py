@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from server.protocol.layout import ACTION_DIM, BASE, ROBOT_IDS
+from server.protocol.layout import BASE, ROBOT_IDS
 from server.teleop.inputs import BrowserInput, BusDeviceInput, ReplayInput, stop_action
 
 from .limits import CommandLimiter
@@ -143,15 +143,19 @@ class ConsoleCore:
             if current is None or current.client != client:
                 self.source = BROWSER  # each holder picks their own device; the browser is the default
             self.holder = Holder(client, operator.strip(), robot, self.clock())
-            start = self.measured[robot].copy()
-            start[list(BASE)] = 0.0  # from the robot's current pose, base still: no jump
-            self.last_command[robot] = start
+            self._start_from_measured(robot)
             self._pending_stop.discard(robot)
-            self.browser.reset_to(start)
             for replay in self.replays.values():
                 replay.started_s = None
             self._emit("control_taken", robot=robot, operator=self.holder.operator, client=client, source=self.source)
             return self.holder
+
+    def _start_from_measured(self, robot: str) -> None:
+        """Commands resume from the robot's measured pose with the base still: no jump."""
+        start = self.measured[robot].copy()
+        start[list(BASE)] = 0.0
+        self.last_command[robot] = start
+        self.browser.reset_to(start)
 
     def release(self, client: str) -> None:
         with self._lock:
@@ -194,10 +198,7 @@ class ConsoleCore:
                 return
             self.estop = False
             if self.holder is not None and self.holder.robot in self.measured:
-                start = self.measured[self.holder.robot].copy()
-                start[list(BASE)] = 0.0
-                self.last_command[self.holder.robot] = start
-                self.browser.reset_to(start)
+                self._start_from_measured(self.holder.robot)
             self._emit("estop_reset", client=client)
 
     # ------------------------------------------------------------------ sources
@@ -279,7 +280,3 @@ class ConsoleCore:
 
     def _emit(self, kind: str, **detail: str) -> None:
         self._events.append(CoreEvent(kind, detail))
-
-
-def zero_action() -> np.ndarray:
-    return np.zeros(ACTION_DIM)

@@ -50,14 +50,12 @@ class HandGizmos:
         self.handles: dict[str, viser.TransformControlsHandle] = {}
         self._dragging: set[str] = set()
         self._grab: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # side -> (gizmo, hand) wxyz at grab
-        self._shown_for: str | None = None
         for side, dims in SIDES:
             handle = server.scene.add_transform_controls(
                 f"/gizmo/{side}_hand", scale=GIZMO_SCALE, visible=False, disable_sliders=True
             )
             handle.on_update(lambda event, s=side, d=dims: self._on_drag(event, s, list(d)))
             self.handles[side] = handle
-        self.last_residual = float("nan")
 
     def _on_drag(self, event: viser.TransformControlsEvent, side: str, dims: list[int]) -> None:
         holder = self.core.holder
@@ -76,8 +74,7 @@ class HandGizmos:
             self._dragging.discard(side)
             self._grab.pop(side, None)
         with self._lock:
-            q, residual = self.ik.solve(self.scene.qpos(), chain, np.array(target.position), hand_target)
-        self.last_residual = residual
+            q, _residual = self.ik.solve(self.scene.qpos(), chain, np.array(target.position), hand_target)
         with contextlib.suppress(ControlError):  # somebody else's drag: only the holder steers
             self.core.browser_targets(browser_client_id(event.client), dims, q)
 
@@ -95,4 +92,3 @@ class HandGizmos:
                 handle.wxyz = (1.0, 0.0, 0.0, 0.0)
             if not handle.visible:
                 handle.visible = True
-        self._shown_for = robot

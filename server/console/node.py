@@ -6,7 +6,6 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
 
 import numpy as np
 
@@ -33,7 +32,6 @@ class ConsoleNode:
         self.env: m.EnvState | None = None
         self.backend_status: m.BackendStatus | None = None
         self.frames: dict[str, m.CameraFrame] = {}
-        self._listeners: list[Callable[[], None]] = []
         self._commands: dict[str, TypedPublisher[m.RobotCommand]] = {
             robot: self.bus.publisher(t.COMMAND, robot=robot) for robot in core.robots
         }
@@ -86,10 +84,6 @@ class ConsoleNode:
     def _on_backend_status(self, status: m.BackendStatus, key: str) -> None:
         self.backend_status = status
 
-    def on_tick(self, listener: Callable[[], None]) -> None:
-        """Called after every control tick, on the control thread (keep it short)."""
-        self._listeners.append(listener)
-
     # ------------------------------------------------------------------ outputs
     def status(self) -> m.ConsoleStatus:
         core = self.core
@@ -108,6 +102,12 @@ class ConsoleNode:
             token_required=core.token is not None,
         )
 
+    def _publish_commands(self, commands: dict[str, np.ndarray]) -> None:
+        for robot, action in commands.items():
+            pub = self._commands[robot]
+            header = m.Header(stamp_ns=time.time_ns(), seq=pub.seq.next(), robot=robot)
+            pub.put(m.RobotCommand(header=header, action=action.tolist()))
+
     def _publish_events(self) -> None:
         for event in self.core.drain_events():
             log.info("%s %s", event.kind, event.detail)
@@ -125,23 +125,11 @@ class ConsoleNode:
         next_tick = time.monotonic()
         status_every = max(1, round(self.config.control_hz / 10))
         while not self._stop.is_set():
-            for robot, action in self.core.tick().items():
-                pub = self._commands[robot]
-                pub.put(
-                    m.RobotCommand(
-                        header=m.Header(stamp_ns=time.time_ns(), seq=pub.seq.next(), robot=robot),
-                        action=action.tolist(),
-                    )
-                )
+            self._publish_commands(self.core.tick())
             self._publish_events()
             self.ticks += 1
             if self.ticks % status_every == 0:
                 self._status.put(self.status())
-            for listener in self._listeners:
-                try:
-                    listener()
-                except Exception:
-                    log.exception("tick listener failed")
             next_tick += period
             delay = next_tick - time.monotonic()
             if delay > 0:
@@ -167,12 +155,6 @@ class ConsoleNode:
             self._thread.join(timeout=2.0)
         # Leave nothing moving: one stop command for whatever was commanded last.
         self.core.estop_all("console", reason="console_stopping")
-        for robot, action in self.core.tick().items():
-            pub = self._commands[robot]
-            pub.put(
-                m.RobotCommand(
-                    header=m.Header(stamp_ns=time.time_ns(), seq=pub.seq.next(), robot=robot), action=action.tolist()
-                )
-            )
+        self._publish_commands(self.core.tick())
         self._publish_events()
         self.bus.close()
