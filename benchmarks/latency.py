@@ -83,7 +83,7 @@ def realtime_command_to_executed_ms() -> list[float]:
             for _ in range(150):
                 done.clear()
                 start = time.perf_counter()
-                target[0] = client.commands["A"].seq._next
+                target[0] = client.commands["A"].seq.peek()
                 client.command("A", action)
                 assert done.wait(2.0)
                 lat.append((time.perf_counter() - start) * 1e3)

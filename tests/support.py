@@ -12,7 +12,7 @@ import sys
 import threading
 import time
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,8 +39,7 @@ class BackendProcess:
     log_path: str
 
     def log(self) -> str:
-        with open(self.log_path, errors="replace") as f:
-            return f.read()
+        return read_log(self.log_path)
 
 
 @contextlib.contextmanager
@@ -54,18 +53,25 @@ def sim_process(
     listen = ["--bus.listen", endpoint] if endpoint else ["--bus.listen"]
     log_path = os.path.join(tmp_path, f"sim-{port}.log")
     env = dict(os.environ, MUJOCO_GL=gl or os.environ.get("MUJOCO_GL", "egl"))
-    with open(log_path, "wb") as log:
-        process = subprocess.Popen(
-            [sys.executable, "-m", "server.cli", "sim", "--name", name, *listen, "--no-status-line", *args],
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            env=env,
-        )
+    process = spawn_cli(["sim", "--name", name, *listen, "--no-status-line", *args], log_path, env)
     backend = BackendProcess(endpoint, name, process, log_path)
     try:
         yield backend
     finally:
         stop_process(process)
+
+
+def spawn_cli(argv: list[str], log_path: str, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+    """`sai-console ARGV` as a child process, stdout and stderr into log_path."""
+    with open(log_path, "wb") as log:
+        return subprocess.Popen(
+            [sys.executable, "-m", "server.cli", *argv], stdout=log, stderr=subprocess.STDOUT, env=env
+        )
+
+
+def read_log(log_path: str) -> str:
+    with open(log_path, errors="replace") as f:
+        return f.read()
 
 
 def stop_process(process: subprocess.Popen[bytes]) -> None:
@@ -260,6 +266,21 @@ class LockstepDriver:
         return np.array(state.position)
 
 
+def first_executed_ns(
+    executed: list[m.ExecutedCommand],
+    since_ns: int,
+    predicate: Callable[[m.ExecutedCommand], bool],
+    timeout_s: float = 3.0,
+) -> int:
+    """Source stamp of the first executed command after since_ns that matches (waits for one)."""
+
+    def matching() -> list[int]:
+        return [e.header.stamp_ns for e in list(executed) if e.header.stamp_ns > since_ns and predicate(e)]
+
+    assert wait_until(lambda: bool(matching()), timeout_s), "no executed command matched"
+    return min(matching())
+
+
 def zeros_action() -> np.ndarray:
     return np.zeros(ACTION_DIM)
 
@@ -272,8 +293,7 @@ class ConsoleProcess:
     log_path: str
 
     def log(self) -> str:
-        with open(self.log_path, errors="replace") as f:
-            return f.read()
+        return read_log(self.log_path)
 
 
 @contextlib.contextmanager
@@ -283,26 +303,19 @@ def console_process(
     """`sai-console serve` connected to `backend`, web UI on a free port; waits for its URL line."""
     port = free_port()
     log_path = os.path.join(tmp_path, f"console-{port}.log")
-    with open(log_path, "wb") as log:
-        process = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "server.cli",
-                "serve",
-                "--bus.connect",
-                backend.endpoint,
-                "--port",
-                str(port),
-                "--host",
-                host,
-                "--backend",
-                backend.name,
-                *args,
-            ],
-            stdout=log,
-            stderr=subprocess.STDOUT,
-        )
+    argv = [
+        "serve",
+        "--bus.connect",
+        backend.endpoint,
+        "--port",
+        str(port),
+        "--host",
+        host,
+        "--backend",
+        backend.name,
+        *args,
+    ]
+    process = spawn_cli(argv, log_path)
     console = ConsoleProcess("console", f"http://127.0.0.1:{port}", process, log_path)
     try:
         if not wait_until(

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import io
 import shutil
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -23,8 +21,10 @@ from tests.support import (
     BackendProcess,
     OperatorClient,
     RobotClient,
+    first_executed_ns,
     free_port,
     sim_process,
+    spawn_cli,
     stop_process,
     wait_until,
 )
@@ -228,11 +228,8 @@ def test_a_frozen_tab_cannot_keep_its_robot_moving(stack: Stack, browser) -> Non
             setTimeout(() => { for (;;) {} }, 100);
         }""")
         assert wait_until(lambda: any(e.header.stamp_ns > since_ns and e.action[0] > 0.1 for e in list(executed)), 20.0)
-        moving_ns = min(e.header.stamp_ns for e in list(executed) if e.header.stamp_ns > since_ns and e.action[0] > 0)
-        assert wait_until(
-            lambda: any(e.header.stamp_ns > moving_ns and e.action[0] == 0.0 for e in list(executed)), 3.0
-        )
-        stop_ns = min(e.header.stamp_ns for e in list(executed) if e.header.stamp_ns > moving_ns and e.action[0] == 0.0)
+        moving_ns = first_executed_ns(executed, since_ns, lambda e: e.action[0] > 0)
+        stop_ns = first_executed_ns(executed, moving_ns, lambda e: e.action[0] == 0.0)
         print(f"frozen tab: the base moved for {(stop_ns - moving_ns) / 1e6:.0f} ms and stopped on its own")
         assert (stop_ns - moving_ns) / 1e9 < 0.3 + 0.1 + 0.05  # nudge expiry + ramp-down + a tick
         # Its websocket stays open, but it no longer answers the console's heartbeat: released.
@@ -250,21 +247,7 @@ def test_a_frozen_tab_cannot_keep_its_robot_moving(stack: Stack, browser) -> Non
 def test_the_demo_command_starts_everything_and_shows_both_robots(browser, tmp_path) -> None:
     port, bus_port = free_port(), free_port()
     log_path = tmp_path / "demo.log"
-    with open(log_path, "wb") as log:
-        demo = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "server.cli",
-                "demo",
-                "--port",
-                str(port),
-                "--endpoint",
-                f"tcp/127.0.0.1:{bus_port}",
-            ],
-            stdout=log,
-            stderr=subprocess.STDOUT,
-        )
+    demo = spawn_cli(["demo", "--port", str(port), "--endpoint", f"tcp/127.0.0.1:{bus_port}"], str(log_path))
     try:
         assert wait_until(lambda: b"console: open http://127.0.0.1:" in log_path.read_bytes(), 60.0, 0.1)
         page = open_page(browser, f"http://127.0.0.1:{port}")

@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
-import sys
 import time
 
 from server.protocol import topics as t
 from server.protocol.bus import Bus, BusConfig
-from tests.support import BackendProcess, RobotClient, free_port, sim_process, stop_process, wait_until
+from tests.support import BackendProcess, RobotClient, free_port, sim_process, spawn_cli, stop_process, wait_until
 
 
 def test_a_frozen_backend_is_noticed_in_under_one_second(tmp_path) -> None:
@@ -49,12 +47,7 @@ def test_a_killed_backend_is_noticed_at_once(tmp_path) -> None:
 def test_nodes_meet_through_a_router(tmp_path) -> None:
     port = free_port()
     router_endpoint = f"tcp/127.0.0.1:{port}"
-    log = open(tmp_path / "router.log", "wb")  # noqa: SIM115
-    router = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "router", "--bus.listen", router_endpoint],
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
+    router = spawn_cli(["router", "--bus.listen", router_endpoint], str(tmp_path / "router.log"))
     try:
         assert wait_until(lambda: b"listening" in (tmp_path / "router.log").read_bytes(), 30.0, 0.05)
         # Neither node listens: both connect to the router as clients, as on separate machines.
@@ -72,7 +65,6 @@ def test_nodes_meet_through_a_router(tmp_path) -> None:
                 client.close()
     finally:
         stop_process(router)
-        log.close()
 
 
 def test_bus_config_defaults_are_loopback_peer_without_scouting() -> None:

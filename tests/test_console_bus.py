@@ -20,6 +20,7 @@ from tests.support import (
     OperatorClient,
     RobotClient,
     console_process,
+    first_executed_ns,
     sim_process,
     stop_process,
     wait_until,
@@ -113,14 +114,10 @@ def test_a_second_client_needs_force_to_take_over(rig: Rig) -> None:
 def time_until_base_stops_and_holds(rig: Rig, since_ns: int) -> tuple[float, float]:
     """(s until the executed base command is zero, s until the robot reports holding)."""
 
-    def first(predicate) -> float:
-        assert wait_until(lambda: any(predicate(e) for e in list(rig.robots.rx.executed["A"])), 3.0)
-        stamp = min(e.header.stamp_ns for e in list(rig.robots.rx.executed["A"]) if predicate(e))
-        return (stamp - since_ns) / 1e9
-
-    stopped = first(lambda e: e.header.stamp_ns > since_ns and e.action[0] == 0.0)
-    holding = first(lambda e: e.header.stamp_ns > since_ns and e.holding)
-    return stopped, holding
+    executed = rig.robots.rx.executed["A"]
+    stopped = first_executed_ns(executed, since_ns, lambda e: e.action[0] == 0.0)
+    holding = first_executed_ns(executed, since_ns, lambda e: e.holding)
+    return (stopped - since_ns) / 1e9, (holding - since_ns) / 1e9
 
 
 def test_release_stops_at_once_and_the_robot_holds_within_300_ms(rig: Rig) -> None:
@@ -139,14 +136,7 @@ def test_a_silent_teleop_device_stops_the_robot(rig: Rig) -> None:
     assert rig.alice.call("select_source", source="bus:rig").ok
     drive(rig.alice, "A", forward_action(rig, "A", 0.2), 0.5)
     last_ns = time.time_ns()  # the device falls silent now
-    assert wait_until(
-        lambda: any(e.header.stamp_ns > last_ns and e.action[0] == 0.0 for e in list(rig.robots.rx.executed["A"])), 2.0
-    )
-    stop_ns = min(
-        e.header.stamp_ns
-        for e in list(rig.robots.rx.executed["A"])
-        if e.header.stamp_ns > last_ns and e.action[0] == 0.0
-    )
+    stop_ns = first_executed_ns(rig.robots.rx.executed["A"], last_ns, lambda e: e.action[0] == 0.0, 2.0)
     delay = (stop_ns - last_ns) / 1e9
     print(f"silent device: base at zero after {delay * 1e3:.0f} ms")
     # 200 ms device timeout, then the base ramps down at the step limit (0.2 m/s -> 0 in 4 ticks).

@@ -81,6 +81,11 @@ class SeqCounter:
         self._next = 0
         self._lock = threading.Lock()
 
+    def peek(self) -> int:
+        """The seq the next message will carry."""
+        with self._lock:
+            return self._next
+
     def next(self) -> int:
         with self._lock:
             value = self._next

@@ -151,7 +151,7 @@ def test_silence_makes_the_robot_hold_within_watchdog_plus_one_tick(client: Robo
     # The watchdog is judged on the backend's own clock, from the tick that applied the last
     # command (at most one tick after it arrived) to the first holding tick: delivery delays of
     # a loaded test machine are not the backend's. 2 ms covers stamp jitter within a tick.
-    last_seq = client.commands["A"].seq._next - 1
+    last_seq = client.commands["A"].seq.peek() - 1
     applied = [e for e in client.rx.executed["A"] if e.command_seq == last_seq]
     assert applied, "the backend reports applying the last command"
     hold_after_apply_s = (first_hold.header.stamp_ns - applied[0].header.stamp_ns) / 1e9
