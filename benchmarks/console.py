@@ -20,13 +20,6 @@ from tests.support import OperatorClient, RobotClient, console_process, sim_proc
 
 SECONDS = 10.0
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-# Animation frames the page produces; the scene changes every update (a robot moves), so this
-# is the rate at which the browser draws scene updates.
-COUNTERS = """
-window.__rafFrames = 0;
-const tick = () => { window.__rafFrames += 1; requestAnimationFrame(tick); };
-requestAnimationFrame(tick);
-"""
 
 
 def cpu_seconds(pid: int) -> float:
@@ -50,32 +43,40 @@ def descendants(pid: int) -> list[int]:
     return out
 
 
+SMALL_VIEWPORT = {"width": 800, "height": 500}
+
+
 def run() -> dict[str, float]:
     from playwright.sync_api import sync_playwright
 
-    from tests.test_browser import CHROMIUM, FLAGS, VIEWPORT
+    from tests.test_browser import CHROMIUM, DRAW_COUNTERS, FLAGS, VIEWPORT
 
     ping = raw_ping_pong_us()
+    results: dict[str, dict[str, float]] = {}
     with sim_process() as backend, console_process(backend) as console:
         robots = RobotClient(backend)
         try:
             robots.wait_ready()
             operator = OperatorClient(robots.bus, "bench")
             operator.wait_console()
+            assert operator.call("take_control", robot="A", operator="Bench").ok
+            assert operator.call("select_source", source="bus:bench").ok
+            assert backend.process is not None
             with sync_playwright() as p:
                 browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
-                page = browser.new_page(viewport=VIEWPORT)  # type: ignore[arg-type]
-                page.add_init_script(COUNTERS)
-                page.goto(console.url)
-                page.get_by_role("button", name="Take control").wait_for(timeout=60_000)
-                time.sleep(8.0)  # past SwiftShader's slow start (FACTS.md)
-                assert operator.call("take_control", robot="A", operator="Bench").ok
-                assert operator.call("select_source", source="bus:bench").ok
-                assert backend.process is not None
-                result = _measure(robots, operator, page, backend.process.pid, console.process.pid)
+                for viewport in (VIEWPORT, SMALL_VIEWPORT):
+                    page = browser.new_page(viewport=viewport)  # type: ignore[arg-type]
+                    page.add_init_script(DRAW_COUNTERS)
+                    page.goto(console.url)
+                    page.get_by_role("button", name="Release control").wait_for(timeout=60_000)
+                    time.sleep(8.0)  # past SwiftShader's slow start (FACTS.md)
+                    size = f"{viewport['width']}x{viewport['height']}"
+                    results[size] = _measure(robots, operator, page, backend.process.pid, console.process.pid)
+                    page.close()
                 browser.close()
         finally:
             robots.close()
+    result = results[f"{VIEWPORT['width']}x{VIEWPORT['height']}"]
     ratio = result["latency_ms"] * 1e3 / statistics.median(ping)
     print("\nConsole (one browser connected, robot A driven by a bus device at 50 Hz, both robots at 50 Hz)")
     print(f"  raw zenoh ping-pong, 200 B, two processes       {statistics.median(ping):8.0f} us")
@@ -88,14 +89,22 @@ def run() -> dict[str, float]:
         f"  CPU console {result['cpu_console']:5.0%}  simulator {result['cpu_sim']:5.0%}  "
         f"chromium {result['cpu_browser']:5.0%}  (of one core)"
     )
-    print(
-        f"  browser (headless chromium, software WebGL, 1280x800): {result['fps']:.1f} frames drawn/s "
-        f"while the console sends scene updates at {SCENE_HZ:.0f} Hz"
-    )
-    return {**result, "ratio": ratio}
+    print(f"  headless chromium, software WebGL, console sending scene updates at {SCENE_HZ:.0f} Hz:")
+    for size, r in results.items():
+        print(
+            f"    {size:>9}: {r['drawn_fps']:5.1f} frames drawn with new content/s "
+            f"({r['animation_fps']:.1f} animation frames/s, {r['draw_calls_per_frame']:.1f} draw calls per frame)"
+        )
+    return {
+        **result,
+        "ratio": ratio,
+        "drawn_fps_small": results[f"{SMALL_VIEWPORT['width']}x{SMALL_VIEWPORT['height']}"]["drawn_fps"],
+    }
 
 
 def _measure(robots: RobotClient, operator: OperatorClient, page, sim_pid: int, console_pid: int) -> dict[str, float]:
+    from tests.test_browser import READ_COUNTERS
+
     start_action = robots.hold_pose_action("A")
     waist = start_action[3]
     latencies: list[float] = []
@@ -115,7 +124,7 @@ def _measure(robots: RobotClient, operator: OperatorClient, page, sim_pid: int, 
         "console": cpu_seconds(console_pid),
         "browser": sum(cpu_seconds(p) for p in browser_pids),
     }
-    raf0 = page.evaluate("window.__rafFrames")
+    raf0, drawn0, calls0 = page.evaluate(READ_COUNTERS)
     t0 = time.monotonic()
     i = 0
     while time.monotonic() - t0 < SECONDS:
@@ -128,7 +137,7 @@ def _measure(robots: RobotClient, operator: OperatorClient, page, sim_pid: int, 
         operator.teleop("bench", "A", action)
         time.sleep(0.02 + 0.02 * np.random.default_rng(i).random())  # every phase of both loops
     elapsed = time.monotonic() - t0
-    raf1 = page.evaluate("window.__rafFrames")
+    raf1, drawn1, calls1 = page.evaluate(READ_COUNTERS)
     after = {
         "sim": cpu_seconds(sim_pid),
         "console": cpu_seconds(console_pid),
@@ -141,7 +150,9 @@ def _measure(robots: RobotClient, operator: OperatorClient, page, sim_pid: int, 
         "cpu_sim": (after["sim"] - before["sim"]) / elapsed,
         "cpu_console": (after["console"] - before["console"]) / elapsed,
         "cpu_browser": (after["browser"] - before["browser"]) / elapsed,
-        "fps": (raf1 - raf0) / elapsed,
+        "animation_fps": (raf1 - raf0) / elapsed,
+        "drawn_fps": (drawn1 - drawn0) / elapsed,
+        "draw_calls_per_frame": (calls1 - calls0) / max(drawn1 - drawn0, 1),
     }
 
 

@@ -41,6 +41,35 @@ FLAGS = [
     "--disable-sync",
 ]
 VIEWPORT: Final = {"width": 1280, "height": 800}
+# Counts frames in which the page drew new WebGL content (viser renders on demand: an animation
+# frame without a draw call shows nothing new) and the draw calls they took.
+DRAW_COUNTERS = """
+window.__rafFrames = 0;
+window.__drawnFrames = 0;
+window.__drawCalls = 0;
+let drewThisFrame = false;
+for (const C of [WebGLRenderingContext, WebGL2RenderingContext]) {
+  for (const name of ["drawElements", "drawArrays", "drawElementsInstanced", "drawArraysInstanced"]) {
+    const original = C.prototype[name];
+    C.prototype[name] = function (...args) {
+      drewThisFrame = true;
+      window.__drawCalls += 1;
+      return original.apply(this, args);
+    };
+  }
+}
+const tick = () => {
+  window.__rafFrames += 1;
+  if (drewThisFrame) window.__drawnFrames += 1;
+  drewThisFrame = false;
+  requestAnimationFrame(tick);
+};
+requestAnimationFrame(tick);
+"""
+READ_COUNTERS = "[window.__rafFrames, window.__drawnFrames, window.__drawCalls]"
+# A few instanced meshes (geom_batches.py) plus floor grid, background and cloth; one mesh per
+# body would be ~35 for two robots and a table.
+MAX_DRAW_CALLS_PER_FRAME = 8
 # The control panel's first text input; viser's connection popover has one holding the ws:// URL.
 OPERATOR_INPUT = "input.mantine-TextInput-input:visible:not([value^='ws://'])"
 
@@ -89,6 +118,7 @@ def browser() -> Iterator[object]:
 
 def open_page(browser, url: str):
     page = browser.new_page(viewport=VIEWPORT)
+    page.add_init_script(DRAW_COUNTERS)
     page.goto(url)
     # Ready when the control panel is there and the scene has drawn (SwiftShader is slow at first).
     page.get_by_role("button", name="Take control").wait_for(timeout=60_000)
@@ -127,13 +157,19 @@ def test_the_page_shows_both_robots_and_the_view_follows_a_robot(stack: Stack, b
         assert stack.operator.call("select_source", source="bus:script").ok
         action = stack.robots.hold_pose_action("A")
         action[0] = -0.3  # back away from the table
+        _, drawn0, calls0 = page.evaluate(READ_COUNTERS)
         end = time.monotonic() + 1.5
         while time.monotonic() < end:
             stack.operator.teleop("script", "A", action)
             time.sleep(0.02)
+        _, drawn1, calls1 = page.evaluate(READ_COUNTERS)
         after = settle(page, 3.0)
         changed = (np.abs(after - before).sum(axis=2) > 60).mean()
         assert changed > 0.002, f"only {changed:.4f} of the canvas changed when robot A moved"
+        # The moving scene is drawn in a few batched draw calls per frame, not one per body.
+        assert drawn1 > drawn0, "the page drew nothing while robot A moved"
+        per_frame = (calls1 - calls0) / (drawn1 - drawn0)
+        assert per_frame <= MAX_DRAW_CALLS_PER_FRAME, f"{per_frame:.1f} draw calls per frame"
     finally:
         stack.operator.call("release")
         page.close()

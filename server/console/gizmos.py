@@ -15,7 +15,7 @@ from server.protocol.layout import LEFT_ARM, RIGHT_ARM
 from server.teleop.arm_ik import ArmChain, ArmIK
 from web_panels.estop import browser_client_id
 
-from .core import ConsoleCore, ControlError
+from .core import BROWSER, ConsoleCore, ControlError
 from .scene_view import ConsoleScene
 
 SIDES = (("left", LEFT_ARM), ("right", RIGHT_ARM))
@@ -80,7 +80,8 @@ class HandGizmos:
 
     def refresh(self) -> None:
         holder = self.core.holder
-        robot = holder.robot if holder else None
+        # The gizmos are a browser input: hidden while a bus device or a replay drives the robot.
+        robot = holder.robot if holder and self.core.source == BROWSER else None
         for side, handle in self.handles.items():
             chain = self.chains.get((robot, side)) if robot else None
             if chain is None:

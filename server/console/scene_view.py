@@ -1,9 +1,8 @@
 """The 3D view: the backend's own MJCF (from its description query), posed from the bus.
 
 Robots are posed from their RobotState through the description's 17 state joints; the board
-from EnvState.object_pose; the cloth drawn from EnvState.cloth_vertices. Geometry and batched
-pose updates come from mjviser (one batched handle per mesh group, FACTS.md: per-node updates
-do not reach 25 Hz in a software-WebGL browser).
+from EnvState.object_pose; the cloth drawn from EnvState.cloth_vertices. Geometry goes to the
+browser as a few instanced meshes re-posed in one batch per update (geom_batches.py).
 """
 
 from __future__ import annotations
@@ -13,16 +12,13 @@ import threading
 import mujoco
 import numpy as np
 import viser
-from mjviser import ViserMujocoScene
-from mjviser.conversions import get_body_name
 
 from server.protocol import messages as m
 from server.protocol.layout import LEFT_GRIPPER, RIGHT_GRIPPER
 
+from .geom_batches import GeomBatchView
+
 CLOTH_COLOR = (235, 235, 245)
-FLOOR_HALF = 4.0  # [m]
-FLOOR_SPACING = 0.5  # [m]
-FLOOR_COLOR = (175, 180, 188)
 MOTION_EPS = 1e-5  # [m, rad]: smaller changes are not worth a browser redraw
 
 
@@ -68,15 +64,13 @@ class ConsoleScene:
         self.data = mujoco.MjData(self.model)
         self.poser = RobotPoser(self.model, description)
         mujoco.mj_kinematics(self.model, self.data)
-        self.view = ViserMujocoScene(server, self.model, num_envs=1)
-        self.view.camera_tracking_enabled = False  # a fixed world frame: gizmos live in it
-        # Operators' browsers often draw with software WebGL (no GPU): shadow maps are what costs
-        # most there, so the console draws without them.
-        server.scene.configure_default_lights(enabled=True, cast_shadow=False)
-        server.scene.configure_environment_map(hdri=None)  # image-based lighting is costly there too
+        self.view = GeomBatchView(server, self.model, self.data)
+        # Operators' browsers often draw with software WebGL (no GPU): shadow maps and
+        # image-based lighting cost most there, so the console draws with two plain lights.
+        server.scene.configure_default_lights(enabled=False, cast_shadow=False)
+        server.scene.configure_environment_map(hdri=None)
         server.scene.add_light_ambient("/lights/ambient", intensity=1.6)
         server.scene.add_light_directional("/lights/sun", intensity=1.8, position=(1.0, -2.0, 4.0))
-        self._replace_floor_grids()
         self._cloth: viser.PointCloudHandle | None = None
         self._lock = threading.Lock()
         self._last_qpos: np.ndarray | None = None
@@ -85,28 +79,6 @@ class ConsoleScene:
         server.scene.set_up_direction("+z")
         server.initial_camera.position = (0.0, -2.6, 2.0)
         server.initial_camera.look_at = (0.0, 0.0, 0.6)
-
-    def _replace_floor_grids(self) -> None:
-        """mjviser draws MJCF planes as an infinite grid, a per-pixel shader over most of the view
-        that halves the frame rate of a software-WebGL browser; thin lines cost almost nothing."""
-        ticks = np.arange(-FLOOR_HALF, FLOOR_HALF + 1e-9, FLOOR_SPACING)
-        lines = [[[x, -FLOOR_HALF, 0.0], [x, FLOOR_HALF, 0.0]] for x in ticks]
-        lines += [[[-FLOOR_HALF, y, 0.0], [FLOOR_HALF, y, 0.0]] for y in ticks]
-        segments = np.array(lines, dtype=np.float32)
-        for geom in range(self.model.ngeom):
-            if self.model.geom_type[geom] != mujoco.mjtGeom.mjGEOM_PLANE:
-                continue
-            name = f"/fixed_bodies/{get_body_name(self.model, int(self.model.geom_bodyid[geom]))}/"
-            name += mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, geom) or f"geom_{geom}"
-            self.server.scene.add_line_segments(
-                name,
-                points=segments,
-                colors=FLOOR_COLOR,
-                thickness=1.0,
-                thickness_units="screen",
-                position=self.model.geom_pos[geom],
-                wxyz=self.model.geom_quat[geom],
-            )
 
     def update(self, states: dict[str, m.RobotState], env: m.EnvState | None) -> bool:
         """Pose the model and send it; sends nothing when nothing moved (idle browsers stay idle).
@@ -124,7 +96,7 @@ class ConsoleScene:
             self._last_qpos = self.data.qpos.copy()
             self._last_cloth = cloth
             with self.server.atomic():
-                self.view.update_from_mjdata(self.data)
+                self.view.update(self.data)
                 if env is not None and env.cloth_vertices:
                     self._update_cloth(np.array(env.cloth_vertices, dtype=np.float32).reshape(-1, 3))
             self.updates += 1
