@@ -11,6 +11,7 @@ from typing import Annotated, Any, Union
 
 import tyro
 
+from datastore.cli import DataConfig, run_data
 from server.console.config import ConsoleConfig, DemoConfig
 from server.router import RouterConfig, run_router
 from server.sim.config import ExportSceneConfig, SimConfig
@@ -83,6 +84,7 @@ COMMANDS: dict[str, tuple[type, Callable[[Any], object], str]] = {
     "sim": (SimConfig, run_sim, "run the MuJoCo two-robot simulator backend on the bus"),
     "router": (RouterConfig, run_router, "run a Zenoh router session for multi-machine setups"),
     "export-scene": (ExportSceneConfig, run_export_scene, "write a built-in scene as MJCF + 17-dim mapping JSON"),
+    "data": (DataConfig, run_data, "list, inspect, check and recover recorded episodes"),
 }
 
 

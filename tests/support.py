@@ -14,6 +14,7 @@ import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -291,6 +292,7 @@ class ConsoleProcess:
     url: str
     process: subprocess.Popen[bytes]
     log_path: str
+    dataset: str
 
     def log(self) -> str:
         return read_log(self.log_path)
@@ -298,11 +300,17 @@ class ConsoleProcess:
 
 @contextlib.contextmanager
 def console_process(
-    backend: BackendProcess, *args: str, tmp_path: str = "/tmp", host: str = "127.0.0.1"
+    backend: BackendProcess,
+    *args: str,
+    tmp_path: str = "/tmp",
+    host: str = "127.0.0.1",
+    dataset: str | None = None,
 ) -> Iterator[ConsoleProcess]:
-    """`sai-console serve` connected to `backend`, web UI on a free port; waits for its URL line."""
+    """`sai-console serve` connected to `backend`, web UI on a free port, recording to `dataset`
+    (a fresh directory under tmp_path by default); waits for its URL line."""
     port = free_port()
     log_path = os.path.join(tmp_path, f"console-{port}.log")
+    dataset = dataset or os.path.join(tmp_path, f"dataset-{port}")
     argv = [
         "serve",
         "--bus.connect",
@@ -313,10 +321,12 @@ def console_process(
         host,
         "--backend",
         backend.name,
+        "--dataset",
+        dataset,
         *args,
     ]
     process = spawn_cli(argv, log_path)
-    console = ConsoleProcess("console", f"http://127.0.0.1:{port}", process, log_path)
+    console = ConsoleProcess("console", f"http://127.0.0.1:{port}", process, log_path, dataset)
     try:
         if not wait_until(
             lambda: "console: open" in console.log() or process.poll() is not None, START_TIMEOUT_S, 0.05
@@ -340,8 +350,16 @@ class OperatorClient:
         self._teleop: dict[str, TypedPublisher[m.TeleopCommand]] = {}
 
     def call(
-        self, action: str, robot: str = "", operator: str = "", force: bool = False, token: str = "", source: str = ""
+        self,
+        action: str,
+        robot: str = "",
+        operator: str = "",
+        force: bool = False,
+        token: str = "",
+        source: str = "",
+        **episode: Any,
     ) -> m.OperatorReply:
+        """One operator API call; `episode` takes the episode fields (stage, seed, outcome, notes)."""
         request = m.OperatorRequest(
             header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID),
             client=self.client,
@@ -350,6 +368,7 @@ class OperatorClient:
             force=force,
             token=token,
             source=source,
+            **episode,
         )
         return self.bus.request(t.OPERATOR_API[action], request, m.OperatorReply, timeout_s=5.0, console=self.console)
 

@@ -7,6 +7,7 @@ import shutil
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Final
 
 import numpy as np
@@ -89,7 +90,9 @@ class Stack:
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     tmp = str(tmp_path_factory.mktemp("browser"))
     with sim_process("--cameras.top-hz", "5", "--cameras.wrist-hz", "0", tmp_path=tmp) as backend:
-        config = ConsoleConfig(port=free_port(), bus=BusConfig(connect=[backend.endpoint]))
+        config = ConsoleConfig(
+            port=free_port(), dataset=Path(tmp) / "dataset", bus=BusConfig(connect=[backend.endpoint])
+        )
         app = ConsoleApp(config)
         app.start()
         robots = RobotClient(backend)

@@ -10,9 +10,11 @@ import time
 
 import viser
 
+from datastore.recorder import Recorder
 from server.teleop.inputs import ReplayInput
 from web_panels.cameras import CameraPanel
 from web_panels.control import ControlPanel
+from web_panels.episode import EpisodePanel
 from web_panels.estop import EStopPanel, browser_client_id
 from web_panels.health import HealthPanel
 from web_panels.teleop import TeleopPanel
@@ -54,12 +56,16 @@ class ConsoleApp:
         self.core = ConsoleCore(token=self.token)
         for path in config.replay:
             self.core.add_replay(ReplayInput.load(path))
-        self.node = ConsoleNode(config, self.core)
+        self.recorder = (
+            Recorder(config.dataset, {"console": config.name, "backend": config.backend}) if config.record else None
+        )
+        self.node = ConsoleNode(config, self.core, self.recorder)
         self.server = viser.ViserServer(host=config.host, port=config.port, verbose=False)
         self.server.gui.configure_theme(control_width="large")
         self.status_md = self.server.gui.add_markdown("Waiting for the robot backend's scene description ...")
         self.estop_panel = EStopPanel(self.server, self.core)
         self.teleop_panel = TeleopPanel(self.server, self.core)
+        self.episode_panel = EpisodePanel(self.server, self.node.episodes)
         self.camera_panel = CameraPanel(self.server)
         self.health_panel = HealthPanel(self.server, self.node.monitor, self.node.bus)
         self.control_panels: dict[str, ControlPanel] = {}
@@ -96,6 +102,9 @@ class ConsoleApp:
         if description is None:
             return False
         self.scene = ConsoleScene(self.server, description)
+        if self.recorder is not None:
+            self.recorder.model = (description.mjcf, dict(description.assets))
+        self.node.episodes.task = description.task
         self.gizmos = HandGizmos(self.server, self.scene, self.core, description)
         self.status_md.content = f"Task **{description.task}** from backend `{description.backend}`."
         return True
@@ -123,6 +132,7 @@ class ConsoleApp:
         self.gizmos.refresh()
         self.estop_panel.refresh()
         self.teleop_panel.refresh()
+        self.episode_panel.refresh()
         for panel in list(self.control_panels.values()):
             panel.refresh()
         self.camera_panel.refresh(dict(self.node.frames))
@@ -131,6 +141,10 @@ class ConsoleApp:
     def run(self) -> None:
         self.start()
         print(f"console: open {self.url}", flush=True)
+        if self.recorder is not None:
+            print(f"console: recording to {self.config.dataset.resolve()}", flush=True)
+            for report in self.recorder.recovered:
+                print(f"console: recovered {report.summary()}", flush=True)
         if self.token:
             print(f"console: operator token {self.token}", flush=True)
         deadline = time.monotonic() + self.config.duration_s if self.config.duration_s > 0 else float("inf")

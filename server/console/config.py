@@ -25,6 +25,10 @@ class ConsoleConfig:
     """Stop after this long; 0 runs until interrupted."""
     replay: list[Path] = field(default_factory=list)
     """Command files (.npy/.npz/.csv, N x 17 at 50 Hz) offered as teleop sources replay:<file name>."""
+    dataset: Path = Path("data")
+    """Dataset directory: a session log per run and one MCAP file per episode (docs/datastore.md)."""
+    record: bool = True
+    """Write the session log and allow episodes; --no-record for a console that only drives."""
     bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))
 
 
@@ -36,6 +40,8 @@ class DemoConfig:
     port: int = 8080
     endpoint: str = DEFAULT_ENDPOINT
     duration_s: float = 0.0
+    dataset: Path = Path("data")
+    """Where the console records the session log and episodes."""
 
     def sim_config(self) -> SimConfig:
         sim = SimConfig(task=self.task, duration_s=self.duration_s)  # type: ignore[arg-type]
@@ -43,4 +49,6 @@ class DemoConfig:
         return sim
 
     def console_config(self) -> ConsoleConfig:
-        return ConsoleConfig(port=self.port, duration_s=self.duration_s, bus=BusConfig(connect=[self.endpoint]))
+        return ConsoleConfig(
+            port=self.port, duration_s=self.duration_s, dataset=self.dataset, bus=BusConfig(connect=[self.endpoint])
+        )

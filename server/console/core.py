@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from server.protocol.layout import BASE, ROBOT_IDS
+from server.protocol.layout import ACTION_DIM, BASE, ROBOT_IDS
 from server.teleop.inputs import BrowserInput, BusDeviceInput, ReplayInput, stop_action
 
 from .limits import CommandLimiter
@@ -39,6 +39,21 @@ class Holder:
 class CoreEvent:
     kind: str
     detail: dict[str, str]
+
+
+ALL_HUMAN_DIMS = np.ones(ACTION_DIM, dtype=bool)
+NO_HUMAN_DIMS = np.zeros(ACTION_DIM, dtype=bool)
+
+
+@dataclass(frozen=True)
+class TickedCommand:
+    """One robot's command of one tick: what is sent, the operator's input it came from (within
+    the per-dim bounds, before the per-step clamp; None for a console-made stop), and which dims
+    a person drove (the intervention mask)."""
+
+    action: np.ndarray
+    operator: np.ndarray | None
+    human_dims: np.ndarray
 
 
 class ControlError(Exception):
@@ -248,12 +263,17 @@ class ConsoleCore:
     # ------------------------------------------------------------------ the control tick
     def tick(self) -> dict[str, np.ndarray]:
         """The commands to publish now, per robot. Robots not in the result get nothing."""
+        return {robot: ticked.action for robot, ticked in self.tick_detailed().items()}
+
+    def tick_detailed(self) -> dict[str, TickedCommand]:
+        """tick() with what each command came from, for the recorder."""
         with self._lock:
             now = self.clock()
-            out: dict[str, np.ndarray] = {}
+            out: dict[str, TickedCommand] = {}
             for robot in sorted(self._pending_stop):
-                out[robot] = stop_action(self.last_command[robot])
-                self.last_command[robot] = out[robot]
+                action = stop_action(self.last_command[robot])
+                self.last_command[robot] = action
+                out[robot] = TickedCommand(action, None, NO_HUMAN_DIMS)
             self._pending_stop.clear()
             holder = self.holder
             if holder is None or self.estop or holder.robot in out:
@@ -262,7 +282,7 @@ class ConsoleCore:
             desired = self._input().desired(previous, now)
             command = self.limiter.apply(desired, previous)
             self.last_command[holder.robot] = command
-            out[holder.robot] = command
+            out[holder.robot] = TickedCommand(command, self.limiter.bound(desired, previous), ALL_HUMAN_DIMS)
             return out
 
     # ------------------------------------------------------------------ views
@@ -277,6 +297,11 @@ class ConsoleCore:
         with self._lock:
             events, self._events = self._events, []
             return events
+
+    def note_event(self, kind: str, **detail: str) -> None:
+        """An event from beside the core (episodes), published and recorded with the core's own."""
+        with self._lock:
+            self._emit(kind, **detail)
 
     def _emit(self, kind: str, **detail: str) -> None:
         self._events.append(CoreEvent(kind, detail))

@@ -35,11 +35,15 @@ class CommandLimiter:
     def apply(self, desired: np.ndarray, previous: np.ndarray) -> np.ndarray:
         """Bounds first, then the step clamp; counts every clamped dim. NaN never passes."""
         desired = np.where(np.isfinite(desired), desired, previous)
-        bounded = np.clip(desired, self.low, self.high)
+        bounded = self.bound(desired, previous)
         stepped = np.clip(bounded, previous - self.max_step, previous + self.max_step)
         out = np.clip(stepped, self.low, self.high)
         self.clamped += np.abs(out - desired) > 1e-12
         return out
+
+    def bound(self, desired: np.ndarray, previous: np.ndarray) -> np.ndarray:
+        """Within the per-dim bounds (non-finite values replaced by the previous command)."""
+        return np.clip(np.where(np.isfinite(desired), desired, previous), self.low, self.high)
 
     def clamp_counts(self) -> dict[str, int]:
         return {name: int(n) for name, n in zip(DIM_NAMES, self.clamped, strict=True) if n}

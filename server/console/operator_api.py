@@ -16,14 +16,23 @@ from server.protocol import topics as t
 from server.protocol.bus import Bus
 
 from .core import ConsoleCore, ControlError
+from .episodes import EpisodeControl
 
 OPERATOR_PREFIX = t.liveliness_key(t.Role.OPERATOR, "")
 
 
 class OperatorApi:
-    def __init__(self, bus: Bus, core: ConsoleCore, console: str, status: Callable[[], m.ConsoleStatus]) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        core: ConsoleCore,
+        episodes: EpisodeControl,
+        console: str,
+        status: Callable[[], m.ConsoleStatus],
+    ) -> None:
         self.bus = bus
         self.core = core
+        self.episodes = episodes
         self.console = console
         self.status = status
         self._alive: set[str] = set()
@@ -31,12 +40,14 @@ class OperatorApi:
 
     def start(self) -> None:
         self.bus.watch_alive(t.liveliness_wildcard(t.Role.OPERATOR), self._on_alive)
-        handlers: dict[str, Callable[[m.OperatorRequest], None]] = {
+        handlers: dict[str, Callable[[m.OperatorRequest], object]] = {
             "take_control": self._take_control,
             "release": lambda r: self.core.release(r.client),
             "estop": lambda r: self.core.estop_all(r.client),
             "reset_estop": lambda r: self.core.reset_estop(r.client),
             "select_source": lambda r: self.core.select_source(r.client, r.source),
+            "episode_start": lambda r: self.episodes.start(r.stage, r.seed, r.notes),
+            "episode_stop": lambda r: self.episodes.stop(r.outcome, r.notes),
             "status": lambda r: None,
         }
         for action, handler in handlers.items():
@@ -64,7 +75,7 @@ class OperatorApi:
             )
         self.core.take_control(request.client, request.robot, request.operator, request.token, request.force)
 
-    def _wrap(self, handler: Callable[[m.OperatorRequest], None]) -> Callable[[m.OperatorRequest], m.OperatorReply]:
+    def _wrap(self, handler: Callable[[m.OperatorRequest], object]) -> Callable[[m.OperatorRequest], m.OperatorReply]:
         def serve(request: m.OperatorRequest) -> m.OperatorReply:
             error = ""
             try:

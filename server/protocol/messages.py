@@ -290,6 +290,20 @@ class TeleopCommand(_Base):
         check_vector("action", self.action, ACTION_DIM, ACTION_LOW, ACTION_HIGH)
 
 
+class InterventionMask(_Base):
+    """Per control tick and robot: which of the 17 dims of the command the console sent came
+    from a person (True) rather than from a policy or a hold (False). All True while an operator
+    teleoperates the robot. Recorded with every command; the training reader's loss mask."""
+
+    header: Header
+    mask: list[bool]
+
+    def __post_init__(self) -> None:
+        _check_robot(self.header.robot, allow_env=False)
+        if len(self.mask) != ACTION_DIM:
+            raise ValueError(f"wrong_size: mask has {len(self.mask)} values, expected {ACTION_DIM}")
+
+
 class ConsoleStatus(_Base):
     """Who holds which robot, e-stop, the active teleop source; published at 10 Hz and in
     every operator API reply."""
@@ -305,6 +319,9 @@ class ConsoleStatus(_Base):
     robots_online: list[str]  # robots on the bus whose state the console has: the ones that can be taken
     clamped: dict[str, int]  # dim name -> commands clamped on that dim since start
     token_required: bool
+    episode: int = 0  # index of the episode being recorded, 0 when none
+    episode_stage: str = ""  # its stage label
+    recording_error: str = ""  # why the last episode stopped on its own or could not start
 
 
 class OperatorRequest(_Base):
@@ -318,6 +335,10 @@ class OperatorRequest(_Base):
     force: bool = False  # take_control: take over from another holder
     token: str = ""  # take_control when the console requires an operator token
     source: str = ""  # select_source
+    stage: str = ""  # episode_start: stage1, stage2, stage3 or eval
+    seed: int = 0  # episode_start: the seed the scene was reset with
+    outcome: str = ""  # episode_stop: success, failure or aborted
+    notes: str = ""  # episode_start / episode_stop: free text kept in the episode's metadata
 
     def __post_init__(self) -> None:
         if not 0 < len(self.client) <= 128:

@@ -146,7 +146,16 @@ DESCRIPTION = Query(
     "scene MJCF, assets and mapping",
 )
 
-OPERATOR_ACTIONS = ("take_control", "release", "estop", "reset_estop", "select_source", "status")
+OPERATOR_ACTIONS = (
+    "take_control",
+    "release",
+    "estop",
+    "reset_estop",
+    "select_source",
+    "episode_start",
+    "episode_stop",
+    "status",
+)
 OPERATOR_API = {
     action: Query(
         f"operator_{action}",

@@ -1,0 +1,114 @@
+"""One MCAP file being written: channels registered on first use, flushed on demand, renamed
+from NAME.mcap.partial to NAME.mcap when finished. Used only from the recorder's thread."""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+from pathlib import Path
+from typing import IO, Any
+
+import msgspec
+from mcap.writer import CompressionType, Writer
+
+from server.protocol import messages as m
+
+from . import channels as ch
+from .layout import partial_path
+
+CHUNK_SIZE = 1024 * 1024  # a chunk is also closed by every flush (the recorder flushes on a timer)
+
+
+class RecordingError(Exception):
+    """Writing failed (disk full, file gone); the message says what to do."""
+
+
+def describe_os_error(error: OSError, path: Path) -> str:
+    if error.errno == errno.ENOSPC:
+        return f"disk full while writing {path}: free space, then start a new episode (earlier episodes are intact)"
+    return f"cannot write {path}: {error.strerror or error}"
+
+
+class McapFile:
+    def __init__(self, path: Path, opener: Any = open) -> None:
+        """`path` is the finished name; data goes to `path`.partial until finish()."""
+        self.path = path
+        self.partial = partial_path(path)
+        self._stream: IO[bytes] = opener(self.partial, "wb")
+        self._writer = Writer(self._stream, chunk_size=CHUNK_SIZE, compression=CompressionType.LZ4)
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._sequence: dict[int, int] = {}
+        self.messages = 0
+        self.bytes_in = 0
+        self.guard(lambda: self._writer.start(profile=ch.PROFILE, library="sai-console"))
+
+    def guard(self, action: Any) -> Any:
+        try:
+            return action()
+        except OSError as error:
+            raise RecordingError(describe_os_error(error, self.partial)) from error
+
+    def _channel_id(self, topic: str) -> int:
+        channel_id = self._channels.get(topic)
+        if channel_id is not None:
+            return channel_id
+        message = ch.channel_of(topic).message
+        if message is None:
+            schema_key, encoding, name, data = ch.IMAGE_SCHEMA, ch.PROTOBUF, ch.IMAGE_SCHEMA, ch.image_schema()
+        else:
+            schema_key, encoding, name, data = (
+                ch.schema_name(message),
+                ch.JSON,
+                ch.schema_name(message),
+                ch.json_schema(message),
+            )
+        schema_id = self._schemas.get(schema_key)
+        if schema_id is None:
+            schema_encoding = "protobuf" if encoding == ch.PROTOBUF else "jsonschema"
+            schema_id = self.guard(lambda: self._writer.register_schema(name, schema_encoding, data))
+            self._schemas[schema_key] = schema_id
+        channel_id = self.guard(lambda: self._writer.register_channel(topic, encoding, schema_id))
+        self._channels[topic] = channel_id
+        return channel_id
+
+    def write(self, topic: str, message: msgspec.Struct, log_ns: int) -> None:
+        """log_ns: when the console received it; publish time: the message's source stamp."""
+        header = getattr(message, "header", None)
+        publish_ns = header.stamp_ns if isinstance(header, m.Header) else log_ns
+        data = ch.encode_image(message) if isinstance(message, m.CameraFrame) else ch.encode_json(message)
+        channel_id = self._channel_id(topic)
+        sequence = self._sequence.get(channel_id, 0)
+        self._sequence[channel_id] = sequence + 1
+        self.guard(lambda: self._writer.add_message(channel_id, log_ns, data, publish_ns, sequence))
+        self.messages += 1
+        self.bytes_in += len(data)
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        self.guard(lambda: self._writer.add_metadata(name, data))
+
+    def attachment(self, name: str, media_type: str, data: bytes, log_ns: int) -> None:
+        self.guard(lambda: self._writer.add_attachment(log_ns, log_ns, name, media_type, data))
+
+    def flush(self) -> None:
+        """Everything so far reaches the OS: a SIGKILL from here on loses nothing before it."""
+        self.guard(self._writer.flush)
+
+    def finish(self) -> Path:
+        """Write the summary, close, and rename into place. Returns the finished path."""
+
+        def close() -> None:
+            self._writer.finish()
+            self._stream.flush()
+            os.fsync(self._stream.fileno())
+            self._stream.close()
+            os.replace(self.partial, self.path)
+
+        self.guard(close)
+        return self.path
+
+    def abandon(self) -> None:
+        """Close after a failure, leaving the .partial file for `data recover`."""
+        with contextlib.suppress(OSError):
+            self._stream.close()

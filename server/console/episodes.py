@@ -1,0 +1,84 @@
+"""Episodes as the operator starts and stops them: the GUI panel and the operator API both call
+this, which labels the episode from the console's state (who holds which robot) and hands the
+writing to the recorder. No viser, no Zenoh here."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+from datastore import channels as ch
+from datastore.mcap_file import RecordingError
+from datastore.recorder import EpisodeMeta, EpisodeResult, Recorder
+
+from .core import ConsoleCore, ControlError
+
+
+@dataclass(frozen=True)
+class EpisodeState:
+    index: int  # 0 while none is recording
+    stage: str
+    error: str  # why the last episode stopped on its own, or why one could not start
+
+
+class EpisodeControl:
+    def __init__(self, core: ConsoleCore, recorder: Recorder | None, console: str, backend: str) -> None:
+        self.core = core
+        self.recorder = recorder
+        self.console = console
+        self.backend = backend
+        self.task = ""  # from the backend's scene description, once it arrives
+        self._stage = ""
+        self._lock = threading.Lock()
+        self.last_result: EpisodeResult | None = None
+
+    def _recorder(self) -> Recorder:
+        if self.recorder is None:
+            raise ControlError("recording_off", "this console was started with recording off")
+        return self.recorder
+
+    def start(self, stage: str, seed: int = 0, notes: str = "") -> int:
+        recorder = self._recorder()
+        if not self.task:
+            raise ControlError("no_scene", "the backend's scene description has not arrived yet")
+        holder = self.core.holder
+        try:
+            meta = EpisodeMeta(
+                stage=stage,
+                task=self.task,
+                teleoperated=holder.robot if holder else "",
+                operator=holder.operator if holder else "",
+                seed=seed,
+                backend=self.backend,
+                console=self.console,
+                notes=notes,
+            )
+        except ValueError as error:
+            raise ControlError("invalid", str(error)) from None
+        with self._lock:
+            try:
+                index = recorder.start_episode(meta)
+            except RecordingError as error:
+                raise ControlError("recording_failed", str(error)) from None
+            self._stage = stage
+        self.core.note_event("episode_started", episode=str(index), stage=stage, task=self.task, operator=meta.operator)
+        return index
+
+    def stop(self, outcome: str, notes: str = "") -> EpisodeResult:
+        recorder = self._recorder()
+        if outcome not in ch.OUTCOMES:
+            raise ControlError("invalid", f"unknown outcome {outcome!r}; choose one of {', '.join(ch.OUTCOMES)}")
+        with self._lock:
+            try:
+                result = recorder.stop_episode(outcome, notes)
+            except RecordingError as error:
+                raise ControlError("recording_failed", str(error)) from None
+            self.last_result = result
+        self.core.note_event("episode_stopped", episode=str(result.index), outcome=outcome, path=str(result.path))
+        return result
+
+    def state(self) -> EpisodeState:
+        if self.recorder is None:
+            return EpisodeState(0, "", "")
+        index = self.recorder.episode_index
+        return EpisodeState(index or 0, self._stage if index else "", self.recorder.error)
