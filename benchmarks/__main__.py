@@ -1,4 +1,4 @@
-"""Run the benchmarks: `python -m benchmarks [sim] [latency] [console]` (default: all)."""
+"""Run the benchmarks: `python -m benchmarks [sim] [latency] [console] [recording]` (default: all)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,14 @@ import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from benchmarks import console, latency, sim_speed
+from benchmarks import console, latency, recording, sim_speed
 
-SUITES = {"sim": sim_speed.run, "latency": latency.run, "console": console.run}
+SUITES = {
+    "sim": sim_speed.run,
+    "latency": latency.run,
+    "console": console.run,
+    "recording": recording.run,
+}
 
 
 def main() -> None:

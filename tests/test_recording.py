@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 from datastore import channels as ch
 from datastore.catalog import check_file, list_episodes, read_info
 from datastore.layout import DatasetLayout
+from datastore.reader import DatasetReader, ReaderConfig
 from tests.support import (
     ConsoleProcess,
     OperatorClient,
@@ -125,6 +126,13 @@ def test_an_episode_has_every_channel_its_metadata_and_masks_aligned_with_comman
     with open(path, "rb") as stream:
         attachments = {a.name: a for a in make_reader(stream).iter_attachments()}
     assert b"<mujoco" in attachments[ch.MODEL_ATTACHMENT].data
+
+    # The training reader sees a stage 1 demonstration of A: supervised on every dim.
+    reader = DatasetReader(Path(console.dataset), ReaderConfig(chunk=10, cameras=("top",)))
+    assert len(reader) > 50
+    sample = reader.sample(len(reader) // 2)
+    assert str(sample["robot"]) == "A" and sample["loss_mask"].all() and sample["weight"] == 1.0
+    assert sample["image_top"].shape[1:] == (240, 320, 3)
 
 
 def kill_mid_episode(console: ConsoleProcess, operator: OperatorClient, robots: RobotClient) -> int:

@@ -1,0 +1,106 @@
+"""One recorded episode as per-robot arrays at the robot's own control ticks.
+
+The time base is each robot's ExecutedCommand stream: one message per control tick, stamped by
+the robot, carrying the action it applied (zeros on the base while holding). The intervention
+mask of a tick is the one the console recorded with the command that tick applied (matched by
+the command's seq, not by time), so masks align with actions exactly. State and torques are
+the latest ones stamped at or before the tick; camera frames the latest received at or before it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+
+from server.protocol.layout import ACTION_DIM, TORQUE_DIM
+
+from . import channels as ch
+from .catalog import EpisodeInfo, read_info
+
+
+@dataclass
+class RobotArrays:
+    stamp_ns: np.ndarray  # (T,) the robot's tick stamps
+    position: np.ndarray  # (T, 17)
+    velocity: np.ndarray  # (T, 17)
+    torques: np.ndarray  # (T, 12)
+    action: np.ndarray  # (T, 17) what the robot applied
+    mask: np.ndarray  # (T, 17) bool: dims a person drove on that tick
+    log_ns: np.ndarray  # (T,) when the console received each tick
+
+
+@dataclass
+class FrameStream:
+    log_ns: np.ndarray  # (N,) receipt times, ascending
+    data: list[bytes]  # JPEG/PNG bytes
+    encoding: list[str]
+
+
+@dataclass
+class EpisodeArrays:
+    info: EpisodeInfo
+    robots: dict[str, RobotArrays]
+    frames: dict[str, FrameStream] = field(default_factory=dict)  # camera topic -> frames
+
+
+def _latest_at_or_before(stamps: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Index of the last of `stamps` (ascending) <= each of `at`, or -1 where none is."""
+    return np.searchsorted(stamps, at, side="right") - 1
+
+
+def _hold(values: np.ndarray, index: np.ndarray, width: int) -> np.ndarray:
+    out = np.zeros((len(index), width))
+    valid = index >= 0
+    if len(values):
+        out[valid] = values[index[valid]]
+    return out
+
+
+def load_episode(path: Path, robots: tuple[str, ...] = ("A", "B"), images: bool = False) -> EpisodeArrays:
+    info = read_info(path)
+    rows: dict[str, list[tuple[int, int, dict]]] = {}
+    frames: dict[str, tuple[list[int], list[bytes], list[str]]] = {}
+    wanted = {channel.key(robot) for robot in robots for channel in (ch.STATE, ch.TORQUES, ch.EXECUTED, ch.MASK)}
+    with open(path, "rb") as stream:
+        for _schema, channel, message in make_reader(stream).iter_messages(log_time_order=True):
+            if channel.topic in wanted:
+                rows.setdefault(channel.topic, []).append(
+                    (message.log_time, message.publish_time, json.loads(message.data))
+                )
+            elif images and "/camera/" in channel.topic:
+                image = ch.decode_image(message.data)
+                entry = frames.setdefault(channel.topic, ([], [], []))
+                entry[0].append(message.log_time)
+                entry[1].append(image.data)
+                entry[2].append(image.format)
+    arrays: dict[str, RobotArrays] = {}
+    for robot in robots:
+        executed = rows.get(ch.EXECUTED.key(robot), [])
+        if not executed:
+            continue
+        executed.sort(key=lambda row: row[1])
+        stamps = np.array([row[1] for row in executed], dtype=np.int64)
+        states = sorted(rows.get(ch.STATE.key(robot), []), key=lambda row: row[1])
+        torques = sorted(rows.get(ch.TORQUES.key(robot), []), key=lambda row: row[1])
+        state_at = _latest_at_or_before(np.array([row[1] for row in states], dtype=np.int64), stamps)
+        torque_at = _latest_at_or_before(np.array([row[1] for row in torques], dtype=np.int64), stamps)
+        masks = {row[2]["header"]["seq"]: row[2]["mask"] for row in rows.get(ch.MASK.key(robot), [])}
+        no_mask = [False] * ACTION_DIM
+        arrays[robot] = RobotArrays(
+            stamp_ns=stamps,
+            position=_hold(np.array([row[2]["position"] for row in states]), state_at, ACTION_DIM),
+            velocity=_hold(np.array([row[2]["velocity"] for row in states]), state_at, ACTION_DIM),
+            torques=_hold(np.array([row[2]["torques"] for row in torques]), torque_at, TORQUE_DIM),
+            action=np.array([row[2]["action"] for row in executed], dtype=np.float64),
+            mask=np.array([masks.get(row[2]["command_seq"], no_mask) for row in executed], dtype=bool),
+            log_ns=np.array([row[0] for row in executed], dtype=np.int64),
+        )
+    streams = {
+        topic: FrameStream(np.array(times, dtype=np.int64), data, encoding)
+        for topic, (times, data, encoding) in frames.items()
+    }
+    return EpisodeArrays(info, arrays, streams)

@@ -1,0 +1,168 @@
+"""The training backend's reader: samples at the control rate, per robot, from a dataset.
+
+A sample at tick t of one robot:
+- history: HISTORY_FRAMES ticks out of the last `history` (t included), sampled
+  logarithmically (denser near now), oldest first: state (position, velocity), arm torques,
+  the previous action (the one applied at the tick before each), optionally camera images;
+  with a validity flag for ticks before the episode start;
+- target: the K actions from t on (zero past the episode end);
+- loss mask (K x 17): all ones for a demonstration (the teleoperated robot of a stage 1 or
+  stage 2 episode), the recorded per-dim correction mask for a stage 3 intervention episode,
+  zero for a robot nobody drove, and zero past the episode end;
+- weight: `intervention_weight` when a person corrected any dim at t, else 1.
+Episodes are chosen by stage, robot, task and outcome from their metadata (no full scan).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import channels as ch
+from .catalog import EpisodeInfo, list_episodes
+from .episode_arrays import EpisodeArrays, RobotArrays, load_episode
+
+DEMONSTRATION_STAGES = ("stage1", "stage2")
+INTERVENTION_STAGE = "stage3"
+
+
+def log_offsets(history: int, frames: int) -> np.ndarray:
+    """`frames` distinct tick offsets back from now in [0, history - 1], log-spaced: 0 and
+    history - 1 always, dense near 0. (30, 12) -> 0 1 2 3 4 5 6 8 11 15 21 29."""
+    if not 1 <= frames <= history:
+        raise ValueError(f"need 1 <= frames ({frames}) <= history ({history})")
+    if frames == 1:
+        return np.zeros(1, dtype=np.int64)
+    out: list[int] = []
+    for value in np.geomspace(1.0, history, frames) - 1.0:
+        out.append(max(round(float(value)), out[-1] + 1 if out else 0))
+    shift = out[-1] - (history - 1)
+    if shift > 0:  # pushed past the window by the distinctness rule: pull the tail back in
+        for i in range(len(out) - 1, 0, -1):
+            out[i] = min(out[i], history - 1 - (len(out) - 1 - i))
+    return np.array(out, dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class ReaderConfig:
+    history: int = 30
+    history_frames: int = 12
+    chunk: int = 100  # K
+    intervention_weight: float = 5.0
+    stages: tuple[str, ...] = ()  # empty: all
+    robots: tuple[str, ...] = ("A", "B")
+    tasks: tuple[str, ...] = ()
+    outcomes: tuple[str, ...] = ()
+    cameras: tuple[str, ...] = ()  # camera names ("top", "wrist_left", ...) to return images of
+    supervised_only: bool = True  # skip samples whose loss mask is all zero
+
+
+@dataclass
+class _Track:
+    """One robot of one episode, ready to slice."""
+
+    episode: EpisodeArrays
+    robot: str
+    arrays: RobotArrays
+    loss_mask: np.ndarray  # (T, 17)
+    camera_topics: list[str] = field(default_factory=list)
+
+
+def episode_matches(info: EpisodeInfo, config: ReaderConfig) -> bool:
+    return (
+        (not config.stages or info.stage in config.stages)
+        and (not config.tasks or info.task in config.tasks)
+        and (not config.outcomes or info.outcome in config.outcomes)
+    )
+
+
+def loss_mask_for(info: EpisodeInfo, robot: str, recorded: np.ndarray) -> np.ndarray:
+    if info.stage in DEMONSTRATION_STAGES and info.teleoperated == robot:
+        return np.ones_like(recorded, dtype=bool)
+    if info.stage == INTERVENTION_STAGE:
+        return recorded.astype(bool)
+    return np.zeros_like(recorded, dtype=bool)
+
+
+class DatasetReader:
+    def __init__(self, dataset: Path, config: ReaderConfig | None = None) -> None:
+        self.config = config or ReaderConfig()
+        self.offsets = log_offsets(self.config.history, self.config.history_frames)
+        infos, self.problems = list_episodes(Path(dataset))
+        self.episodes = [info for info in infos if episode_matches(info, self.config)]
+        self._tracks: list[_Track] = []
+        self._index: list[tuple[int, int]] = []  # (track, tick)
+        for info in self.episodes:
+            episode = load_episode(info.path, self.config.robots, images=bool(self.config.cameras))
+            for robot, arrays in episode.robots.items():
+                track = _Track(episode, robot, arrays, loss_mask_for(info, robot, arrays.mask))
+                track.camera_topics = [self._camera_topic(episode, robot, name) for name in self.config.cameras]
+                number = len(self._tracks)
+                self._tracks.append(track)
+                for tick in range(len(arrays.stamp_ns)):
+                    if not self.config.supervised_only or track.loss_mask[tick:].any():
+                        self._index.append((number, tick))
+
+    @staticmethod
+    def _camera_topic(episode: EpisodeArrays, robot: str, name: str) -> str:
+        for owner in (robot, "env"):
+            topic = ch.CAMERA.key(owner, name)
+            if topic in episode.frames:
+                return topic
+        raise ValueError(f"episode {episode.info.index} has no camera {name!r} for robot {robot}")
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def sample(self, i: int) -> dict[str, np.ndarray]:
+        number, t = self._index[i]
+        track = self._tracks[number]
+        arrays = track.arrays
+        steps = len(arrays.stamp_ns)
+        k = self.config.chunk
+        past = t - self.offsets[::-1]  # oldest first
+        valid = past >= 0
+        at = np.clip(past, 0, None)
+        previous = past - 1
+        prev_actions = np.where((previous >= 0)[:, None], arrays.action[np.clip(previous, 0, None)], 0.0)
+        future = np.arange(t, t + k)
+        inside = future < steps
+        target = np.where(inside[:, None], arrays.action[np.clip(future, None, steps - 1)], 0.0)
+        loss_mask = np.where(inside[:, None], track.loss_mask[np.clip(future, None, steps - 1)], False)
+        intervening = track.episode.info.stage == INTERVENTION_STAGE and bool(arrays.mask[t].any())
+        out = {
+            "state": np.concatenate([arrays.position[at], arrays.velocity[at]], axis=1).astype(np.float32),
+            "torques": arrays.torques[at].astype(np.float32),
+            "prev_actions": prev_actions.astype(np.float32),
+            "history_valid": valid,
+            "target": target.astype(np.float32),
+            "loss_mask": loss_mask,
+            "weight": np.float32(self.config.intervention_weight if intervening else 1.0),
+            "episode": np.int64(track.episode.info.index),
+            "tick": np.int64(t),
+            "robot": np.array(track.robot),
+        }
+        for name, topic in zip(self.config.cameras, track.camera_topics, strict=True):
+            out[f"image_{name}"] = self._images(track, topic, arrays.log_ns[at])
+        return out
+
+    @staticmethod
+    def _images(track: _Track, topic: str, when: np.ndarray) -> np.ndarray:
+        stream = track.episode.frames[topic]
+        index = np.clip(np.searchsorted(stream.log_ns, when, side="right") - 1, 0, None)
+        images = []
+        for j in index:
+            image = cv2.imdecode(np.frombuffer(stream.data[j], np.uint8), cv2.IMREAD_COLOR)
+            if image is None:
+                raise ValueError(f"episode {track.episode.info.index}: frame {j} of {topic} does not decode")
+            images.append(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
+        return np.stack(images)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every sample stacked (images excluded): for small datasets and tests."""
+        samples = [self.sample(i) for i in range(len(self))]
+        keys = [key for key in samples[0] if not key.startswith("image_")] if samples else []
+        return {key: np.stack([s[key] for s in samples]) for key in keys}

@@ -1,0 +1,134 @@
+"""The training reader on a small synthetic recording, against values worked out by hand."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datastore import channels as ch
+from datastore.reader import DatasetReader, ReaderConfig, log_offsets
+from datastore.recorder import EpisodeMeta, Recorder
+from server.protocol import messages as m
+from server.protocol.layout import BASE
+
+T0 = 1_800_000_000_000_000_000
+TICK_NS = 20_000_000
+
+
+def record_robot(recorder: Recorder, robot: str, ticks: int, commands: dict[int, list[bool] | None]) -> None:
+    """Tick i: position i, velocity 10 + i, torques 20 + i, action 0.01 i; ticks in `commands`
+    applied console command seq 100 + i, whose recorded mask is commands[i] (None: no mask)."""
+    for i in range(ticks):
+        stamp = T0 + i * TICK_NS
+
+        def header(seq: int, stamp: int = stamp) -> m.Header:
+            return m.Header(stamp_ns=stamp, seq=seq, robot=robot)
+
+        log_ns = stamp + 1_000_000
+        recorder.record(
+            ch.STATE.key(robot),
+            m.RobotState(header=header(i), position=[float(i)] * 17, velocity=[10.0 + i] * 17, holding=False),
+            log_ns,
+        )
+        recorder.record(ch.TORQUES.key(robot), m.ArmTorques(header=header(i), torques=[20.0 + i] * 12), log_ns)
+        seq = 100 + i if i in commands else -1
+        executed = m.ExecutedCommand(header=header(i), action=[0.01 * i] * 17, command_seq=seq, holding=seq < 0)
+        recorder.record(ch.EXECUTED.key(robot), executed, log_ns)
+        mask = commands.get(i)
+        if mask is not None:
+            recorder.record(ch.MASK.key(robot), m.InterventionMask(header=header(seq), mask=mask), log_ns)
+
+
+def base_only() -> list[bool]:
+    return [i in BASE for i in range(17)]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("reader")
+    recorder = Recorder(root)
+    try:
+        # 1: stage 3, the operator corrects A's base on ticks 3 and 4; B runs a policy.
+        recorder.start_episode(EpisodeMeta(stage="stage3", task="painting", teleoperated="A", operator="Ada"))
+        record_robot(recorder, "A", 8, {2: [False] * 17, 3: base_only(), 4: base_only(), 5: [False] * 17})
+        record_robot(recorder, "B", 8, {})
+        recorder.stop_episode("success")
+        # 2: stage 1, B teleoperated for 5 ticks.
+        recorder.start_episode(EpisodeMeta(stage="stage1", task="tablecloth", teleoperated="B", operator="Bo"))
+        record_robot(recorder, "B", 5, {i: [True] * 17 for i in range(5)})
+        recorder.stop_episode("success")
+        # 3: stage 2, a failure.
+        recorder.start_episode(EpisodeMeta(stage="stage2", task="painting", teleoperated="B"))
+        record_robot(recorder, "B", 3, {i: [True] * 17 for i in range(3)})
+        recorder.stop_episode("failure")
+    finally:
+        recorder.close()
+    return root
+
+
+def test_history_offsets_are_log_spaced_denser_near_now() -> None:
+    assert log_offsets(30, 12).tolist() == [0, 1, 2, 3, 4, 5, 6, 8, 11, 15, 21, 29]
+    assert log_offsets(5, 3).tolist() == [0, 1, 4]
+    assert log_offsets(12, 12).tolist() == list(range(12))
+    with pytest.raises(ValueError):
+        log_offsets(3, 4)
+
+
+CONFIG = ReaderConfig(history=5, history_frames=3, chunk=4, intervention_weight=3.0)
+
+
+def find(reader: DatasetReader, episode: int, robot: str, tick: int) -> dict[str, np.ndarray]:
+    for i in range(len(reader)):
+        sample = reader.sample(i)
+        if (int(sample["episode"]), str(sample["robot"]), int(sample["tick"])) == (episode, robot, tick):
+            return sample
+    raise AssertionError(f"no sample {episode}/{robot}/{tick}")
+
+
+def test_an_intervention_sample_has_its_history_chunk_mask_and_weight(dataset: Path) -> None:
+    reader = DatasetReader(dataset, ReaderConfig(**{**CONFIG.__dict__, "stages": ("stage3",)}))
+    # Robot A, supervised while a correction lies ahead (ticks 0..4); robot B nobody drove.
+    assert sorted((str(reader.sample(i)["robot"]), int(reader.sample(i)["tick"])) for i in range(len(reader))) == [
+        ("A", t) for t in range(5)
+    ]
+    s = find(reader, 1, "A", 3)
+    # History ticks 3-4, 3-1, 3-0 = -1, 2, 3 (oldest first); tick -1 is before the start.
+    assert s["history_valid"].tolist() == [False, True, True]
+    np.testing.assert_allclose(s["state"][:, 0], [0, 2, 3])  # position held at tick 0 for the invalid one
+    np.testing.assert_allclose(s["state"][:, 17], [10, 12, 13])  # velocity
+    np.testing.assert_allclose(s["torques"][:, 0], [20, 22, 23])
+    np.testing.assert_allclose(s["prev_actions"][:, 0], [0.0, 0.01, 0.02])  # ticks -2 (none), 1, 2
+    np.testing.assert_allclose(s["target"][:, 5], [0.03, 0.04, 0.05, 0.06])
+    expected_mask = np.zeros((4, 17), dtype=bool)
+    expected_mask[:2, list(BASE)] = True  # ticks 3 and 4: base corrected; ticks 5, 6: nothing
+    assert (s["loss_mask"] == expected_mask).all()
+    assert s["weight"] == 3.0
+    s = find(reader, 1, "A", 0)
+    assert s["weight"] == 1.0 and s["loss_mask"][3, list(BASE)].all() and not s["loss_mask"][:3].any()
+
+
+def test_a_demonstration_is_supervised_everywhere_and_zero_past_its_end(dataset: Path) -> None:
+    reader = DatasetReader(dataset, ReaderConfig(**{**CONFIG.__dict__, "tasks": ("tablecloth",)}))
+    assert len(reader) == 5
+    s = find(reader, 2, "B", 3)
+    np.testing.assert_allclose(s["target"][:, 0], [0.03, 0.04, 0.0, 0.0])  # the episode has 5 ticks
+    assert s["loss_mask"][:2].all() and not s["loss_mask"][2:].any()
+    assert s["weight"] == 1.0
+
+
+def test_filters_and_the_torch_dataset(dataset: Path) -> None:
+    assert {int(v) for v in DatasetReader(dataset, ReaderConfig(outcomes=("failure",))).arrays()["episode"]} == {3}
+    assert {str(v) for v in DatasetReader(dataset, ReaderConfig(robots=("B",))).arrays()["robot"]} == {"B"}
+    everything = DatasetReader(dataset, ReaderConfig(**{**CONFIG.__dict__, "supervised_only": False}))
+    assert len(everything) == 8 + 8 + 5 + 3
+    batch = everything.arrays()
+    assert batch["target"].shape == (24, 4, 17) and batch["loss_mask"].dtype == bool
+
+    from datastore.torch_dataset import EpisodeDataset
+
+    torch_set = EpisodeDataset(dataset, CONFIG)
+    assert len(torch_set) == len(DatasetReader(dataset, CONFIG))
+    item = torch_set[0]
+    assert item["target"].shape == (4, 17) and str(item["loss_mask"].dtype) == "torch.bool"
