@@ -10,6 +10,7 @@ A disk error ends the episode with a clear message; its .partial file stays for 
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import os
@@ -19,7 +20,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import msgspec
 
@@ -33,6 +34,7 @@ from .recover import RecoverReport, RecoveryError, recover_partial
 log = logging.getLogger("sai.recorder")
 
 FLUSH_S = 0.25
+LOCK_FILE = ".lock"
 FRAME_QUEUE = 64  # camera frames waiting for the disk before new ones are dropped
 CONTROL_QUEUE_LIMIT = 200_000  # ~10 minutes of control messages: past this the disk cannot keep up
 ACK_TIMEOUT_S = 5.0
@@ -110,7 +112,11 @@ class Recorder:
         opener: Any = open,
     ) -> None:
         self.layout = DatasetLayout(Path(dataset))
-        self.layout.create()
+        try:
+            self.layout.create()
+        except OSError as error:
+            raise RecordingError(f"cannot use {dataset} as a dataset directory: {error.strerror or error}") from None
+        self._lock_file = self._lock_dataset()
         self.model = model
         self._opener = opener
         self.recovered: list[RecoverReport] = []
@@ -141,6 +147,25 @@ class Recorder:
         self._session.flush()
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
+
+    def _lock_dataset(self) -> IO[str]:
+        """One recorder per dataset: a second would take the first one's open files for a
+        crash's and "recover" them. The OS drops the lock when the process dies."""
+        lock = open(self.layout.root / LOCK_FILE, "a+")  # noqa: SIM115  held until close()
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.seek(0)
+            owner = lock.read().strip() or "another process"
+            lock.close()
+            raise RecordingError(
+                f"{self.layout.root} is in use by another console ({owner}); give this one another --dataset"
+            ) from None
+        lock.seek(0)
+        lock.truncate()
+        lock.write(f"pid {os.getpid()}\n")
+        lock.flush()
+        return lock
 
     # ------------------------------------------------------------------ callers' side (never blocks on disk)
     def record(self, topic: str, message: msgspec.Struct, log_ns: int | None = None) -> None:
@@ -203,6 +228,7 @@ class Recorder:
             self._stop = True
             self._wake.notify()
         self._thread.join(timeout=30.0)
+        self._lock_file.close()
 
     # ------------------------------------------------------------------ the writer thread
     def _run(self) -> None:

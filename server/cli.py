@@ -12,6 +12,7 @@ from typing import Annotated, Any, Union
 import tyro
 
 from datastore.cli import DataConfig, run_data
+from datastore.mcap_file import RecordingError
 from server.console.config import ConsoleConfig, DemoConfig
 from server.router import RouterConfig, run_router
 from server.sim.config import ExportSceneConfig, SimConfig
@@ -101,7 +102,7 @@ def main(argv: list[str] | None = None) -> None:
         if isinstance(config, cls):
             try:
                 run(config)
-            except (ValueError, FileNotFoundError) as error:  # bad input: a clear message, no traceback
+            except (ValueError, FileNotFoundError, RecordingError) as error:  # a clear message, no traceback
                 raise SystemExit(f"sai-console: error: {error}") from None
             return
 

@@ -13,6 +13,9 @@ from typing import Final
 import numpy as np
 import pytest
 
+from datastore import channels as ch
+from datastore.catalog import read_info
+from datastore.layout import DatasetLayout
 from server.console.app import ConsoleApp
 from server.console.config import ConsoleConfig
 from server.console.tab_lease import MISSES_TO_RELEASE, PERIOD_S, TIMEOUT_S
@@ -283,10 +286,33 @@ def test_a_frozen_tab_cannot_keep_its_robot_moving(stack: Stack, browser) -> Non
         page.close()
 
 
+def test_an_episode_started_and_stopped_in_the_page_is_recorded(stack: Stack, browser) -> None:
+    page = open_page(browser, stack.url)
+    try:
+        take_control_in(page, stack, "Grace")
+        page.get_by_role("button", name="Start episode").click()
+        assert wait_until(lambda: stack.operator.call("status").status.episode > 0, 30.0, 0.2)
+        index = stack.operator.call("status").status.episode
+        page.get_by_text(f"Recording episode {index}").wait_for(timeout=30_000)
+        time.sleep(1.0)
+        page.get_by_role("button", name="Stop episode").click()
+        assert wait_until(lambda: stack.operator.call("status").status.episode == 0, 30.0, 0.2)
+        page.get_by_text(f"Episode {index} saved").wait_for(timeout=30_000)
+    finally:
+        stack.operator.call("release")
+        page.close()
+    info = read_info(DatasetLayout(stack.app.config.dataset).episode_path(index))
+    assert (info.stage, info.teleoperated, info.operator, info.outcome) == ("stage1", "A", "Grace", "success")
+    assert info.channels[ch.STATE.key("A")] > 20
+
+
 def test_the_demo_command_starts_everything_and_shows_both_robots(browser, tmp_path) -> None:
     port, bus_port = free_port(), free_port()
     log_path = tmp_path / "demo.log"
-    demo = spawn_cli(["demo", "--port", str(port), "--endpoint", f"tcp/127.0.0.1:{bus_port}"], str(log_path))
+    demo = spawn_cli(
+        ["demo", "--port", str(port), "--endpoint", f"tcp/127.0.0.1:{bus_port}", "--dataset", str(tmp_path / "data")],
+        str(log_path),
+    )
     try:
         assert wait_until(lambda: b"console: open http://127.0.0.1:" in log_path.read_bytes(), 60.0, 0.1)
         page = open_page(browser, f"http://127.0.0.1:{port}")

@@ -121,6 +121,18 @@ def test_starting_the_next_episode_is_fast_and_numbering_continues(tmp_path: Pat
         reopened.close()
 
 
+def test_a_second_console_cannot_record_into_a_dataset_in_use(tmp_path: Path) -> None:
+    first = Recorder(tmp_path)
+    try:
+        first.start_episode(EpisodeMeta(stage="stage1", task="painting"))
+        with pytest.raises(RecordingError, match="in use by another console"):
+            Recorder(tmp_path)  # it would take the open episode for a crash's and "recover" it
+        assert first.stop_episode("success").path.exists()
+    finally:
+        first.close()
+    Recorder(tmp_path).close()  # free again once the first is closed
+
+
 class FillingDisk:
     """A file that takes `room` bytes and then fails like a full disk (ENOSPC)."""
 
