@@ -1,28 +1,34 @@
 """What an episode file holds: its MCAP topics, their message types, schemas and encodings.
 
-Everything but camera frames is the bus message itself (server.protocol.messages) encoded as
-JSON with a JSON Schema generated from the same msgspec Struct, so Foxglove shows every field
-and the training reader decodes with the same types. Camera frames are foxglove.CompressedImage
-(protobuf), a schema Foxglove draws as an image (it cannot decode msgpack, FACTS.md).
+Bus messages (server.protocol.messages) are stored as JSON with a JSON Schema generated from the
+same msgspec Struct, so Foxglove shows every field and the training reader decodes with the same
+types. Where a Foxglove well-known schema fits, it is used (protobuf; Foxglove cannot decode
+msgpack, FACTS.md): camera frames are foxglove.CompressedImage, and robot bases and the board
+are foxglove.FrameTransforms on /tf, derived from the states, so Foxglove's 3D panel moves them.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from functools import cache
+from typing import Any
 
 import msgspec
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from google.protobuf import descriptor_pb2
 from google.protobuf.descriptor import FileDescriptor
+from google.protobuf.message import Message as ProtoMessage
 
 from server.protocol import messages as m
 
 PROFILE = "sai"  # MCAP header profile
 JSON = "json"
 PROTOBUF = "protobuf"
-IMAGE_SCHEMA = "foxglove.CompressedImage"
+WORLD_FRAME = "world"
 
 # Metadata record names.
 EPISODE_METADATA = "episode"  # written when the episode starts
@@ -36,10 +42,12 @@ OUTCOMES = ("success", "failure", "aborted", "interrupted")
 
 @dataclass(frozen=True)
 class Channel:
-    """One kind of recorded stream. `topic` may hold {robot} and {camera}."""
+    """One kind of recorded stream. `topic` may hold {robot} and {camera}. JSON channels carry
+    `message`; Foxglove-schema channels carry the protobuf class `proto`."""
 
     topic: str
-    message: type[msgspec.Struct] | None  # None: a camera frame (CompressedImage)
+    message: type[msgspec.Struct] | None
+    proto: type[ProtoMessage] | None = None
 
     def key(self, robot: str = "", camera: str = "") -> str:
         return self.topic.format(robot=robot, camera=camera)
@@ -51,13 +59,27 @@ EXECUTED = Channel("/robot/{robot}/executed", m.ExecutedCommand)  # what the rob
 COMMAND = Channel("/robot/{robot}/command", m.RobotCommand)  # what the console sent it
 TELEOP = Channel("/robot/{robot}/teleop", m.TeleopCommand)  # operator input: within bounds, before the step clamp
 MASK = Channel("/robot/{robot}/mask", m.InterventionMask)  # per control tick
-CAMERA = Channel("/robot/{robot}/camera/{camera}", None)  # robot "env" for the shared cameras
+CAMERA = Channel("/robot/{robot}/camera/{camera}", None, CompressedImage)  # robot "env": shared cameras
+TF = Channel("/tf", None, FrameTransforms)  # world -> "{robot}/base", world -> "board"
 ENV_STATE = Channel("/env/state", m.EnvState)
 EVENTS = Channel("/events", m.Event)
 CONSOLE_STATUS = Channel("/console/status", m.ConsoleStatus)  # session log, 1 Hz
 BACKEND_STATUS = Channel("/backend/status", m.BackendStatus)  # session log, 1 Hz
 
-CHANNELS = (STATE, TORQUES, EXECUTED, COMMAND, TELEOP, MASK, CAMERA, ENV_STATE, EVENTS, CONSOLE_STATUS, BACKEND_STATUS)
+CHANNELS = (
+    STATE,
+    TORQUES,
+    EXECUTED,
+    COMMAND,
+    TELEOP,
+    MASK,
+    CAMERA,
+    TF,
+    ENV_STATE,
+    EVENTS,
+    CONSOLE_STATUS,
+    BACKEND_STATUS,
+)
 
 
 def channel_of(topic: str) -> Channel:
@@ -80,22 +102,21 @@ def schema_name(message: type[msgspec.Struct]) -> str:
 
 
 @cache
-def image_schema() -> bytes:
-    """The FileDescriptorSet of foxglove.CompressedImage and what it imports."""
+def proto_schema(proto: type[ProtoMessage]) -> bytes:
+    """The FileDescriptorSet of a protobuf message's file and everything it imports."""
     files: list[FileDescriptor] = []
 
-    def visit(file: FileDescriptor) -> None:
+    def visit(file: Any) -> None:  # FileDescriptor (pure-python or upb: the stubs tell them apart)
         if file in files:
             return
         for dependency in file.dependencies:
             visit(dependency)
         files.append(file)
 
-    visit(CompressedImage.DESCRIPTOR.file)
+    visit(proto.DESCRIPTOR.file)
     descriptor_set = descriptor_pb2.FileDescriptorSet()
     for file in files:
-        proto = descriptor_set.file.add()
-        file.CopyToProto(proto)
+        file.CopyToProto(descriptor_set.file.add())
     return descriptor_set.SerializeToString()
 
 
@@ -113,3 +134,26 @@ def decode_image(data: bytes) -> CompressedImage:
     image = CompressedImage()
     image.ParseFromString(data)
     return image
+
+
+def transforms_of(message: msgspec.Struct) -> FrameTransforms | None:
+    """A robot's base pose (x, y, yaw of its state) or the board's pose (EnvState), as Foxglove
+    frame transforms from the world frame; None for anything else."""
+    poses: list[tuple[str, tuple[float, float, float], tuple[float, float, float, float]]] = []
+    if isinstance(message, m.RobotState):
+        x, y, yaw = message.position[0], message.position[1], message.position[2]
+        poses.append((f"{message.header.robot}/base", (x, y, 0.0), (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))))
+    elif isinstance(message, m.EnvState) and len(message.object_pose) == 7:
+        px, py, pz, qw, qx, qy, qz = message.object_pose
+        poses.append(("board", (px, py, pz), (qx, qy, qz, qw)))
+    if not poses:
+        return None
+    out = FrameTransforms()
+    for child, (tx, ty, tz), (rx, ry, rz, rw) in poses:
+        transform: FrameTransform = out.transforms.add()
+        transform.timestamp.FromNanoseconds(message.header.stamp_ns)  # type: ignore[attr-defined]
+        transform.parent_frame_id = WORLD_FRAME
+        transform.child_frame_id = child
+        transform.translation.x, transform.translation.y, transform.translation.z = tx, ty, tz
+        transform.rotation.x, transform.rotation.y, transform.rotation.z, transform.rotation.w = rx, ry, rz, rw
+    return out

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import IO, Any
 
 import msgspec
+from google.protobuf.message import Message as ProtoMessage
 from mcap.writer import CompressionType, Writer
 
 from server.protocol import messages as m
@@ -54,30 +55,33 @@ class McapFile:
         channel_id = self._channels.get(topic)
         if channel_id is not None:
             return channel_id
-        message = ch.channel_of(topic).message
-        if message is None:
-            schema_key, encoding, name, data = ch.IMAGE_SCHEMA, ch.PROTOBUF, ch.IMAGE_SCHEMA, ch.image_schema()
+        channel = ch.channel_of(topic)
+        if channel.proto is not None:
+            name = channel.proto.DESCRIPTOR.full_name
+            encoding, schema_encoding, data = ch.PROTOBUF, "protobuf", ch.proto_schema(channel.proto)
         else:
-            schema_key, encoding, name, data = (
-                ch.schema_name(message),
-                ch.JSON,
-                ch.schema_name(message),
-                ch.json_schema(message),
-            )
-        schema_id = self._schemas.get(schema_key)
+            assert channel.message is not None
+            name = ch.schema_name(channel.message)
+            encoding, schema_encoding, data = ch.JSON, "jsonschema", ch.json_schema(channel.message)
+        schema_id = self._schemas.get(name)
         if schema_id is None:
-            schema_encoding = "protobuf" if encoding == ch.PROTOBUF else "jsonschema"
             schema_id = self.guard(lambda: self._writer.register_schema(name, schema_encoding, data))
-            self._schemas[schema_key] = schema_id
+            self._schemas[name] = schema_id
         channel_id = self.guard(lambda: self._writer.register_channel(topic, encoding, schema_id))
         self._channels[topic] = channel_id
         return channel_id
 
-    def write(self, topic: str, message: msgspec.Struct, log_ns: int) -> None:
-        """log_ns: when the console received it; publish time: the message's source stamp."""
+    def write(self, topic: str, message: msgspec.Struct | ProtoMessage, log_ns: int, publish_ns: int = 0) -> None:
+        """log_ns: when the console received it; publish time: the source stamp in the message's
+        header (`publish_ns` for protobuf messages, which have none of ours)."""
         header = getattr(message, "header", None)
-        publish_ns = header.stamp_ns if isinstance(header, m.Header) else log_ns
-        data = ch.encode_image(message) if isinstance(message, m.CameraFrame) else ch.encode_json(message)
+        publish_ns = header.stamp_ns if isinstance(header, m.Header) else (publish_ns or log_ns)
+        if isinstance(message, ProtoMessage):
+            data = message.SerializeToString()
+        elif isinstance(message, m.CameraFrame):
+            data = ch.encode_image(message)
+        else:
+            data = ch.encode_json(message)
         channel_id = self._channel_id(topic)
         sequence = self._sequence.get(channel_id, 0)
         self._sequence[channel_id] = sequence + 1

@@ -292,6 +292,10 @@ class Recorder:
         try:
             self._report_drops(episode, topic)
             episode.file.write(topic, message, log_ns)
+            transforms = ch.transforms_of(message)
+            if transforms is not None:
+                stamp = message.header.stamp_ns  # type: ignore[attr-defined]  states and env states have one
+                episode.file.write(ch.TF.key(), transforms, log_ns, stamp)
         except RecordingError as error:
             self._fail(str(error))
 

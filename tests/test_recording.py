@@ -10,6 +10,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from mcap.reader import make_reader
 
 from datastore import channels as ch
@@ -96,6 +97,18 @@ def test_an_episode_has_every_channel_its_metadata_and_masks_aligned_with_comman
     assert "/robot/env/camera/top" in cameras and any(topic.startswith("/robot/A/camera/") for topic in cameras)
     image = ch.decode_image(topics["/robot/env/camera/top"][0][2])
     assert image.format == "jpeg" and image.data[:2] == b"\xff\xd8"
+    # Foxglove's 3D panel: robot bases and the board as frame transforms, stamped as their states.
+    first_state = json.loads(topics[ch.STATE.key("A")][0][2])
+    children: dict[str, FrameTransforms] = {}
+    for _, publish_ns, data in topics[ch.TF.key()]:
+        transforms = FrameTransforms()
+        transforms.ParseFromString(data)
+        for transform in transforms.transforms:
+            children.setdefault(transform.child_frame_id, transforms)
+            if transform.child_frame_id == "A/base" and publish_ns == first_state["header"]["stamp_ns"]:
+                assert transform.translation.x == first_state["position"][0]
+                assert transform.translation.y == first_state["position"][1]
+    assert set(children) == {"A/base", "B/base", "board"}
     kinds = [json.loads(data)["kind"] for _, _, data in topics[ch.EVENTS.key()]]
     assert "episode_started" in kinds
 
