@@ -61,6 +61,8 @@ def run() -> dict[str, float]:
             operator.wait_console()
             assert operator.call("take_control", robot="A", operator="Bench").ok
             assert operator.call("select_source", source="bus:bench").ok
+            # An operator collecting: every stream is recorded into an episode meanwhile.
+            assert wait_until(lambda: operator.call("episode_start", stage="stage1").ok, 20.0, 0.2)
             assert backend.process is not None
             with sync_playwright() as p:
                 browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
@@ -74,11 +76,15 @@ def run() -> dict[str, float]:
                     results[size] = _measure(robots, operator, page, backend.process.pid, console.process.pid)
                     page.close()
                 browser.close()
+            assert operator.call("episode_stop", outcome="success").ok
         finally:
             robots.close()
     result = results[f"{VIEWPORT['width']}x{VIEWPORT['height']}"]
     ratio = result["latency_ms"] * 1e3 / statistics.median(ping)
-    print("\nConsole (one browser connected, robot A driven by a bus device at 50 Hz, both robots at 50 Hz)")
+    print(
+        "\nConsole (one browser connected, robot A driven by a bus device at 50 Hz, both robots at 50 Hz,"
+        " an episode recording every stream)"
+    )
     print(f"  raw zenoh ping-pong, 200 B, two processes       {statistics.median(ping):8.0f} us")
     print(
         f"  device -> console -> robot executed, median     {result['latency_ms']:8.1f} ms  "
