@@ -1,0 +1,89 @@
+"""Inference off the control loop: the loop submits its newest observation and collects finished
+chunks; it never waits for a forward pass. A one-slot mailbox: if the model is still busy when
+a newer observation comes, the older waiting one is replaced (only the newest is worth
+answering). Latency and failures are counted, never raised into the loop."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .interface import Observation, Policy, check_chunk
+
+log = logging.getLogger("sai.policy")
+
+
+@dataclass(frozen=True)
+class Prediction:
+    tick: int  # the observation's tick: row 0 of `chunk` is for it
+    chunk: np.ndarray
+    latency_s: float
+    stamp_ns: int  # source stamp of the observation answered, when the caller gave one
+
+
+class AsyncPolicyRunner:
+    def __init__(self, policy: Policy) -> None:
+        self.policy = policy
+        self._lock = threading.Condition()
+        self._pending: tuple[Observation, int] | None = None
+        self._done: deque[Prediction] = deque()
+        self._stop = False
+        self.latencies_s: deque[float] = deque(maxlen=1000)
+        self.replaced = 0  # observations superseded before the model got to them
+        self.failures = 0
+        self.last_error = ""
+        self._thread = threading.Thread(target=self._run, name="policy-inference", daemon=True)
+        self._thread.start()
+
+    def submit(self, observation: Observation, stamp_ns: int = 0) -> None:
+        with self._lock:
+            if self._pending is not None:
+                self.replaced += 1
+            self._pending = (observation, stamp_ns)
+            self._lock.notify()
+
+    def poll(self) -> list[Prediction]:
+        with self._lock:
+            done = list(self._done)
+            self._done.clear()
+            return done
+
+    def discard(self) -> None:
+        """Drop the waiting observation and unread answers (control went to a person)."""
+        with self._lock:
+            self._pending = None
+            self._done.clear()
+
+    def close(self) -> None:
+        with self._lock:
+            self._stop = True
+            self._lock.notify()
+        self._thread.join(timeout=10.0)
+
+    def _run(self) -> None:
+        while True:
+            with self._lock:
+                while self._pending is None and not self._stop:
+                    self._lock.wait()
+                if self._stop:
+                    return
+                assert self._pending is not None
+                observation, stamp_ns = self._pending
+                self._pending = None
+            started = time.perf_counter()
+            try:
+                chunk = check_chunk(self.policy.predict(observation), self.policy.chunk)
+            except Exception as error:
+                self.failures += 1
+                self.last_error = f"{type(error).__name__}: {error}"
+                log.exception("policy inference failed")
+                continue
+            latency = time.perf_counter() - started
+            self.latencies_s.append(latency)
+            with self._lock:
+                self._done.append(Prediction(observation.tick, chunk, latency, stamp_ns))

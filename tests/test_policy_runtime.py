@@ -1,0 +1,124 @@
+"""The policy runtime: ensembling against hand-computed values, chunk execution, the live history
+matching the training reader, and a slow model that never stalls a 50 Hz loop."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datastore.reader import DatasetReader, ReaderConfig
+from datastore.recorder import EpisodeMeta, Recorder
+from policies.async_runner import AsyncPolicyRunner
+from policies.executors import ChunkExecutor, TemporalEnsembler
+from policies.history import HistoryBuffer
+from policies.interface import Observation
+from tests.test_reader import record_robot
+
+
+def chunk_of(*values: float) -> np.ndarray:
+    return np.repeat(np.array(values, dtype=float)[:, None], 17, axis=1)
+
+
+def test_temporal_ensembling_weights_the_oldest_prediction_first() -> None:
+    ens = TemporalEnsembler(chunk=3, alpha=0.5)
+    assert ens.action(0) is None  # nothing predicted: the caller holds
+    ens.add(0, chunk_of(1, 2, 3))
+    ens.add(1, chunk_of(10, 20, 30))
+    ens.add(2, chunk_of(100, 200, 300))
+    w0, w1, w2 = 1.0, math.exp(-0.5), math.exp(-1.0)  # i = 0 is the oldest chunk
+    action = ens.action(2)
+    assert action is not None
+    assert action[0] == pytest.approx((3 * w0 + 20 * w1 + 100 * w2) / (w0 + w1 + w2))
+    assert np.allclose(action, action[0])  # every dim alike here
+    # Tick 3: the chunk from tick 0 has ended; the one from tick 1 is now the oldest.
+    action = ens.action(3)
+    assert action is not None and action[0] == pytest.approx((30 * w0 + 200 * w1) / (w0 + w1))
+    ens.add(1, chunk_of(-1, -1, -1))  # not newer than what it has: ignored
+    action = ens.action(3)
+    assert action is not None and action[0] == pytest.approx((30 * w0 + 200 * w1) / (w0 + w1))
+    ens.reset()  # control came back from a person: nothing from before may run
+    assert ens.action(3) is None
+
+
+def test_plain_chunk_execution_plays_a_chunk_then_switches() -> None:
+    ex = ChunkExecutor(chunk=4, steps=2)
+    ex.add(0, chunk_of(0, 1, 2, 3))
+    ex.add(1, chunk_of(10, 11, 12, 13))
+    played = [ex.action(t) for t in range(6)]
+    assert [a[0] if a is not None else None for a in played] == [0, 1, 11, 12, 13, None]
+    ex.reset()
+    assert ex.action(2) is None
+
+
+def test_the_live_history_is_what_the_training_reader_reads(tmp_path: Path) -> None:
+    recorder = Recorder(tmp_path)
+    try:
+        recorder.start_episode(EpisodeMeta(stage="stage1", task="painting", teleoperated="A"))
+        record_robot(recorder, "A", 40, {i: [True] * 17 for i in range(40)})
+        recorder.stop_episode("success")
+    finally:
+        recorder.close()
+    reader = DatasetReader(tmp_path, ReaderConfig(chunk=4))
+    live = HistoryBuffer(history=30, frames=12)
+    for tick in range(40):
+        live.push(
+            tick, np.full(17, float(tick)), np.full(17, 10.0 + tick), np.full(17, 0.01 * tick), np.full(12, 20.0 + tick)
+        )
+        sample = reader.sample(tick)
+        obs = live.observation()
+        assert obs.tick == tick == int(sample["tick"])
+        np.testing.assert_allclose(obs.state, sample["state"], rtol=1e-6)
+        np.testing.assert_allclose(obs.torques, sample["torques"], rtol=1e-6)
+        np.testing.assert_allclose(obs.prev_actions, sample["prev_actions"], rtol=1e-6, atol=1e-7)
+        assert (obs.valid == sample["history_valid"]).all()
+
+
+class SlowModel:
+    """Takes 150 ms per chunk (an image model on these CPUs) and answers chunk[j] = tick + j,
+    so the right action for tick t is exactly t however late the answer comes."""
+
+    chunk = 20
+
+    def reset(self) -> None:
+        pass
+
+    def predict(self, observation: Observation) -> np.ndarray:
+        time.sleep(0.15)
+        return chunk_of(*[observation.tick + j for j in range(self.chunk)])
+
+
+def test_a_slow_model_never_stalls_the_50_hz_loop_and_late_chunks_line_up() -> None:
+    runner = AsyncPolicyRunner(SlowModel())
+    ens = TemporalEnsembler(chunk=SlowModel.chunk)
+    history = HistoryBuffer()
+    work_s: list[float] = []
+    actions: dict[int, np.ndarray] = {}
+    period = 0.02
+    next_tick = time.monotonic()
+    try:
+        for tick in range(100):  # 2 s
+            started = time.perf_counter()
+            history.push(tick, np.zeros(17), np.zeros(17), np.zeros(17))
+            runner.submit(history.observation())
+            for prediction in runner.poll():
+                ens.add(prediction.tick, prediction.chunk)
+            action = ens.action(tick)
+            if action is not None:
+                actions[tick] = action
+            work_s.append(time.perf_counter() - started)
+            next_tick += period
+            time.sleep(max(0.0, next_tick - time.monotonic()))
+    finally:
+        runner.close()
+    print(f"loop work per tick: max {max(work_s) * 1e3:.2f} ms; {runner.replaced} observations superseded")
+    assert max(work_s) < 0.01, "the loop waited for the model"
+    assert runner.replaced > 50, "the model is slower than the loop: older observations are skipped"
+    first = min(actions)
+    assert first >= 7  # nothing before the first answer (150 ms = 7.5 ticks)
+    assert all(tick in actions for tick in range(first, 100)), "once answered, every tick has an action"
+    for tick, action in actions.items():
+        assert action[0] == pytest.approx(tick), f"tick {tick} got the action for {action[0]}"
