@@ -13,6 +13,7 @@ import tyro
 
 from datastore.cli import DataConfig, run_data
 from datastore.mcap_file import RecordingError
+from policies.train_config import TrainConfig
 from server.console.config import ConsoleConfig, DemoConfig
 from server.router import RouterConfig, run_router
 from server.sim.config import ExportSceneConfig, SimConfig
@@ -73,6 +74,16 @@ def run_demo(config: DemoConfig) -> None:
             child.kill()
 
 
+def run_train(config: TrainConfig) -> None:
+    from policies.training import train
+
+    result = train(config)
+    print(
+        f"train: {result.samples} samples, final loss {sum(result.losses[-20:]) / max(len(result.losses[-20:]), 1):.4f}"
+    )
+    print(f"train: wrote {result.path}")
+
+
 def run_export_scene(config: ExportSceneConfig) -> None:
     from server.sim.export import export_scene
 
@@ -86,6 +97,7 @@ COMMANDS: dict[str, tuple[type, Callable[[Any], object], str]] = {
     "router": (RouterConfig, run_router, "run a Zenoh router session for multi-machine setups"),
     "export-scene": (ExportSceneConfig, run_export_scene, "write a built-in scene as MJCF + 17-dim mapping JSON"),
     "data": (DataConfig, run_data, "list, inspect, check and recover recorded episodes"),
+    "train": (TrainConfig, run_train, "behaviour cloning for one robot from chosen stages of a dataset"),
 }
 
 

@@ -1,0 +1,45 @@
+"""`sai-console train` options (no torch import here: the CLI loads this on every start)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .act import ActConfig
+
+
+@dataclass
+class TrainConfig:
+    dataset: Path
+    """Dataset directory recorded by the console."""
+    out: Path
+    """Checkpoint file to write."""
+    robot: str = "A"
+    stages: tuple[str, ...] = ("stage1",)
+    tasks: tuple[str, ...] = ()
+    outcomes: tuple[str, ...] = ()
+    preset: str = "cpu"
+    """Model size: cpu (default) or paper (d 512, 4/1 layers, 8 heads)."""
+    chunk: int = 100
+    cameras: tuple[str, ...] = ()
+    """Camera names to learn from (e.g. top wrist_left wrist_right); none: state only."""
+    steps: int = 2000
+    batch: int = 32
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    intervention_weight: float = 5.0
+    seed: int = 0
+    d_model: int | None = None
+    """Transformer width; default: the preset's."""
+    use_cvae: bool = True
+    """Train with ACT's CVAE latent (zero at inference)."""
+
+    def model_config(self) -> ActConfig:
+        from .act import ActConfig  # torch loads only when training starts
+
+        overrides: dict[str, object] = {"chunk": self.chunk, "cameras": self.cameras, "use_cvae": self.use_cvae}
+        if self.d_model is not None:
+            overrides["d_model"] = self.d_model
+        return ActConfig.preset(self.preset, **overrides)

@@ -1,0 +1,130 @@
+"""Behaviour cloning for one robot from chosen stages of a dataset (SAI eq. 3): pi_A(1) from
+stage 1, pi_B(2) from stage 2, pi_A(3) from stage 1 + stage 3. Intervention samples are
+up-weighted, and each sample's K x 17 loss mask decides which dims are supervised (masked dims
+get no gradient). The checkpoint carries the model config, the normalization (as model buffers),
+the training config, and a manifest of the episodes it learned from (with their hashes)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+from datastore.reader import DatasetReader, ReaderConfig
+
+from .act import ActConfig, ActPolicyModel, masked_l1
+from .train_config import TrainConfig
+
+log = logging.getLogger("sai.train")
+CHECKPOINT_KIND = "sai-act"
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    path: Path
+    losses: list[float]
+    samples: int
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _stack(reader: DatasetReader) -> dict[str, torch.Tensor]:
+    samples = [reader.sample(i) for i in range(len(reader))]
+    keys = [k for k in samples[0] if k != "robot"]
+    return {k: torch.from_numpy(np.stack([np.asarray(s[k]) for s in samples])) for k in keys}
+
+
+def train(config: TrainConfig, progress: bool = True) -> TrainResult:
+    torch.manual_seed(config.seed)
+    model_config = config.model_config()
+    reader = DatasetReader(
+        config.dataset,
+        ReaderConfig(
+            history_frames=model_config.history_frames,
+            chunk=config.chunk,
+            intervention_weight=config.intervention_weight,
+            stages=config.stages,
+            robots=(config.robot,),
+            tasks=config.tasks,
+            outcomes=config.outcomes,
+            cameras=config.cameras,
+        ),
+    )
+    if len(reader) == 0:
+        raise ValueError(
+            f"no supervised samples of robot {config.robot} in stages {', '.join(config.stages)} of {config.dataset}"
+        )
+    data = _stack(reader)
+    model = ActPolicyModel(model_config)
+    supervised = data["loss_mask"].any(-1)  # (N, K): rows with a label
+    model.fit_normalization(data["state"], data["torques"], data["target"][supervised])
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    generator = torch.Generator().manual_seed(config.seed)
+    losses: list[float] = []
+    model.train()
+    columns = (
+        TextColumn("training"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} loss {task.fields[loss]}"),
+    )
+    with Progress(*columns, TimeRemainingColumn(), disable=not progress) as bar:
+        task = bar.add_task("train", total=config.steps, loss="-")
+        for step in range(config.steps):
+            pick = torch.randint(0, len(reader), (min(config.batch, len(reader)),), generator=generator)
+            batch = {key: value[pick] for key, value in data.items()}
+            prediction, kl = model(batch)
+            target = model.norm_action(batch["target"])
+            loss = masked_l1(prediction, target, batch["loss_mask"], batch["weight"])
+            total = loss + model_config.kl_weight * kl if model_config.use_cvae else loss
+            optimizer.zero_grad()
+            total.backward()
+            optimizer.step()
+            losses.append(float(loss.detach()))
+            if step % 10 == 0 or step == config.steps - 1:
+                bar.update(task, completed=step + 1, loss=f"{np.mean(losses[-10:]):.4f}")
+    manifest = [
+        {"index": info.index, "path": str(info.path), "stage": info.stage, "sha256": file_sha256(info.path)}
+        for info in reader.episodes
+    ]
+    config.out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(
+        {
+            "kind": CHECKPOINT_KIND,
+            "model": asdict(model_config),
+            "state_dict": model.state_dict(),
+            "train": json.loads(json.dumps(asdict(config), default=str)),
+            "robot": config.robot,
+            "manifest": manifest,
+            "created_ns": time.time_ns(),
+        },
+        config.out,
+    )
+    log.info("wrote %s (%d samples from %d episodes)", config.out, len(reader), len(manifest))
+    return TrainResult(config.out, losses, len(reader))
+
+
+def load_model(path: Path) -> tuple[ActPolicyModel, dict]:
+    """A trained model (eval mode) and its checkpoint record. Raises ValueError on a wrong file."""
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    record = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(record, dict) or record.get("kind") != CHECKPOINT_KIND:
+        raise ValueError(f"{path} is not an SAI policy checkpoint")
+    model_config = ActConfig(**{**record["model"], "cameras": tuple(record["model"]["cameras"])})
+    model = ActPolicyModel(model_config)
+    model.load_state_dict(record["state_dict"])
+    model.eval()
+    return model, record

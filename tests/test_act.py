@@ -1,0 +1,117 @@
+"""The ACT-style policy: masks and weights in the loss, and overfitting a tiny recorded dataset."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from datastore.reader import DatasetReader, ReaderConfig
+from datastore.recorder import EpisodeMeta, Recorder
+from policies.act import ActConfig, ActPolicyModel, masked_l1
+from policies.act_policy import ActPolicy
+from policies.history import HistoryBuffer
+from policies.training import TrainConfig, load_model, train
+from server.protocol.layout import BASE
+from tests.support import read_log, spawn_cli
+from tests.test_reader import record_robot
+
+K = 10
+
+
+def fake_batch(b: int, f: int = 12, k: int = K) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    return {
+        "state": torch.randn(b, f, 34, generator=g),
+        "torques": torch.randn(b, f, 12, generator=g),
+        "prev_actions": torch.randn(b, f, 17, generator=g),
+        "history_valid": torch.ones(b, f, dtype=torch.bool),
+        "target": torch.randn(b, k, 17, generator=g),
+        "loss_mask": torch.ones(b, k, 17, dtype=torch.bool),
+        "weight": torch.ones(b),
+    }
+
+
+def test_masked_dims_get_exactly_zero_gradient() -> None:
+    model = ActPolicyModel(ActConfig(chunk=K, use_cvae=False))
+    batch = fake_batch(4)
+    batch["loss_mask"][:, :, list(BASE)] = False  # the operator corrected only the arms
+    prediction, _ = model(batch)
+    prediction.retain_grad()
+    masked_l1(prediction, batch["target"], batch["loss_mask"], batch["weight"]).backward()
+    assert prediction.grad is not None
+    assert (prediction.grad[:, :, list(BASE)] == 0).all(), "a masked dim got gradient"
+    assert (prediction.grad[:, :, 3:] != 0).all()
+
+
+def test_intervention_weights_scale_each_samples_share_of_the_loss() -> None:
+    prediction = torch.zeros(2, 1, 17)
+    target = torch.zeros(2, 1, 17)
+    target[0] = 1.0  # sample 0 is off by 1 on every dim, sample 1 is exact
+    mask = torch.ones(2, 1, 17, dtype=torch.bool)
+    assert float(masked_l1(prediction, target, mask, torch.tensor([1.0, 1.0]))) == pytest.approx(0.5)
+    assert float(masked_l1(prediction, target, mask, torch.tensor([3.0, 1.0]))) == pytest.approx(0.75)
+    mask[0, 0, :9] = False  # 8 of sample 0's dims supervised, all 17 of sample 1's
+    assert float(masked_l1(prediction, target, mask, torch.tensor([3.0, 1.0]))) == pytest.approx(24 / (24 + 17))
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("tiny")
+    recorder = Recorder(root)
+    try:
+        for _ in range(2):
+            recorder.start_episode(EpisodeMeta(stage="stage1", task="painting", teleoperated="A", operator="Ada"))
+            record_robot(recorder, "A", 50, {i: [True] * 17 for i in range(50)})  # actions 0 .. 0.49
+            recorder.stop_episode("success")
+    finally:
+        recorder.close()
+    return root
+
+
+def test_a_small_act_model_overfits_a_tiny_recorded_dataset(tiny_dataset: Path, tmp_path: Path) -> None:
+    started = time.perf_counter()
+    result = train(
+        TrainConfig(dataset=tiny_dataset, out=tmp_path / "a1.pt", robot="A", chunk=K, steps=300, lr=1e-3),
+        progress=False,
+    )
+    print(f"trained {result.samples} samples in {time.perf_counter() - started:.1f} s")
+    first, last = np.mean(result.losses[:10]), np.mean(result.losses[-10:])
+    assert last < 0.15 * first, f"loss only fell from {first:.3f} to {last:.3f}"
+    model, record = load_model(result.path)
+    assert record["robot"] == "A" and len(record["manifest"]) == 2
+    assert all(len(entry["sha256"]) == 64 for entry in record["manifest"])
+    reader = DatasetReader(tiny_dataset, ReaderConfig(chunk=K))
+    sample = reader.sample(25)
+    batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in sample.items() if k != "robot"}
+    predicted = model.predict_actions(batch)[0].numpy()
+    error = np.abs(predicted - sample["target"])[sample["loss_mask"]].mean()
+    assert error < 0.03, f"predicted actions are off by {error:.3f} (targets span 0 .. 0.49)"
+
+    # Behind the Policy interface, fed by the live history, the checkpoint predicts the same.
+    live = HistoryBuffer()
+    for tick in range(26):
+        live.push(
+            tick, np.full(17, float(tick)), np.full(17, 10.0 + tick), np.full(17, 0.01 * tick), np.full(12, 20.0 + tick)
+        )
+    policy = ActPolicy(result.path)
+    assert len(policy.sha256) == 64
+    np.testing.assert_allclose(policy.predict(live.observation()), predicted, atol=1e-5)
+
+
+def test_sai_console_train_writes_a_checkpoint_and_refuses_an_empty_selection(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "cli.pt"
+    log_path = str(tmp_path / "train.log")
+    args = ["train", "--dataset", str(tiny_dataset), "--out", str(out), "--chunk", "10", "--steps", "20"]
+    assert spawn_cli(args, log_path).wait(timeout=300) == 0, read_log(log_path)
+    assert "train: wrote" in read_log(log_path) and out.is_file()
+    assert load_model(out)[1]["train"]["steps"] == 20
+    refused = spawn_cli([*args, "--stages", "stage3"], log_path)
+    assert refused.wait(timeout=300) != 0
+    assert "no supervised samples of robot A in stages stage3" in read_log(log_path)
+    assert "Traceback" not in read_log(log_path)
