@@ -59,6 +59,7 @@ EXECUTED = Channel("/robot/{robot}/executed", m.ExecutedCommand)  # what the rob
 COMMAND = Channel("/robot/{robot}/command", m.RobotCommand)  # what the console sent it
 TELEOP = Channel("/robot/{robot}/teleop", m.TeleopCommand)  # operator input: within bounds, before the step clamp
 MASK = Channel("/robot/{robot}/mask", m.InterventionMask)  # per control tick
+POLICY = Channel("/robot/{robot}/policy", m.PolicyProposal)  # a deployed policy node's proposals
 CAMERA = Channel("/robot/{robot}/camera/{camera}", None, CompressedImage)  # robot "env": shared cameras
 TF = Channel("/tf", None, FrameTransforms)  # world -> "{robot}/base", world -> "board"
 ENV_STATE = Channel("/env/state", m.EnvState)
@@ -73,6 +74,7 @@ CHANNELS = (
     COMMAND,
     TELEOP,
     MASK,
+    POLICY,
     CAMERA,
     TF,
     ENV_STATE,

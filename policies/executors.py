@@ -17,7 +17,7 @@ from collections import deque
 
 import numpy as np
 
-DEFAULT_ALPHA = 0.01
+DEFAULT_ALPHA = 0.01  # temporal ensembling (ACT, the SAI paper)
 
 
 class TemporalEnsembler:

@@ -13,6 +13,7 @@ import tyro
 
 from datastore.cli import DataConfig, run_data
 from datastore.mcap_file import RecordingError
+from policies.node_config import PolicyNodeConfig
 from policies.train_config import TrainConfig
 from server.console.config import ConsoleConfig, DemoConfig
 from server.router import RouterConfig, run_router
@@ -84,6 +85,12 @@ def run_train(config: TrainConfig) -> None:
     print(f"train: wrote {result.path}")
 
 
+def run_policy(config: PolicyNodeConfig) -> None:
+    from policies.node import run_policy_node
+
+    run_policy_node(config)
+
+
 def run_export_scene(config: ExportSceneConfig) -> None:
     from server.sim.export import export_scene
 
@@ -98,6 +105,7 @@ COMMANDS: dict[str, tuple[type, Callable[[Any], object], str]] = {
     "export-scene": (ExportSceneConfig, run_export_scene, "write a built-in scene as MJCF + 17-dim mapping JSON"),
     "data": (DataConfig, run_data, "list, inspect, check and recover recorded episodes"),
     "train": (TrainConfig, run_train, "behaviour cloning for one robot from chosen stages of a dataset"),
+    "policy": (PolicyNodeConfig, run_policy, "run a trained policy for one robot on the bus (the console deploys it)"),
 }
 
 

@@ -219,3 +219,52 @@ def test_a_new_holder_starts_on_the_browser_source() -> None:
     core.release("alice")
     core.take_control("bob", "A", "Bob")
     assert core.source == "browser", "Alice's device must not drive Bob's robot"
+
+
+def test_a_deployed_policy_drives_its_robot_through_the_limits_and_stops_when_silent() -> None:
+    core, clock = ready_core()
+    core.run_policy("alice", "B", "pi_b")
+    start = core.tick()["B"]  # from the measured pose, base still: no jump
+    expected = np.full(ACTION_DIM, 0.1)
+    expected[list(BASE)] = 0.0
+    np.testing.assert_allclose(start, expected)
+    proposal = expected.copy()
+    proposal[0] = 0.3  # a base step well past the per-tick clamp
+    proposal[LEFT_ARM[0]] = 0.12
+    assert not core.offer_policy_action("someone_else", "B", proposal), "only the deployed node counts"
+    assert core.offer_policy_action("pi_b", "B", proposal)
+    ticked = core.tick_detailed()["B"]
+    assert ticked.action[0] == pytest.approx(0.05) and ticked.action[LEFT_ARM[0]] == pytest.approx(0.12)
+    assert not ticked.human_dims.any() and ticked.operator is None
+    clock.now += 0.25  # the node falls silent: the base ramps down, the arms stay
+    assert core.tick()["B"][0] == pytest.approx(0.0)
+    assert "A" not in core.tick(), "robot A is nobody's"
+
+
+def test_policies_yield_to_people_and_to_the_estop() -> None:
+    core, _ = ready_core()
+    core.take_control("alice", "A", "Alice")
+    with pytest.raises(ControlError) as refused:
+        core.run_policy("bob", "A", "pi_a")
+    assert refused.value.code == "held"
+    core.run_policy("bob", "B", "pi_b")
+    core.take_control("alice", "B", "Alice")  # the person takes B: the policy run ends
+    assert core.policies == {}
+    kinds = [e.kind for e in core.drain_events()]
+    assert kinds == ["control_taken", "policy_started", "policy_stopped", "control_taken"]
+    core.release("alice")
+    core.run_policy("bob", "B", "pi_b")
+    core.tick()
+    core.estop_all("bob")
+    stop = core.tick()
+    assert stop["B"][list(BASE)].tolist() == [0.0, 0.0, 0.0]  # (and A's last command is stopped too)
+    assert core.tick() == {}, "latched: nothing runs until reset"
+    core.reset_estop("bob")
+    assert "B" in core.tick(), "the deployment resumes from the measured pose after a reset"
+    with pytest.raises(ControlError) as refused:
+        core.stop_policy("bob", "A")
+    assert refused.value.code == "no_policy"
+    token_core, _ = ready_core(token="s3cret")
+    with pytest.raises(ControlError) as refused:
+        token_core.run_policy("alice", "B", "pi_b")
+    assert refused.value.code == "bad_token"

@@ -87,6 +87,7 @@ class ConsoleCore:
         self.browser = BrowserInput()
         self.replays: dict[str, ReplayInput] = {}
         self.last_command: dict[str, np.ndarray] = {}
+        self.policies: dict[str, BusDeviceInput] = {}  # robot -> the policy node deployed on it
         self._pending_stop: set[str] = set()
         self._events: list[CoreEvent] = []
 
@@ -118,6 +119,8 @@ class ConsoleCore:
             self.measured.pop(robot, None)
             if self.holder is not None and self.holder.robot == robot:
                 self._release("robot_offline")
+            if robot in self.policies:
+                self._end_policy(robot, "robot_offline")
 
     def ready_robots(self) -> list[str]:
         """Robots that can be taken: on the bus (liveliness) with a state received."""
@@ -146,6 +149,8 @@ class ConsoleCore:
             current = self.holder
             if current is not None and current.client != client and not force:
                 raise ControlError("held", f"robot {current.robot} is held by {current.operator}; force to take over")
+            if robot in self.policies:
+                self._end_policy(robot, "operator_took_control")
             if current is not None:
                 self._stop_robot(current.robot)
                 if current.client != client:
@@ -165,12 +170,13 @@ class ConsoleCore:
             self._emit("control_taken", robot=robot, operator=self.holder.operator, client=client, source=self.source)
             return self.holder
 
-    def _start_from_measured(self, robot: str) -> None:
+    def _start_from_measured(self, robot: str, browser: bool = True) -> None:
         """Commands resume from the robot's measured pose with the base still: no jump."""
         start = self.measured[robot].copy()
         start[list(BASE)] = 0.0
         self.last_command[robot] = start
-        self.browser.reset_to(start)
+        if browser:
+            self.browser.reset_to(start)
 
     def release(self, client: str) -> None:
         with self._lock:
@@ -197,6 +203,48 @@ class ConsoleCore:
         if robot in self.last_command:
             self._pending_stop.add(robot)
 
+    # ------------------------------------------------------------------ policies
+    def run_policy(self, client: str, robot: str, policy: str, token: str = "") -> None:
+        """Deploy a policy node on a robot nobody holds: the console then commands the robot
+        with the node's proposals, through the same limits; silence for 200 ms stops it."""
+        with self._lock:
+            if client not in self.clients:
+                raise ControlError("unknown_client", f"client {client!r} is not connected")
+            if robot not in self.robots:
+                raise ControlError("unknown_robot", f"no robot {robot!r}; robots: {', '.join(self.robots)}")
+            if not policy.strip():
+                raise ControlError("unknown_source", "name the policy node to run")
+            if self.token is not None and not secrets.compare_digest(token.encode(), self.token.encode()):
+                raise ControlError("bad_token", "this console needs an operator token to deploy a policy")
+            if robot not in self.online or robot not in self.measured:
+                raise ControlError("robot_offline", f"robot {robot} is not on the bus")
+            if self.holder is not None and self.holder.robot == robot:
+                raise ControlError("held", f"robot {robot} is held by {self.holder.operator}")
+            self.policies[robot] = BusDeviceInput(policy.strip())
+            self._start_from_measured(robot, browser=False)
+            self._pending_stop.discard(robot)
+            self._emit("policy_started", robot=robot, policy=policy.strip(), client=client)
+
+    def stop_policy(self, client: str, robot: str) -> None:
+        with self._lock:
+            if robot not in self.policies:
+                raise ControlError("no_policy", f"no policy runs on robot {robot}")
+            self._end_policy(robot, "stopped")
+
+    def _end_policy(self, robot: str, reason: str) -> None:
+        policy = self.policies.pop(robot)
+        self._stop_robot(robot)
+        self._emit("policy_stopped", robot=robot, policy=policy.device, reason=reason)
+
+    def offer_policy_action(self, policy: str, robot: str, action: np.ndarray) -> bool:
+        """A policy node's proposal; used (True) only while that node is deployed on that robot."""
+        with self._lock:
+            entry = self.policies.get(robot)
+            if entry is None or entry.device != policy:
+                return False
+            entry.offer(action, self.clock())
+            return True
+
     # ------------------------------------------------------------------ e-stop
     def estop_all(self, client: str, reason: str = "operator") -> None:
         with self._lock:
@@ -214,6 +262,9 @@ class ConsoleCore:
             self.estop = False
             if self.holder is not None and self.holder.robot in self.measured:
                 self._start_from_measured(self.holder.robot)
+            for robot in self.policies:
+                if robot in self.measured:
+                    self._start_from_measured(robot, browser=False)
             self._emit("estop_reset", client=client)
 
     # ------------------------------------------------------------------ sources
@@ -275,8 +326,16 @@ class ConsoleCore:
                 self.last_command[robot] = action
                 out[robot] = TickedCommand(action, None, NO_HUMAN_DIMS)
             self._pending_stop.clear()
+            if self.estop:
+                return out
+            for robot, policy in self.policies.items():
+                if robot not in out:
+                    previous = self.last_command[robot]
+                    action = self.limiter.apply(policy.desired(previous, now), previous)
+                    self.last_command[robot] = action
+                    out[robot] = TickedCommand(action, None, NO_HUMAN_DIMS)
             holder = self.holder
-            if holder is None or self.estop or holder.robot in out:
+            if holder is None or holder.robot in out:
                 return out
             previous = self.last_command[holder.robot]
             desired = self._input().desired(previous, now)

@@ -62,6 +62,7 @@ class ConsoleNode:
         self.bus.subscribe(t.ENV_STATE, self._on_env)
         self.bus.subscribe(t.EVENTS, self._on_event, key=t.EVENTS.wildcard())
         self.bus.subscribe(t.TELEOP, self._on_teleop, key=t.TELEOP.wildcard())
+        self.bus.subscribe(t.PROPOSAL, self._on_proposal, key=t.PROPOSAL.wildcard())
         self.bus.subscribe(t.CAMERA, self._on_frame, key=t.CAMERA.wildcard())
         self.bus.subscribe(t.STATUS, self._on_backend_status, backend=self.config.backend)
         self.api.start()
@@ -105,6 +106,12 @@ class ConsoleNode:
         device = key.split("/")[-2]
         self.core.offer_device_command(device, command.header.robot, np.array(command.action))
 
+    def _on_proposal(self, proposal: m.PolicyProposal, key: str) -> None:
+        self.monitor.seen(key, proposal.header.stamp_ns)
+        policy = key.split("/")[-2]
+        if self.core.offer_policy_action(policy, proposal.header.robot, np.array(proposal.action)):
+            self._record(ch.POLICY.key(proposal.header.robot), proposal)  # the deployed one's only
+
     def _on_frame(self, frame: m.CameraFrame, key: str) -> None:
         self.monitor.seen(key, frame.header.stamp_ns)
         self.frames[key] = frame
@@ -136,6 +143,7 @@ class ConsoleNode:
             episode=episode.index,
             episode_stage=episode.stage,
             recording_error=episode.error,
+            policies={robot: policy.device for robot, policy in core.policies.items()},
         )
 
     def _publish_commands(self, commands: dict[str, TickedCommand]) -> None:

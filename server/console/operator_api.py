@@ -48,6 +48,8 @@ class OperatorApi:
             "select_source": lambda r: self.core.select_source(r.client, r.source),
             "episode_start": lambda r: self.episodes.start(r.stage, r.seed, r.notes),
             "episode_stop": lambda r: self.episodes.stop(r.outcome, r.notes),
+            "run_policy": lambda r: self.core.run_policy(r.client, r.robot, r.source, r.token),
+            "stop_policy": lambda r: self.core.stop_policy(r.client, r.robot),
             "status": lambda r: None,
         }
         for action, handler in handlers.items():

@@ -290,6 +290,22 @@ class TeleopCommand(_Base):
         check_vector("action", self.action, ACTION_DIM, ACTION_LOW, ACTION_HIGH)
 
 
+class PolicyProposal(_Base):
+    """A policy node's action for its robot on one control tick. The console decides whether it
+    runs (only the console publishes commands); header.stamp_ns is the stamp of the robot state
+    the action answers, header.robot the robot."""
+
+    header: Header
+    action: list[float]
+    latency_ms: float = 0.0  # the forward pass that produced it (0 for an ensembled reuse)
+
+    def __post_init__(self) -> None:
+        _check_robot(self.header.robot, allow_env=False)
+        check_vector("action", self.action, ACTION_DIM, ACTION_LOW, ACTION_HIGH)
+        if not math.isfinite(self.latency_ms) or self.latency_ms < 0:
+            raise ValueError("invalid: latency_ms must be finite and >= 0")
+
+
 class InterventionMask(_Base):
     """Per control tick and robot: which of the 17 dims of the command the console sent came
     from a person (True) rather than from a policy or a hold (False). All True while an operator
@@ -322,6 +338,7 @@ class ConsoleStatus(_Base):
     episode: int = 0  # index of the episode being recorded, 0 when none
     episode_stage: str = ""  # its stage label
     recording_error: str = ""  # why the last episode stopped on its own or could not start
+    policies: dict[str, str] = {}  # robot -> the policy node driving it
 
 
 class OperatorRequest(_Base):

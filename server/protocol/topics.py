@@ -104,6 +104,13 @@ TELEOP = Topic(
     Delivery.RELIABLE,
     "a teleop device's 17-dim command, routed by the console to the held robot",
 )
+PROPOSAL = Topic(
+    "proposal",
+    f"{PREFIX}/policy/{{policy}}/proposal",
+    m.PolicyProposal,
+    Delivery.RELIABLE,
+    "a policy node's action for its robot, run by the console when it deploys that policy",
+)
 CONSOLE_STATUS = Topic(
     "console_status",
     f"{PREFIX}/console/{{console}}/status",
@@ -114,7 +121,7 @@ CONSOLE_STATUS = Topic(
 
 TOPICS: dict[str, Topic[msgspec.Struct]] = {
     t.name: t  # type: ignore[misc]
-    for t in (STATE, TORQUES, COMMAND, EXECUTED, CAMERA, ENV_STATE, EVENTS, STATUS, TELEOP, CONSOLE_STATUS)
+    for t in (STATE, TORQUES, COMMAND, EXECUTED, CAMERA, ENV_STATE, EVENTS, STATUS, TELEOP, PROPOSAL, CONSOLE_STATUS)
 }
 
 RESET = Query(
@@ -154,6 +161,8 @@ OPERATOR_ACTIONS = (
     "select_source",
     "episode_start",
     "episode_stop",
+    "run_policy",
+    "stop_policy",
     "status",
 )
 OPERATOR_API = {

@@ -1,0 +1,164 @@
+"""`sai-console policy`: one robot's policy on the bus.
+
+It subscribes to its own robot's state, torques and executed actions, and to the cameras the
+policy uses: the robot's own, or shared ones (robot "env"). It never subscribes to the partner's
+topics, nor to any other policy's. It also reads the console status, to learn when a person
+hands control back, and then resets its ensembler.
+
+Each of the robot's control ticks (its executed message) adds a history entry and submits an
+observation to asynchronous inference. The node then publishes the ensembled action for that
+tick as a PolicyProposal stamped with the answered state's stamp. The console decides whether
+the proposal runs.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import cv2
+import numpy as np
+
+from server.protocol import messages as m
+from server.protocol import topics as t
+from server.protocol.bus import Bus
+from server.protocol.layout import ACTION_HIGH, ACTION_LOW
+
+from .async_runner import AsyncPolicyRunner
+from .executors import DEFAULT_ALPHA, TemporalEnsembler
+from .history import HistoryBuffer
+from .interface import Policy
+from .node_config import PolicyNodeConfig
+
+log = logging.getLogger("sai.policy")
+
+
+class PolicyNode:
+    def __init__(
+        self,
+        policy: Policy,
+        robot: str,
+        bus: Bus,
+        name: str = "",
+        cameras: tuple[str, ...] = (),
+        console: str = "console",
+        alpha: float = DEFAULT_ALPHA,
+    ) -> None:
+        self.policy = policy
+        self.robot = robot
+        self.name = name or f"policy-{robot}"
+        self.bus = bus
+        self.cameras = cameras
+        self.console = console
+        self.history = HistoryBuffer()
+        self.ensembler = TemporalEnsembler(policy.chunk, alpha)
+        self.runner = AsyncPolicyRunner(policy)
+        self.received_keys: set[str] = set()  # every key this node was sent: the isolation proof
+        self._lock = threading.Lock()
+        self._state: m.RobotState | None = None
+        self._torques = np.zeros(12)
+        self._frames: dict[str, np.ndarray] = {}
+        self._tick = -1
+        self._held = False
+        self._proposals = bus.publisher(t.PROPOSAL, policy=self.name)
+        self.proposed = 0
+
+    def start(self) -> None:
+        robot = self.robot
+        self.bus.subscribe(t.STATE, self._on_state, robot=robot, expected_robot=robot)
+        self.bus.subscribe(t.TORQUES, self._on_torques, robot=robot, expected_robot=robot)
+        self.bus.subscribe(t.EXECUTED, self._on_executed, robot=robot, expected_robot=robot)
+        for camera in self.cameras:
+            owner = m.ENV_ID if camera == "top" else robot
+            self.bus.subscribe(t.CAMERA, self._on_frame, robot=owner, camera=camera)
+        self.bus.subscribe(t.CONSOLE_STATUS, self._on_console, console=self.console)
+        self.bus.declare_alive(t.Role.POLICY, self.name)
+
+    def _seen(self, key: str) -> None:
+        self.received_keys.add(key)
+
+    def _on_state(self, state: m.RobotState, key: str) -> None:
+        self._seen(key)
+        with self._lock:
+            self._state = state
+
+    def _on_torques(self, torques: m.ArmTorques, key: str) -> None:
+        self._seen(key)
+        with self._lock:
+            self._torques = np.array(torques.torques)
+
+    def _on_frame(self, frame: m.CameraFrame, key: str) -> None:
+        self._seen(key)
+        image = cv2.imdecode(np.frombuffer(frame.data, np.uint8), cv2.IMREAD_COLOR)
+        if image is not None:
+            with self._lock:
+                self._frames[frame.camera] = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+    def _on_console(self, status: m.ConsoleStatus, key: str) -> None:
+        self._seen(key)
+        held = status.held_robot == self.robot
+        if self._held and not held:  # a person handed control back: start afresh
+            self.ensembler.reset()
+            self.runner.discard()
+            self.policy.reset()
+        self._held = held
+
+    def _on_executed(self, executed: m.ExecutedCommand, key: str) -> None:
+        """One robot control tick: extend the history, ask the model, propose this tick's action."""
+        self._seen(key)
+        with self._lock:
+            state = self._state
+            torques = self._torques
+            frames = dict(self._frames)
+        if state is None or any(camera not in frames for camera in self.cameras):
+            return
+        self._tick += 1
+        self.history.push(
+            self._tick, np.array(state.position), np.array(state.velocity), np.array(executed.action), torques, frames
+        )
+        self.runner.submit(self.history.observation(), state.header.stamp_ns)
+        latency_ms = 0.0
+        for prediction in self.runner.poll():
+            self.ensembler.add(prediction.tick, prediction.chunk)
+            latency_ms = prediction.latency_s * 1e3
+        action = self.ensembler.action(self._tick)
+        if action is None:
+            return  # no answer covers this tick yet: propose nothing, the console holds the robot
+        header = m.Header(stamp_ns=state.header.stamp_ns, seq=self._proposals.seq.next(), robot=self.robot)
+        self._proposals.put(
+            m.PolicyProposal(
+                header=header, action=np.clip(action, ACTION_LOW, ACTION_HIGH).tolist(), latency_ms=latency_ms
+            )
+        )
+        self.proposed += 1
+
+    def close(self) -> None:
+        self.runner.close()
+
+
+def run_policy_node(config: PolicyNodeConfig) -> None:
+    from .act_policy import ActPolicy
+
+    policy = ActPolicy(config.checkpoint)
+    bus = Bus(config.bus)
+    node = PolicyNode(
+        policy, config.robot, bus, config.name, policy.cameras, console=config.console, alpha=config.alpha
+    )
+    node.start()
+    print(
+        f"policy: {node.name} drives robot {config.robot} from {config.checkpoint} (sha256 {policy.sha256[:12]})",
+        flush=True,
+    )
+    deadline = time.monotonic() + config.duration_s if config.duration_s > 0 else float("inf")
+    try:
+        while time.monotonic() < deadline:
+            time.sleep(0.5)
+            latencies = list(node.runner.latencies_s)
+            if latencies:
+                log.debug("median inference %.1f ms", 1e3 * float(np.median(latencies)))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.close()
+        bus.close()

@@ -1,0 +1,31 @@
+"""`sai-console policy` options (light: the CLI imports this on every start)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from server.protocol.bus import DEFAULT_ENDPOINT, BusConfig
+from server.protocol.layout import ROBOT_IDS
+
+from .executors import DEFAULT_ALPHA
+
+
+@dataclass
+class PolicyNodeConfig:
+    robot: str
+    """The robot this policy drives (A or B)."""
+    checkpoint: Path
+    """A checkpoint written by `sai-console train`."""
+    name: str = ""
+    """Policy name on the bus (sai/v1/policy/NAME/proposal); default policy-<robot>."""
+    alpha: float = DEFAULT_ALPHA
+    """Temporal-ensembling coefficient."""
+    console: str = "console"
+    duration_s: float = 0.0
+    """Stop after this long; 0 runs until interrupted."""
+    bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))
+
+    def __post_init__(self) -> None:
+        if self.robot not in ROBOT_IDS:
+            raise ValueError(f"unknown robot {self.robot!r}; robots: {', '.join(ROBOT_IDS)}")

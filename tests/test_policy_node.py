@@ -1,0 +1,154 @@
+"""A policy node on the bus: deployed by the console on robot A, it drives the simulated robot,
+and it is sent nothing of robot B."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+
+from datastore import channels as ch
+from datastore.layout import DatasetLayout
+from datastore.recorder import EpisodeMeta, Recorder
+from policies.interface import Observation
+from policies.node import PolicyNode
+from policies.training import TrainConfig, train
+from server.protocol import messages as m
+from server.protocol import topics as t
+from server.protocol.layout import BASE, LEFT_ARM
+from tests.support import (
+    OperatorClient,
+    RobotClient,
+    client_bus,
+    console_process,
+    read_log,
+    sim_process,
+    spawn_cli,
+    wait_until,
+)
+from tests.test_reader import record_robot
+
+WAIST = LEFT_ARM[0]
+TURN = 0.3  # rad
+
+
+class TurnLeftWaist:
+    """Holds the pose it first sees, with the left waist TURN further and the base still."""
+
+    chunk = 20
+
+    def __init__(self) -> None:
+        self.start: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.start = None
+
+    def predict(self, observation: Observation) -> np.ndarray:
+        if self.start is None:
+            self.start = observation.state[-1, :17].copy()
+        target = self.start.copy()
+        target[list(BASE)] = 0.0
+        target[WAIST] += TURN
+        return np.repeat(target[None], self.chunk, axis=0)
+
+
+def test_a_deployed_policy_node_drives_its_robot_and_hears_nothing_of_the_partner(tmp_path: Path) -> None:
+    with (
+        sim_process("--cameras.no-enabled", tmp_path=str(tmp_path)) as backend,
+        console_process(backend, tmp_path=str(tmp_path)) as console,
+    ):
+        robots = RobotClient(backend)
+        node_bus = client_bus(backend.endpoint)
+        node = PolicyNode(TurnLeftWaist(), "A", node_bus, name="turner")
+        try:
+            robots.wait_ready()
+            operator = OperatorClient(robots.bus, "script")
+            operator.wait_console()
+            node.start()
+            assert wait_until(lambda: node.proposed > 10, 20.0), "the node proposes nothing"
+            before_a = np.array(robots.rx.latest_state("A").position)  # type: ignore[union-attr]
+            before_b = np.array(robots.rx.latest_state("B").position)  # type: ignore[union-attr]
+            assert wait_until(lambda: operator.call("episode_start", stage="eval").ok, 20.0, 0.2)
+            reply = operator.call("run_policy", robot="A", source="turner")
+            assert reply.ok, reply.error
+            assert reply.status.policies == {"A": "turner"}
+
+            def waist_turned() -> bool:
+                state = robots.rx.latest_state("A")
+                return state is not None and state.position[WAIST] - before_a[WAIST] > 0.8 * TURN
+
+            assert wait_until(waist_turned, 10.0), "robot A did not follow its policy"
+            time.sleep(1.0)  # a second of the policy holding its target, recorded
+            after_b = np.array(robots.rx.latest_state("B").position)  # type: ignore[union-attr]
+            assert np.abs(after_b[3:] - before_b[3:]).max() < 0.02, "robot B moved"
+            assert operator.call("episode_stop", outcome="success").ok
+            # A person taking over ends the deployment; the robot is theirs.
+            assert operator.call("take_control", robot="A", operator="Ada").ok
+            assert operator.call("status").status.policies == {}
+            assert operator.call("release").ok
+        finally:
+            node.close()
+            node_bus.close()
+            robots.close()
+    assert node.received_keys, "the node heard nothing"
+    assert not [k for k in node.received_keys if "/robot/B/" in k or "/policy/" in k], node.received_keys
+    assert {t.STATE.key(robot="A"), t.EXECUTED.key(robot="A")} <= node.received_keys
+
+    episode = DatasetLayout(Path(console.dataset)).episode_files()[-1]
+    proposals, masks = [], []
+    with open(episode, "rb") as stream:
+        for _, channel, message in make_reader(stream).iter_messages():
+            if channel.topic == ch.POLICY.key("A"):
+                proposals.append(json.loads(message.data))
+            elif channel.topic == ch.MASK.key("A"):
+                masks.append(json.loads(message.data)["mask"])
+    assert len(proposals) > 20 and len(masks) > 20
+    assert not any(any(mask) for mask in masks), "nobody drove A by hand: its mask stays zero"
+
+
+def test_sai_console_policy_runs_a_trained_checkpoint_on_the_bus(tmp_path: Path) -> None:
+    recorder = Recorder(tmp_path / "set")
+    try:
+        recorder.start_episode(EpisodeMeta(stage="stage1", task="painting", teleoperated="A"))
+        record_robot(recorder, "A", 30, {i: [True] * 17 for i in range(30)})
+        recorder.stop_episode("success")
+    finally:
+        recorder.close()
+    checkpoint = train(
+        TrainConfig(dataset=tmp_path / "set", out=tmp_path / "a.pt", chunk=10, steps=5), progress=False
+    ).path
+    with sim_process("--cameras.no-enabled", tmp_path=str(tmp_path)) as backend:
+        robots = RobotClient(backend)
+        proposals: list[m.PolicyProposal] = []
+        robots.bus.subscribe(t.PROPOSAL, lambda msg, _key: proposals.append(msg), policy="cli-a")
+        log_path = str(tmp_path / "policy.log")
+        node = spawn_cli(
+            [
+                "policy",
+                "--robot",
+                "A",
+                "--checkpoint",
+                str(checkpoint),
+                "--name",
+                "cli-a",
+                "--bus.connect",
+                backend.endpoint,
+            ],
+            log_path,
+        )
+        try:
+            robots.wait_ready()
+            assert wait_until(lambda: len(proposals) > 20, 60.0), read_log(log_path)
+            assert "policy: cli-a drives robot A" in read_log(log_path)
+            assert all(p.header.robot == "A" for p in proposals)
+            stamps = [p.header.stamp_ns for p in proposals]
+            assert stamps == sorted(stamps), "each answers a newer state"
+        finally:
+            node.terminate()
+            node.wait(timeout=10)
+            robots.close()
+        # Nobody deployed it: the robot held the whole time.
+        assert robots.rx.latest_state("A").holding  # type: ignore[union-attr]
