@@ -10,14 +10,13 @@ import pytest
 import torch
 
 from datastore.reader import DatasetReader, ReaderConfig
-from datastore.recorder import EpisodeMeta, Recorder
 from policies.act import ActConfig, ActPolicyModel, masked_l1
 from policies.act_policy import ActPolicy
 from policies.history import HistoryBuffer
 from policies.training import TrainConfig, load_model, train
 from server.protocol.layout import BASE
 from tests.support import read_log, spawn_cli
-from tests.test_reader import record_robot
+from tests.test_reader import record_demo
 
 K = 10
 
@@ -60,16 +59,7 @@ def test_intervention_weights_scale_each_samples_share_of_the_loss() -> None:
 
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("tiny")
-    recorder = Recorder(root)
-    try:
-        for _ in range(2):
-            recorder.start_episode(EpisodeMeta(stage="stage1", task="painting", teleoperated="A", operator="Ada"))
-            record_robot(recorder, "A", 50, {i: [True] * 17 for i in range(50)})  # actions 0 .. 0.49
-            recorder.stop_episode("success")
-    finally:
-        recorder.close()
-    return root
+    return record_demo(tmp_path_factory.mktemp("tiny"), ticks=50, episodes=2)  # actions 0 .. 0.49
 
 
 def test_a_small_act_model_overfits_a_tiny_recorded_dataset(tiny_dataset: Path, tmp_path: Path) -> None:

@@ -12,7 +12,6 @@ from mcap.reader import make_reader
 
 from datastore import channels as ch
 from datastore.layout import DatasetLayout
-from datastore.recorder import EpisodeMeta, Recorder
 from policies.interface import Observation
 from policies.node import PolicyNode
 from policies.training import TrainConfig, train
@@ -29,7 +28,7 @@ from tests.support import (
     spawn_cli,
     wait_until,
 )
-from tests.test_reader import record_robot
+from tests.test_reader import record_demo
 
 WAIST = LEFT_ARM[0]
 TURN = 0.3  # rad
@@ -110,16 +109,8 @@ def test_a_deployed_policy_node_drives_its_robot_and_hears_nothing_of_the_partne
 
 
 def test_sai_console_policy_runs_a_trained_checkpoint_on_the_bus(tmp_path: Path) -> None:
-    recorder = Recorder(tmp_path / "set")
-    try:
-        recorder.start_episode(EpisodeMeta(stage="stage1", task="painting", teleoperated="A"))
-        record_robot(recorder, "A", 30, {i: [True] * 17 for i in range(30)})
-        recorder.stop_episode("success")
-    finally:
-        recorder.close()
-    checkpoint = train(
-        TrainConfig(dataset=tmp_path / "set", out=tmp_path / "a.pt", chunk=10, steps=5), progress=False
-    ).path
+    dataset = record_demo(tmp_path / "set", ticks=30)
+    checkpoint = train(TrainConfig(dataset=dataset, out=tmp_path / "a.pt", chunk=10, steps=5), progress=False).path
     with sim_process("--cameras.no-enabled", tmp_path=str(tmp_path)) as backend:
         robots = RobotClient(backend)
         proposals: list[m.PolicyProposal] = []

@@ -11,12 +11,11 @@ import numpy as np
 import pytest
 
 from datastore.reader import DatasetReader, ReaderConfig
-from datastore.recorder import EpisodeMeta, Recorder
 from policies.async_runner import AsyncPolicyRunner
 from policies.executors import ChunkExecutor, TemporalEnsembler
 from policies.history import HistoryBuffer
 from policies.interface import Observation
-from tests.test_reader import record_robot
+from tests.test_reader import record_demo
 
 
 def chunk_of(*values: float) -> np.ndarray:
@@ -55,14 +54,7 @@ def test_plain_chunk_execution_plays_a_chunk_then_switches() -> None:
 
 
 def test_the_live_history_is_what_the_training_reader_reads(tmp_path: Path) -> None:
-    recorder = Recorder(tmp_path)
-    try:
-        recorder.start_episode(EpisodeMeta(stage="stage1", task="painting", teleoperated="A"))
-        record_robot(recorder, "A", 40, {i: [True] * 17 for i in range(40)})
-        recorder.stop_episode("success")
-    finally:
-        recorder.close()
-    reader = DatasetReader(tmp_path, ReaderConfig(chunk=4))
+    reader = DatasetReader(record_demo(tmp_path, ticks=40), ReaderConfig(chunk=4))
     live = HistoryBuffer(history=30, frames=12)
     for tick in range(40):
         live.push(

@@ -41,6 +41,19 @@ def record_robot(recorder: Recorder, robot: str, ticks: int, commands: dict[int,
             recorder.record(ch.MASK.key(robot), m.InterventionMask(header=header(seq), mask=mask), log_ns)
 
 
+def record_demo(root: Path, robot: str = "A", ticks: int = 40, episodes: int = 1) -> Path:
+    """A dataset of stage 1 demonstrations of `robot` (record_robot's ticks, all dims driven)."""
+    recorder = Recorder(root)
+    try:
+        for _ in range(episodes):
+            recorder.start_episode(EpisodeMeta(stage="stage1", task="painting", teleoperated=robot, operator="Ada"))
+            record_robot(recorder, robot, ticks, {i: [True] * 17 for i in range(ticks)})
+            recorder.stop_episode("success")
+    finally:
+        recorder.close()
+    return root
+
+
 def base_only() -> list[bool]:
     return [i in BASE for i in range(17)]
 

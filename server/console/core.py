@@ -134,18 +134,9 @@ class ConsoleCore:
     # ------------------------------------------------------------------ control lock
     def take_control(self, client: str, robot: str, operator: str, token: str = "", force: bool = False) -> Holder:
         with self._lock:
-            if client not in self.clients:
-                raise ControlError("unknown_client", f"client {client!r} is not connected")
-            if robot not in self.robots:
-                raise ControlError("unknown_robot", f"no robot {robot!r}; robots: {', '.join(self.robots)}")
             if not operator.strip():
                 raise ControlError("no_operator", "name yourself to take control")
-            if self.token is not None and not secrets.compare_digest(token.encode(), self.token.encode()):
-                raise ControlError("bad_token", "this console needs an operator token to take control")
-            if robot not in self.online:
-                raise ControlError("robot_offline", f"robot {robot} is not on the bus")
-            if robot not in self.measured:
-                raise ControlError("robot_offline", f"no state received from robot {robot} yet")
+            self._check_request(client, robot, token, "take control")
             current = self.holder
             if current is not None and current.client != client and not force:
                 raise ControlError("held", f"robot {current.robot} is held by {current.operator}; force to take over")
@@ -169,6 +160,20 @@ class ConsoleCore:
                 replay.started_s = None
             self._emit("control_taken", robot=robot, operator=self.holder.operator, client=client, source=self.source)
             return self.holder
+
+    def _check_request(self, client: str, robot: str, token: str, what: str) -> None:
+        """Who may move a robot: a connected client, with the token when one is required, of a
+        robot on the bus whose state the console has."""
+        if client not in self.clients:
+            raise ControlError("unknown_client", f"client {client!r} is not connected")
+        if robot not in self.robots:
+            raise ControlError("unknown_robot", f"no robot {robot!r}; robots: {', '.join(self.robots)}")
+        if self.token is not None and not secrets.compare_digest(token.encode(), self.token.encode()):
+            raise ControlError("bad_token", f"this console needs an operator token to {what}")
+        if robot not in self.online:
+            raise ControlError("robot_offline", f"robot {robot} is not on the bus")
+        if robot not in self.measured:
+            raise ControlError("robot_offline", f"no state received from robot {robot} yet")
 
     def _start_from_measured(self, robot: str, browser: bool = True) -> None:
         """Commands resume from the robot's measured pose with the base still: no jump."""
@@ -208,16 +213,9 @@ class ConsoleCore:
         """Deploy a policy node on a robot nobody holds: the console then commands the robot
         with the node's proposals, through the same limits; silence for 200 ms stops it."""
         with self._lock:
-            if client not in self.clients:
-                raise ControlError("unknown_client", f"client {client!r} is not connected")
-            if robot not in self.robots:
-                raise ControlError("unknown_robot", f"no robot {robot!r}; robots: {', '.join(self.robots)}")
             if not policy.strip():
                 raise ControlError("unknown_source", "name the policy node to run")
-            if self.token is not None and not secrets.compare_digest(token.encode(), self.token.encode()):
-                raise ControlError("bad_token", "this console needs an operator token to deploy a policy")
-            if robot not in self.online or robot not in self.measured:
-                raise ControlError("robot_offline", f"robot {robot} is not on the bus")
+            self._check_request(client, robot, token, "deploy a policy")
             if self.holder is not None and self.holder.robot == robot:
                 raise ControlError("held", f"robot {robot} is held by {self.holder.operator}")
             self.policies[robot] = BusDeviceInput(policy.strip())
