@@ -138,9 +138,9 @@ class PolicyNode:
 
 
 def run_policy_node(config: PolicyNodeConfig) -> None:
-    from .act_policy import ActPolicy
+    from .checkpoint_policy import CheckpointPolicy
 
-    policy = ActPolicy(config.checkpoint)
+    policy = CheckpointPolicy(config.checkpoint)
     bus = Bus(config.bus)
     node = PolicyNode(
         policy, config.robot, bus, config.name, policy.cameras, console=config.console, alpha=config.alpha

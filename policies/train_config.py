@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from .act import ActConfig
+    from .diffusion import DiffusionConfig
 
 
 @dataclass
@@ -20,6 +21,8 @@ class TrainConfig:
     stages: tuple[str, ...] = ("stage1",)
     tasks: tuple[str, ...] = ()
     outcomes: tuple[str, ...] = ()
+    backbone: str = "act"
+    """Policy backbone: act (ACT-style, history token, cascaded head) or diffusion (DDIM)."""
     preset: str = "cpu"
     """Model size: cpu (default) or paper (d 512, 4/1 layers, 8 heads)."""
     chunk: int = 100
@@ -36,10 +39,12 @@ class TrainConfig:
     use_cvae: bool = True
     """Train with ACT's CVAE latent (zero at inference)."""
 
-    def model_config(self) -> ActConfig:
-        from .act import ActConfig  # torch loads only when training starts
+    def model_config(self) -> ActConfig | DiffusionConfig:
+        from .backbones import model_config  # torch loads only when training starts
 
-        overrides: dict[str, object] = {"chunk": self.chunk, "cameras": self.cameras, "use_cvae": self.use_cvae}
+        overrides: dict[str, object] = {"chunk": self.chunk, "cameras": self.cameras}
+        if self.backbone == "act":
+            overrides["use_cvae"] = self.use_cvae
         if self.d_model is not None:
             overrides["d_model"] = self.d_model
-        return ActConfig.preset(self.preset, **overrides)
+        return model_config(self.backbone, self.preset, **overrides)

@@ -12,6 +12,7 @@ import logging
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -19,11 +20,11 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from datastore.reader import DatasetReader, ReaderConfig
 
-from .act import ActConfig, ActPolicyModel, masked_l1
+from .backbones import build_model, config_from_record, config_record
 from .train_config import TrainConfig
 
 log = logging.getLogger("sai.train")
-CHECKPOINT_KIND = "sai-act"
+CHECKPOINT_KIND = "sai-policy"
 
 
 @dataclass(frozen=True)
@@ -68,9 +69,8 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
             f"no supervised samples of robot {config.robot} in stages {', '.join(config.stages)} of {config.dataset}"
         )
     data = _stack(reader)
-    model = ActPolicyModel(model_config)
-    supervised = data["loss_mask"].any(-1)  # (N, K): rows with a label
-    model.fit_normalization(data["state"], data["torques"], data["target"][supervised])
+    model = build_model(config.backbone, model_config)
+    model.fit_normalization(data)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     generator = torch.Generator().manual_seed(config.seed)
     losses: list[float] = []
@@ -85,14 +85,11 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
         for step in range(config.steps):
             pick = torch.randint(0, len(reader), (min(config.batch, len(reader)),), generator=generator)
             batch = {key: value[pick] for key, value in data.items()}
-            prediction, kl = model(batch)
-            target = model.norm_action(batch["target"])
-            loss = masked_l1(prediction, target, batch["loss_mask"], batch["weight"])
-            total = loss + model_config.kl_weight * kl if model_config.use_cvae else loss
+            total, action_loss = model.loss(batch)
             optimizer.zero_grad()
             total.backward()
             optimizer.step()
-            losses.append(float(loss.detach()))
+            losses.append(float(action_loss.detach()))
             if step % 10 == 0 or step == config.steps - 1:
                 bar.update(task, completed=step + 1, loss=f"{np.mean(losses[-10:]):.4f}")
     manifest = [
@@ -103,7 +100,8 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
     torch.save(
         {
             "kind": CHECKPOINT_KIND,
-            "model": asdict(model_config),
+            "backbone": config.backbone,
+            "model": config_record(model_config),
             "state_dict": model.state_dict(),
             "train": json.loads(json.dumps(asdict(config), default=str)),
             "robot": config.robot,
@@ -116,15 +114,14 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
     return TrainResult(config.out, losses, len(reader))
 
 
-def load_model(path: Path) -> tuple[ActPolicyModel, dict]:
+def load_model(path: Path) -> tuple[Any, dict]:
     """A trained model (eval mode) and its checkpoint record. Raises ValueError on a wrong file."""
     if not Path(path).is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
     record = torch.load(path, map_location="cpu", weights_only=False)
     if not isinstance(record, dict) or record.get("kind") != CHECKPOINT_KIND:
         raise ValueError(f"{path} is not an SAI policy checkpoint")
-    model_config = ActConfig(**{**record["model"], "cameras": tuple(record["model"]["cameras"])})
-    model = ActPolicyModel(model_config)
+    model = build_model(record["backbone"], config_from_record(record["backbone"], record["model"]))
     model.load_state_dict(record["state_dict"])
     model.eval()
     return model, record

@@ -1,4 +1,4 @@
-"""A trained ACT-style checkpoint behind the Policy interface (what the runtime and node call)."""
+"""A trained checkpoint (any backbone) behind the Policy interface (what the runtime and node call)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from .interface import Observation
 from .training import file_sha256, load_model
 
 
-class ActPolicy:
+class CheckpointPolicy:
     def __init__(self, checkpoint: Path) -> None:
         self.model, self.record = load_model(checkpoint)
         self.chunk = self.model.config.chunk

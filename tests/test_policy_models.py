@@ -1,4 +1,5 @@
-"""The ACT-style policy: masks and weights in the loss, and overfitting a tiny recorded dataset."""
+"""The policy backbones (ACT-style, diffusion): masks and weights in the loss, the diffusion
+recipe, and each overfitting a tiny recorded dataset; `sai-console train`."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ import torch
 
 from datastore.reader import DatasetReader, ReaderConfig
 from policies.act import ActConfig, ActPolicyModel, masked_l1
-from policies.act_policy import ActPolicy
+from policies.checkpoint_policy import CheckpointPolicy
+from policies.diffusion import DiffusionConfig, DiffusionPolicyModel, squared_cosine_alphas_cumprod
 from policies.history import HistoryBuffer
 from policies.training import TrainConfig, load_model, train
 from server.protocol.layout import BASE
@@ -87,7 +89,7 @@ def test_a_small_act_model_overfits_a_tiny_recorded_dataset(tiny_dataset: Path, 
         live.push(
             tick, np.full(17, float(tick)), np.full(17, 10.0 + tick), np.full(17, 0.01 * tick), np.full(12, 20.0 + tick)
         )
-    policy = ActPolicy(result.path)
+    policy = CheckpointPolicy(result.path)
     assert len(policy.sha256) == 64
     np.testing.assert_allclose(policy.predict(live.observation()), predicted, atol=1e-5)
 
@@ -105,3 +107,38 @@ def test_sai_console_train_writes_a_checkpoint_and_refuses_an_empty_selection(
     assert refused.wait(timeout=300) != 0
     assert "no supervised samples of robot A in stages stage3" in read_log(log_path)
     assert "Traceback" not in read_log(log_path)
+
+
+def test_the_diffusion_recipe_squared_cosine_schedule_and_ten_ddim_steps() -> None:
+    alpha_bar = squared_cosine_alphas_cumprod(100)
+    assert alpha_bar.shape == (100,) and alpha_bar[0] > 0.999 and alpha_bar[-1] < 1e-3
+    assert (alpha_bar[1:] < alpha_bar[:-1]).all()
+    model = DiffusionPolicyModel(DiffusionConfig(chunk=K))
+    calls: list[int] = []
+    denoise = model.denoise
+
+    def counting(noisy: torch.Tensor, t: torch.Tensor, condition: torch.Tensor) -> torch.Tensor:
+        calls.append(int(t[0]))
+        return denoise(noisy, t, condition)
+
+    model.denoise = counting  # type: ignore[method-assign]
+    actions = model.predict_actions(fake_batch(2))
+    assert calls == [99, 88, 77, 66, 55, 44, 33, 22, 11, 0], "10 DDIM steps from the last training step to 0"
+    # Min-max normalized to [-1, 1]: the clean sample is clamped there, so actions stay in range.
+    assert actions.shape == (2, K, 17) and bool(((actions >= -1 - 1e-6) & (actions <= 1 + 1e-6)).all())
+
+
+def test_a_small_diffusion_model_overfits_a_tiny_recorded_dataset(tiny_dataset: Path, tmp_path: Path) -> None:
+    config = TrainConfig(dataset=tiny_dataset, out=tmp_path / "d.pt", chunk=K, steps=400, lr=1e-3, backbone="diffusion")
+    result = train(config, progress=False)
+    first, last = np.mean(result.losses[:10]), np.mean(result.losses[-10:])
+    assert last < 0.05 * first, f"loss only fell from {first:.4f} to {last:.4f}"
+    policy = CheckpointPolicy(result.path)
+    assert policy.record["backbone"] == "diffusion"
+    reader = DatasetReader(tiny_dataset, ReaderConfig(chunk=K))
+    for index in (5, 25, 45):
+        sample = reader.sample(index)
+        batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in sample.items() if k != "robot"}
+        predicted = policy.model.predict_actions(batch, generator=torch.Generator().manual_seed(0))[0].numpy()
+        error = np.abs(predicted - sample["target"])[sample["loss_mask"]].mean()
+        assert error < 0.03, f"sample {index}: predicted actions are off by {error:.3f}"

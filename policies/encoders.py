@@ -1,0 +1,161 @@
+"""What every backbone shares: normalizers, and the history encoder of the SAI paper
+(appendix A): per history slot, a state MLP (proprio state, torques, previous action, a flag
+for slots before the start) and pooled visual features are fused and run through a GRU; its
+final hidden state is the history token. It also returns the newest frame's feature maps, for
+backbones that attend to image tokens."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Self
+
+import torch
+from torch import nn
+
+from server.protocol.layout import ACTION_DIM, TORQUE_DIM
+
+from .vision import make_backbone
+
+STATE_DIM = 2 * ACTION_DIM  # position + velocity
+
+
+def mlp(inputs: int, hidden: int, outputs: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(inputs, hidden), nn.ReLU(), nn.Linear(hidden, outputs))
+
+
+class Normalizer(nn.Module):
+    """Mean/std per feature, fitted on the training set and saved with the model."""
+
+    mean: torch.Tensor
+    std: torch.Tensor
+
+    def __init__(self, size: int) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(size))
+        self.register_buffer("std", torch.ones(size))
+
+    def fit(self, values: torch.Tensor) -> None:
+        flat = values.reshape(-1, values.shape[-1]).double()
+        self.mean.copy_(flat.mean(0).float())
+        self.std.copy_(flat.std(0).clamp_min(1e-3).float())
+
+    def forward(self, values: torch.Tensor) -> torch.Tensor:
+        return (values - self.mean) / self.std
+
+    def inverse(self, values: torch.Tensor) -> torch.Tensor:
+        return values * self.std + self.mean
+
+
+class MinMaxNormalizer(nn.Module):
+    """Per feature to [-1, 1] over the training set's range (the diffusion recipe)."""
+
+    low: torch.Tensor
+    high: torch.Tensor
+
+    def __init__(self, size: int) -> None:
+        super().__init__()
+        self.register_buffer("low", -torch.ones(size))
+        self.register_buffer("high", torch.ones(size))
+
+    def fit(self, values: torch.Tensor) -> None:
+        flat = values.reshape(-1, values.shape[-1]).float()
+        low, high = flat.min(0).values, flat.max(0).values
+        pad = ((high - low) < 1e-3).float() * 1e-3  # a constant dim still maps into range
+        self.low.copy_(low - pad)
+        self.high.copy_(high + pad)
+
+    def forward(self, values: torch.Tensor) -> torch.Tensor:
+        return 2.0 * (values - self.low) / (self.high - self.low) - 1.0
+
+    def inverse(self, values: torch.Tensor) -> torch.Tensor:
+        return (values + 1.0) / 2.0 * (self.high - self.low) + self.low
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """What every backbone's config has: sizes of the shared history encoder and the chunk."""
+
+    chunk: int = 100
+    d_model: int = 64
+    heads: int = 4
+    feedforward: int = 256
+    state_latent: int = 64
+    gru_hidden: int = 128
+    history_frames: int = 12
+    cameras: tuple[str, ...] = ()
+    backbone: str = "small_cnn"  # or a local path to a TorchScript backbone (frozen), never a download
+    dropout: float = 0.1
+
+    @classmethod
+    def presets(cls) -> dict[str, dict[str, object]]:
+        return {"cpu": {}}
+
+    @classmethod
+    def preset(cls, name: str, **overrides: object) -> Self:
+        presets = cls.presets()
+        if name not in presets:
+            raise ValueError(f"unknown preset {name!r}; choose one of {sorted(presets)}")
+        return cls(**{**presets[name], **overrides})  # type: ignore[arg-type]
+
+
+@dataclass
+class Encoded:
+    history: torch.Tensor  # (B, d) the history token
+    current: torch.Tensor  # (B, state_latent) the newest slot's state latent
+    maps: list[torch.Tensor]  # per camera, (B, C, h, w) of the newest frame
+
+
+class HistoryEncoder(nn.Module):
+    def __init__(self, config: BackboneConfig) -> None:
+        super().__init__()
+        d, state_latent, gru_hidden, cameras = config.d_model, config.state_latent, config.gru_hidden, config.cameras
+        backbone = config.backbone
+        self.cameras = cameras
+        self.norm_state = Normalizer(STATE_DIM)
+        self.norm_torques = Normalizer(TORQUE_DIM)
+        self.norm_prev = Normalizer(ACTION_DIM)
+        self.state_mlp = mlp(STATE_DIM + TORQUE_DIM + ACTION_DIM + 1, state_latent, state_latent)
+        self.backbone = make_backbone(backbone) if cameras else None
+        self.visual = self.backbone.channels if self.backbone is not None else 0
+        self.fusion = mlp(state_latent + self.visual * len(cameras), d, d)
+        self.gru = nn.GRU(d, gru_hidden, batch_first=True)
+        self.history_proj = nn.Linear(gru_hidden, d)
+
+    def fit(self, state: torch.Tensor, torques: torch.Tensor, actions: torch.Tensor) -> None:
+        self.norm_state.fit(state)
+        self.norm_torques.fit(torques)
+        self.norm_prev.fit(actions)
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> Encoded:
+        valid = batch["history_valid"].float().unsqueeze(-1)
+        slots = torch.cat(
+            [
+                self.norm_state(batch["state"]),
+                self.norm_torques(batch["torques"]),
+                self.norm_prev(batch["prev_actions"]),
+                valid,
+            ],
+            dim=-1,
+        )
+        state_latent = self.state_mlp(slots)  # (B, F, latent)
+        b, f, _ = state_latent.shape
+        pooled: list[torch.Tensor] = []
+        maps_now: list[torch.Tensor] = []
+        backbone = self.backbone
+        for name in self.cameras:
+            assert backbone is not None
+            images = batch[f"image_{name}"].float().div(255.0).permute(0, 1, 4, 2, 3)  # (B, F, 3, H, W)
+            maps = backbone(images.flatten(0, 1))  # (B*F, C, h, w)
+            pooled.append(maps.mean(dim=(2, 3)).view(b, f, -1))
+            maps_now.append(maps.view(b, f, *maps.shape[1:])[:, -1])
+        fused = self.fusion(torch.cat([state_latent, *pooled], dim=-1))
+        _, hidden = self.gru(fused * valid)  # slots before the start enter as zeros (and say so)
+        return Encoded(self.history_proj(hidden[-1]), state_latent[:, -1], maps_now)
+
+
+def masked_mean(error: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Mean of `error` over the supervised entries, each sample counted `weight` times. Entries
+    with mask 0 contribute exactly nothing, gradient included."""
+    w = mask.float() * weight.float().view(-1, 1, 1)
+    kept = torch.where(mask, error, torch.zeros_like(error))
+    return (kept * w).sum() / w.sum().clamp_min(1e-8)
