@@ -1,4 +1,4 @@
-"""Run the benchmarks: `python -m benchmarks [sim] [latency] [console] [recording]` (default: all)."""
+"""Run the benchmarks: `python -m benchmarks [sim] [latency] [console] [recording] [policy]` (default: all)."""
 
 from __future__ import annotations
 
@@ -7,13 +7,14 @@ import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from benchmarks import console, latency, recording, sim_speed
+from benchmarks import console, latency, policy, recording, sim_speed
 
 SUITES = {
     "sim": sim_speed.run,
     "latency": latency.run,
     "console": console.run,
     "recording": recording.run,
+    "policy": policy.run,
 }
 
 
