@@ -38,6 +38,7 @@ class FrameStream:
     log_ns: np.ndarray  # (N,) receipt times, ascending
     data: list[bytes]  # JPEG/PNG bytes
     encoding: list[str]
+    stamp_ns: np.ndarray  # (N,) source stamps: a partner mask carries its image's stamp
 
 
 @dataclass
@@ -63,7 +64,7 @@ def _hold(values: np.ndarray, index: np.ndarray, width: int) -> np.ndarray:
 def load_episode(path: Path, robots: tuple[str, ...] = ("A", "B"), images: bool = False) -> EpisodeArrays:
     info = read_info(path)
     rows: dict[str, list[tuple[int, int, dict]]] = {}
-    frames: dict[str, tuple[list[int], list[bytes], list[str]]] = {}
+    frames: dict[str, tuple[list[int], list[bytes], list[str], list[int]]] = {}
     wanted = {channel.key(robot) for robot in robots for channel in (ch.STATE, ch.TORQUES, ch.EXECUTED, ch.MASK)}
     with open(path, "rb") as stream:
         for _schema, channel, message in make_reader(stream).iter_messages(log_time_order=True):
@@ -73,10 +74,11 @@ def load_episode(path: Path, robots: tuple[str, ...] = ("A", "B"), images: bool 
                 )
             elif images and "/camera/" in channel.topic:
                 image = ch.decode_image(message.data)
-                entry = frames.setdefault(channel.topic, ([], [], []))
+                entry = frames.setdefault(channel.topic, ([], [], [], []))
                 entry[0].append(message.log_time)
                 entry[1].append(image.data)
                 entry[2].append(image.format)
+                entry[3].append(message.publish_time)
     arrays: dict[str, RobotArrays] = {}
     for robot in robots:
         executed = rows.get(ch.EXECUTED.key(robot), [])
@@ -100,7 +102,7 @@ def load_episode(path: Path, robots: tuple[str, ...] = ("A", "B"), images: bool 
             log_ns=np.array([row[0] for row in executed], dtype=np.int64),
         )
     streams = {
-        topic: FrameStream(np.array(times, dtype=np.int64), data, encoding)
-        for topic, (times, data, encoding) in frames.items()
+        topic: FrameStream(np.array(times, dtype=np.int64), data, encoding, np.array(stamps, dtype=np.int64))
+        for topic, (times, data, encoding, stamps) in frames.items()
     }
     return EpisodeArrays(info, arrays, streams)

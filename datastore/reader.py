@@ -58,6 +58,7 @@ class ReaderConfig:
     outcomes: tuple[str, ...] = ()
     cameras: tuple[str, ...] = ()  # camera names ("top", "wrist_left", ...) to return images of
     supervised_only: bool = True  # skip samples whose loss mask is all zero
+    partner_masks: bool = False  # also return each image's recorded partner mask (Stage 1 masking)
 
 
 @dataclass
@@ -85,6 +86,13 @@ def loss_mask_for(info: EpisodeInfo, robot: str, recorded: np.ndarray) -> np.nda
     if info.stage == INTERVENTION_STAGE:
         return recorded.astype(bool)
     return np.zeros_like(recorded, dtype=bool)
+
+
+def _decode(data: bytes, flags: int, what: str) -> np.ndarray:
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    if image is None:
+        raise ValueError(f"{what}: a frame does not decode")
+    return image
 
 
 class DatasetReader:
@@ -146,20 +154,33 @@ class DatasetReader:
             "robot": np.array(track.robot),
         }
         for name, topic in zip(self.config.cameras, track.camera_topics, strict=True):
-            out[f"image_{name}"] = self._images(track, topic, arrays.log_ns[at])
+            images, stamps = self._images(track, topic, arrays.log_ns[at])
+            out[f"image_{name}"] = images
+            if self.config.partner_masks:
+                out[f"partner_mask_{name}"] = self._masks(track, topic, stamps, images.shape[1:3])
         return out
 
     @staticmethod
-    def _images(track: _Track, topic: str, when: np.ndarray) -> np.ndarray:
+    def _images(track: _Track, topic: str, when: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """RGB frames received at or before each of `when`, and their source stamps."""
         stream = track.episode.frames[topic]
         index = np.clip(np.searchsorted(stream.log_ns, when, side="right") - 1, 0, None)
-        images = []
-        for j in index:
-            image = cv2.imdecode(np.frombuffer(stream.data[j], np.uint8), cv2.IMREAD_COLOR)
-            if image is None:
-                raise ValueError(f"episode {track.episode.info.index}: frame {j} of {topic} does not decode")
-            images.append(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
-        return np.stack(images)
+        images = [
+            _decode(stream.data[j], cv2.IMREAD_COLOR, f"episode {track.episode.info.index}: {topic}") for j in index
+        ]
+        return np.stack([cv2.cvtColor(image, cv2.COLOR_BGR2RGB) for image in images]), stream.stamp_ns[index]
+
+    @staticmethod
+    def _masks(track: _Track, topic: str, stamps: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+        """The partner mask recorded with each image (same stamp); empty where there is none."""
+        stream = track.episode.frames.get(f"{topic}_partner_mask")
+        by_stamp = {int(s): j for j, s in enumerate(stream.stamp_ns)} if stream is not None else {}
+        out = np.zeros((len(stamps), *shape), dtype=bool)
+        for i, stamp in enumerate(stamps):
+            j = by_stamp.get(int(stamp))
+            if j is not None and stream is not None:
+                out[i] = _decode(stream.data[j], cv2.IMREAD_GRAYSCALE, f"{topic} partner mask") > 0
+        return out
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Every sample stacked (images excluded): for small datasets and tests."""

@@ -28,6 +28,9 @@ class TrainConfig:
     chunk: int = 100
     cameras: tuple[str, ...] = ()
     """Camera names to learn from (e.g. top wrist_left wrist_right); none: state only."""
+    partner_masking: bool = False
+    """Stage 1 images: replace the recorded partner region (dilated) by RGB noise, blur or
+    inpainting, chosen at random per image and step (SAI appendix B)."""
     steps: int = 2000
     batch: int = 32
     lr: float = 1e-4

@@ -20,6 +20,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from datastore.reader import DatasetReader, ReaderConfig
 
+from .augment import PartnerMasking, mask_partner_in_batch
 from .backbones import build_model, config_from_record, config_record
 from .train_config import TrainConfig
 
@@ -62,6 +63,7 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
             tasks=config.tasks,
             outcomes=config.outcomes,
             cameras=config.cameras,
+            partner_masks=config.partner_masking,
         ),
     )
     if len(reader) == 0:
@@ -73,6 +75,7 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
     model.fit_normalization(data)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     generator = torch.Generator().manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
     losses: list[float] = []
     model.train()
     columns = (
@@ -85,6 +88,8 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
         for step in range(config.steps):
             pick = torch.randint(0, len(reader), (min(config.batch, len(reader)),), generator=generator)
             batch = {key: value[pick] for key, value in data.items()}
+            if config.partner_masking:
+                batch = _masked(batch, config.cameras, rng)
             total, action_loss = model.loss(batch)
             optimizer.zero_grad()
             total.backward()
@@ -112,6 +117,14 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
     )
     log.info("wrote %s (%d samples from %d episodes)", config.out, len(reader), len(manifest))
     return TrainResult(config.out, losses, len(reader))
+
+
+def _masked(
+    batch: dict[str, torch.Tensor], cameras: tuple[str, ...], rng: np.random.Generator
+) -> dict[str, torch.Tensor]:
+    images = {key: value.numpy() for key, value in batch.items() if key.startswith(("image_", "partner_mask_"))}
+    masked = mask_partner_in_batch(images, cameras, rng, PartnerMasking())
+    return {**batch, **{f"image_{name}": torch.from_numpy(masked[f"image_{name}"]) for name in cameras}}
 
 
 def load_model(path: Path) -> tuple[Any, dict]:
