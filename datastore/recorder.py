@@ -57,7 +57,7 @@ class EpisodeMeta:
     operator: str = ""
     seed: int = 0
     policies: dict[str, dict[str, str]] = field(default_factory=dict)  # robot -> {checkpoint, sha256}
-    variation: dict[str, float] = field(default_factory=dict)  # deployment variation parameters
+    variation: dict[str, dict[str, float]] = field(default_factory=dict)  # robot -> deployment variation
     backend: str = ""
     console: str = ""
     notes: str = ""

@@ -36,9 +36,9 @@ class TemporalEnsembler:
 
     def action(self, tick: int) -> np.ndarray | None:
         """The ensembled action for `tick`, or None when no chunk covers it (then: hold)."""
-        while self._chunks and self._chunks[0][0] + self.chunk <= tick:
+        while self._chunks and self._chunks[0][0] + len(self._chunks[0][1]) <= tick:
             self._chunks.popleft()  # ends before this tick: never needed again
-        votes = [chunk[tick - start] for start, chunk in self._chunks if start <= tick]
+        votes = [chunk[tick - start] for start, chunk in self._chunks if start <= tick < start + len(chunk)]
         if not votes:
             return None
         weights = np.exp(-self.alpha * np.arange(len(votes)))  # votes are oldest first

@@ -30,6 +30,7 @@ from .executors import DEFAULT_ALPHA, TemporalEnsembler
 from .history import HistoryBuffer
 from .interface import Policy
 from .node_config import PolicyNodeConfig
+from .variation import VariationApplier
 
 log = logging.getLogger("sai.policy")
 
@@ -44,6 +45,9 @@ class PolicyNode:
         cameras: tuple[str, ...] = (),
         console: str = "console",
         alpha: float = DEFAULT_ALPHA,
+        checkpoint: str = "",
+        sha256: str = "",
+        backbone: str = "",
     ) -> None:
         self.policy = policy
         self.robot = robot
@@ -54,6 +58,8 @@ class PolicyNode:
         self.history = HistoryBuffer()
         self.ensembler = TemporalEnsembler(policy.chunk, alpha)
         self.runner = AsyncPolicyRunner(policy)
+        self.variation = VariationApplier()
+        self._identity = (checkpoint, sha256, backbone or type(policy).__name__)
         self.received_keys: set[str] = set()  # every key this node was sent: the isolation proof
         self._lock = threading.Lock()
         self._state: m.RobotState | None = None
@@ -73,7 +79,27 @@ class PolicyNode:
             owner = m.ENV_ID if camera == "top" else robot
             self.bus.subscribe(t.CAMERA, self._on_frame, robot=owner, camera=camera)
         self.bus.subscribe(t.CONSOLE_STATUS, self._on_console, console=self.console)
+        self.bus.serve(t.POLICY_CONFIGURE, self._on_configure, policy=self.name)
+        self.bus.serve(t.POLICY_DESCRIBE, lambda _request: self.description(), policy=self.name)
         self.bus.declare_alive(t.Role.POLICY, self.name)
+
+    def description(self) -> m.PolicyDescription:
+        checkpoint, sha256, backbone = self._identity
+        return m.PolicyDescription(
+            header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=self.robot),
+            policy=self.name,
+            robot=self.robot,
+            checkpoint=checkpoint,
+            sha256=sha256,
+            backbone=backbone,
+            variation=self.variation.variation,
+        )
+
+    def _on_configure(self, request: m.PolicyConfigure) -> m.PolicyDescription:
+        with self._lock:
+            self.variation.configure(request.variation)
+        log.info("%s: deployment variation %s", self.name, request.variation)
+        return self.description()
 
     def _seen(self, key: str) -> None:
         self.received_keys.add(key)
@@ -99,7 +125,9 @@ class PolicyNode:
         self._seen(key)
         held = status.held_robot == self.robot
         if self._held and not held:  # a person handed control back: start afresh
-            self.ensembler.reset()
+            with self._lock:
+                self.ensembler.reset()
+                self.variation.reset()
             self.runner.discard()
             self.policy.reset()
         self._held = held
@@ -119,13 +147,18 @@ class PolicyNode:
         )
         self.runner.submit(self.history.observation(), state.header.stamp_ns)
         latency_ms = 0.0
-        for prediction in self.runner.poll():
-            self.ensembler.add(prediction.tick, prediction.chunk)
-            latency_ms = prediction.latency_s * 1e3
-        action = self.ensembler.action(self._tick)
-        if action is None:
-            return  # no answer covers this tick yet: propose nothing, the console holds the robot
-        header = m.Header(stamp_ns=state.header.stamp_ns, seq=self._proposals.seq.next(), robot=self.robot)
+        with self._lock:
+            for prediction in self.runner.poll():
+                self.ensembler.add(prediction.tick, self.variation.warp(prediction.chunk))
+                latency_ms = prediction.latency_s * 1e3
+            action = self.ensembler.action(self._tick)
+            if action is None:
+                return  # no answer covers this tick yet: propose nothing, the console holds the robot
+            delayed = self.variation.delay(state.header.stamp_ns, self.variation.perturb(action))
+        if delayed is None:
+            return
+        stamp_ns, action = delayed
+        header = m.Header(stamp_ns=stamp_ns, seq=self._proposals.seq.next(), robot=self.robot)
         self._proposals.put(
             m.PolicyProposal(
                 header=header, action=np.clip(action, ACTION_LOW, ACTION_HIGH).tolist(), latency_ms=latency_ms
@@ -143,7 +176,16 @@ def run_policy_node(config: PolicyNodeConfig) -> None:
     policy = CheckpointPolicy(config.checkpoint)
     bus = Bus(config.bus)
     node = PolicyNode(
-        policy, config.robot, bus, config.name, policy.cameras, console=config.console, alpha=config.alpha
+        policy,
+        config.robot,
+        bus,
+        config.name,
+        policy.cameras,
+        console=config.console,
+        alpha=config.alpha,
+        checkpoint=str(config.checkpoint.resolve()),
+        sha256=policy.sha256,
+        backbone=policy.record["backbone"],
     )
     node.start()
     print(

@@ -11,6 +11,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from datastore import channels as ch
+from datastore.catalog import read_info
 from datastore.layout import DatasetLayout
 from policies.interface import Observation
 from policies.node import PolicyNode
@@ -70,10 +71,17 @@ def test_a_deployed_policy_node_drives_its_robot_and_hears_nothing_of_the_partne
             assert wait_until(lambda: node.proposed > 10, 20.0), "the node proposes nothing"
             before_a = np.array(robots.rx.latest_state("A").position)  # type: ignore[union-attr]
             before_b = np.array(robots.rx.latest_state("B").position)  # type: ignore[union-attr]
-            assert wait_until(lambda: operator.call("episode_start", stage="eval").ok, 20.0, 0.2)
-            reply = operator.call("run_policy", robot="A", source="turner")
+            too_fast = m.DeploymentVariation(speed=3.0)
+            refused = operator.call("run_policy", robot="A", source="turner", variation=too_fast)
+            assert not refused.ok and refused.error.startswith("out_of_bounds") and "speed 3" in refused.error
+            wrong = operator.call("run_policy", robot="B", source="turner")
+            assert not wrong.ok and wrong.error.startswith("wrong_robot"), "a node for A never drives B"
+            variation = m.DeploymentVariation(speed=0.8, noise_std=0.01, delay_ticks=5, seed=3)
+            reply = operator.call("run_policy", robot="A", source="turner", variation=variation)
             assert reply.ok, reply.error
             assert reply.status.policies == {"A": "turner"}
+            assert node.variation.variation == variation, "the console configured the node"
+            assert wait_until(lambda: operator.call("episode_start", stage="stage2").ok, 20.0, 0.2)
 
             def waist_turned() -> bool:
                 state = robots.rx.latest_state("A")
@@ -97,6 +105,9 @@ def test_a_deployed_policy_node_drives_its_robot_and_hears_nothing_of_the_partne
     assert {t.STATE.key(robot="A"), t.EXECUTED.key(robot="A")} <= node.received_keys
 
     episode = DatasetLayout(Path(console.dataset)).episode_files()[-1]
+    info = read_info(episode)
+    assert info.policies == {"A": {"policy": "turner", "checkpoint": "", "sha256": "", "backbone": "TurnLeftWaist"}}
+    assert json.loads(info.meta["variation"]) == {"A": {"speed": 0.8, "noise_std": 0.01, "delay_ticks": 5, "seed": 3}}
     proposals, masks = [], []
     with open(episode, "rb") as stream:
         for _, channel, message in make_reader(stream).iter_messages():

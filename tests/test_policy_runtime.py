@@ -15,6 +15,8 @@ from policies.async_runner import AsyncPolicyRunner
 from policies.executors import ChunkExecutor, TemporalEnsembler
 from policies.history import HistoryBuffer
 from policies.interface import Observation
+from policies.variation import VariationApplier, time_warp
+from server.protocol import messages as m
 from tests.test_reader import record_demo
 
 
@@ -114,3 +116,23 @@ def test_a_slow_model_never_stalls_the_50_hz_loop_and_late_chunks_line_up() -> N
     assert all(tick in actions for tick in range(first, 100)), "once answered, every tick has an action"
     for tick, action in actions.items():
         assert action[0] == pytest.approx(tick), f"tick {tick} got the action for {action[0]}"
+
+
+def test_deployment_variation_warps_time_adds_seeded_noise_and_delays() -> None:
+    ramp = chunk_of(*range(10))
+    np.testing.assert_allclose(time_warp(ramp, 0.5)[:, 0], np.arange(0, 9.01, 0.5))  # 20% slower: more ticks
+    np.testing.assert_allclose(time_warp(ramp, 2.0)[:, 0], [0, 2, 4, 6, 8])
+    ens = TemporalEnsembler(chunk=10)
+    ens.add(0, time_warp(ramp, 0.5))
+    action = ens.action(15)
+    assert action is not None and action[0] == pytest.approx(7.5), "warped chunks last as long as they are"
+    applier = VariationApplier(m.DeploymentVariation(noise_std=0.02, delay_ticks=2, seed=4))
+    assert applier.delay(1, np.zeros(17)) is None and applier.delay(2, np.ones(17)) is None
+    stamp, first = applier.delay(3, np.full(17, 2.0))  # type: ignore[misc]
+    assert stamp == 1 and (first == 0).all(), "two ticks late, with the stamp it answers"
+    noisy = [applier.perturb(np.zeros(17)) for _ in range(200)]
+    assert 0.015 < float(np.std(noisy)) < 0.025
+    again = VariationApplier(m.DeploymentVariation(noise_std=0.02, seed=4))
+    np.testing.assert_array_equal(again.perturb(np.zeros(17)), noisy[0])  # seeded: reproducible
+    with pytest.raises(ValueError, match="speed"):
+        m.DeploymentVariation(speed=5.0)

@@ -10,6 +10,14 @@ from server.sim.config import SimConfig
 
 
 @dataclass
+class VariationBounds:
+    speed_low: float = 0.5
+    speed_high: float = 1.5
+    noise_std_max: float = 0.05
+    delay_ticks_max: int = 25  # 0.5 s at 50 Hz
+
+
+@dataclass
 class ConsoleConfig:
     name: str = "console"
     """Console name in key expressions (sai/v1/console/NAME/...)."""
@@ -27,6 +35,8 @@ class ConsoleConfig:
     """Command files (.npy/.npz/.csv, N x 17 at 50 Hz) offered as teleop sources replay:<file name>."""
     dataset: Path = Path("data")
     """Dataset directory: a session log per run and one MCAP file per episode (docs/datastore.md)."""
+    variation: VariationBounds = field(default_factory=lambda: VariationBounds())
+    """The deployment variation operators may give a deployed policy (Stage 2)."""
     record: bool = True
     """Write the session log and allow episodes; --no-record for a console that only drives."""
     bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))

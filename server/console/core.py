@@ -16,10 +16,12 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
 from server.protocol.layout import ACTION_DIM, BASE, ROBOT_IDS
+from server.protocol.messages import DeploymentVariation, PolicyDescription
 from server.teleop.inputs import BrowserInput, BusDeviceInput, ReplayInput, stop_action
 
 from .limits import CommandLimiter
@@ -56,6 +58,13 @@ class TickedCommand:
     human_dims: np.ndarray
 
 
+class VariationLimits(Protocol):
+    speed_low: float
+    speed_high: float
+    noise_std_max: float
+    delay_ticks_max: int
+
+
 class ControlError(Exception):
     """A refused operator action; `code` is stable for scripts, the message is for people."""
 
@@ -88,6 +97,7 @@ class ConsoleCore:
         self.replays: dict[str, ReplayInput] = {}
         self.last_command: dict[str, np.ndarray] = {}
         self.policies: dict[str, BusDeviceInput] = {}  # robot -> the policy node deployed on it
+        self.deployments: dict[str, PolicyDescription] = {}  # robot -> what that node said it is
         self._pending_stop: set[str] = set()
         self._events: list[CoreEvent] = []
 
@@ -209,19 +219,43 @@ class ConsoleCore:
             self._pending_stop.add(robot)
 
     # ------------------------------------------------------------------ policies
-    def run_policy(self, client: str, robot: str, policy: str, token: str = "") -> None:
+    def run_policy(
+        self, client: str, robot: str, policy: str, token: str = "", description: PolicyDescription | None = None
+    ) -> None:
         """Deploy a policy node on a robot nobody holds: the console then commands the robot
-        with the node's proposals, through the same limits; silence for 200 ms stops it."""
+        with the node's proposals, through the same limits; silence for 200 ms stops it.
+        `description` is what the node said it is (recorded with episodes)."""
+        with self._lock:
+            self.check_deploy(client, robot, policy, token)
+            if description is not None and description.robot != robot:
+                raise ControlError("wrong_robot", f"policy {policy} drives robot {description.robot}, not {robot}")
+            self.policies[robot] = BusDeviceInput(policy.strip())
+            if description is not None:
+                self.deployments[robot] = description
+            self._start_from_measured(robot, browser=False)
+            self._pending_stop.discard(robot)
+            self._emit("policy_started", robot=robot, policy=policy.strip(), client=client)
+
+    def check_deploy(self, client: str, robot: str, policy: str, token: str = "") -> None:
+        """Raise unless `client` may deploy `policy` on `robot` now (changes nothing)."""
         with self._lock:
             if not policy.strip():
                 raise ControlError("unknown_source", "name the policy node to run")
             self._check_request(client, robot, token, "deploy a policy")
             if self.holder is not None and self.holder.robot == robot:
                 raise ControlError("held", f"robot {robot} is held by {self.holder.operator}")
-            self.policies[robot] = BusDeviceInput(policy.strip())
-            self._start_from_measured(robot, browser=False)
-            self._pending_stop.discard(robot)
-            self._emit("policy_started", robot=robot, policy=policy.strip(), client=client)
+
+    @staticmethod
+    def check_variation(variation: DeploymentVariation, bounds: VariationLimits) -> None:
+        problems = []
+        if not bounds.speed_low <= variation.speed <= bounds.speed_high:
+            problems.append(f"speed {variation.speed:g} outside [{bounds.speed_low:g}, {bounds.speed_high:g}]")
+        if variation.noise_std > bounds.noise_std_max:
+            problems.append(f"noise_std {variation.noise_std:g} above {bounds.noise_std_max:g}")
+        if variation.delay_ticks > bounds.delay_ticks_max:
+            problems.append(f"delay_ticks {variation.delay_ticks} above {bounds.delay_ticks_max}")
+        if problems:
+            raise ControlError("out_of_bounds", "; ".join(problems))
 
     def stop_policy(self, client: str, robot: str) -> None:
         with self._lock:
@@ -231,6 +265,7 @@ class ConsoleCore:
 
     def _end_policy(self, robot: str, reason: str) -> None:
         policy = self.policies.pop(robot)
+        self.deployments.pop(robot, None)
         self._stop_robot(robot)
         self._emit("policy_stopped", robot=robot, policy=policy.device, reason=reason)
 

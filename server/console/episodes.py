@@ -7,6 +7,8 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass
 
+import msgspec
+
 from datastore import channels as ch
 from datastore.mcap_file import RecordingError
 from datastore.recorder import EpisodeMeta, EpisodeResult, Recorder
@@ -49,6 +51,11 @@ class EpisodeControl:
                 teleoperated=holder.robot if holder else "",
                 operator=holder.operator if holder else "",
                 seed=seed,
+                policies={
+                    robot: {"policy": d.policy, "checkpoint": d.checkpoint, "sha256": d.sha256, "backbone": d.backbone}
+                    for robot, d in self.core.deployments.items()
+                },
+                variation={robot: msgspec.structs.asdict(d.variation) for robot, d in self.core.deployments.items()},
                 backend=self.backend,
                 console=self.console,
                 notes=notes,

@@ -46,7 +46,7 @@ class ConsoleNode:
         }
         self._events = self.bus.publisher(t.EVENTS, source=config.name)
         self._status = self.bus.publisher(t.CONSOLE_STATUS, console=config.name)
-        self.api = OperatorApi(self.bus, core, self.episodes, config.name, self.status)
+        self.api = OperatorApi(self.bus, core, self.episodes, config.name, self.status, config.variation)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="console-control", daemon=True)
         self.ticks = 0

@@ -13,8 +13,9 @@ from collections.abc import Callable
 
 from server.protocol import messages as m
 from server.protocol import topics as t
-from server.protocol.bus import Bus
+from server.protocol.bus import Bus, BusError
 
+from .config import VariationBounds
 from .core import ConsoleCore, ControlError
 from .episodes import EpisodeControl
 
@@ -29,10 +30,12 @@ class OperatorApi:
         episodes: EpisodeControl,
         console: str,
         status: Callable[[], m.ConsoleStatus],
+        bounds: VariationBounds,
     ) -> None:
         self.bus = bus
         self.core = core
         self.episodes = episodes
+        self.bounds = bounds
         self.console = console
         self.status = status
         self._alive: set[str] = set()
@@ -48,7 +51,7 @@ class OperatorApi:
             "select_source": lambda r: self.core.select_source(r.client, r.source),
             "episode_start": lambda r: self.episodes.start(r.stage, r.seed, r.notes),
             "episode_stop": lambda r: self.episodes.stop(r.outcome, r.notes),
-            "run_policy": lambda r: self.core.run_policy(r.client, r.robot, r.source, r.token),
+            "run_policy": self._run_policy,
             "stop_policy": lambda r: self.core.stop_policy(r.client, r.robot),
             "status": lambda r: None,
         }
@@ -76,6 +79,25 @@ class OperatorApi:
                 f"declare the liveliness token {OPERATOR_PREFIX}{request.client} before taking control",
             )
         self.core.take_control(request.client, request.robot, request.operator, request.token, request.force)
+
+    def _run_policy(self, request: m.OperatorRequest) -> None:
+        """Check, then set the node's deployment variation (it answers with what it is), then
+        deploy it: the console records that description with every episode the node drives."""
+        variation = request.variation or m.DeploymentVariation()
+        self.core.check_deploy(request.client, request.robot, request.source, request.token)
+        self.core.check_variation(variation, self.bounds)
+        configure = m.PolicyConfigure(
+            header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID), variation=variation
+        )
+        try:
+            description = self.bus.request(
+                t.POLICY_CONFIGURE, configure, m.PolicyDescription, timeout_s=2.0, policy=request.source
+            )
+        except BusError as error:
+            raise ControlError(
+                "policy_unreachable", f"policy node {request.source!r} did not answer: {error}"
+            ) from None
+        self.core.run_policy(request.client, request.robot, request.source, request.token, description)
 
     def _wrap(self, handler: Callable[[m.OperatorRequest], object]) -> Callable[[m.OperatorRequest], m.OperatorReply]:
         def serve(request: m.OperatorRequest) -> m.OperatorReply:

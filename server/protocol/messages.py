@@ -290,6 +290,43 @@ class TeleopCommand(_Base):
         check_vector("action", self.action, ACTION_DIM, ACTION_LOW, ACTION_HIGH)
 
 
+class DeploymentVariation(_Base):
+    """Stage 2 deployment variation of a policy (SAI paper, section 4.2), applied by its node.
+    The console refuses values beyond the bounds it is configured with."""
+
+    speed: float = 1.0  # time scale of the executed chunks: 0.8 plays them 20% slower
+    noise_std: float = 0.0  # Gaussian action noise per dim, in action units
+    delay_ticks: int = 0  # proposals lag the observations they answer by this many robot ticks
+    seed: int = 0  # of the noise
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.speed) and 0.1 <= self.speed <= 4.0):
+            raise ValueError(f"out_of_limits: speed {self.speed} outside [0.1, 4]")
+        if not (math.isfinite(self.noise_std) and 0.0 <= self.noise_std <= 0.5):
+            raise ValueError(f"out_of_limits: noise_std {self.noise_std} outside [0, 0.5]")
+        if not 0 <= self.delay_ticks <= 250:
+            raise ValueError(f"out_of_limits: delay_ticks {self.delay_ticks} outside [0, 250]")
+
+
+class PolicyConfigure(_Base):
+    """Set a policy node's deployment variation (the console sends it when it deploys the node)."""
+
+    header: Header
+    variation: DeploymentVariation
+
+
+class PolicyDescription(_Base):
+    """What a policy node is: recorded with every episode it drives."""
+
+    header: Header
+    policy: str
+    robot: str
+    checkpoint: str  # path of the checkpoint file ("" for a scripted policy)
+    sha256: str  # of the checkpoint file
+    backbone: str  # act, diffusion, or the scripted policy's name
+    variation: DeploymentVariation
+
+
 class PolicyProposal(_Base):
     """A policy node's action for its robot on one control tick. The console decides whether it
     runs (only the console publishes commands); header.stamp_ns is the stamp of the robot state
@@ -356,6 +393,7 @@ class OperatorRequest(_Base):
     seed: int = 0  # episode_start: the seed the scene was reset with
     outcome: str = ""  # episode_stop: success, failure or aborted
     notes: str = ""  # episode_start / episode_stop: free text kept in the episode's metadata
+    variation: DeploymentVariation | None = None  # run_policy: the deployment variation to apply
 
     def __post_init__(self) -> None:
         if not 0 < len(self.client) <= 128:

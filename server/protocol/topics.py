@@ -153,6 +153,21 @@ DESCRIPTION = Query(
     "scene MJCF, assets and mapping",
 )
 
+POLICY_CONFIGURE = Query(
+    "policy_configure",
+    f"{PREFIX}/policy/{{policy}}/query/configure",
+    m.PolicyConfigure,
+    m.PolicyDescription,
+    "set a policy node's deployment variation; answers with its description",
+)
+POLICY_DESCRIBE = Query(
+    "policy_describe",
+    f"{PREFIX}/policy/{{policy}}/query/describe",
+    m.DescriptionRequest,
+    m.PolicyDescription,
+    "a policy node's robot, checkpoint (with hash), backbone and variation",
+)
+
 OPERATOR_ACTIONS = (
     "take_control",
     "release",
@@ -178,7 +193,7 @@ OPERATOR_API = {
 
 QUERIES: dict[str, Query[msgspec.Struct]] = {
     q.name: q  # type: ignore[misc]
-    for q in (RESET, STEP, STATUS_QUERY, DESCRIPTION, *OPERATOR_API.values())
+    for q in (RESET, STEP, STATUS_QUERY, DESCRIPTION, POLICY_CONFIGURE, POLICY_DESCRIBE, *OPERATOR_API.values())
 }
 
 
