@@ -172,26 +172,38 @@ class PolicyNode:
 
 def run_policy_node(config: PolicyNodeConfig) -> None:
     from .checkpoint_policy import CheckpointPolicy
+    from .scripted import ScriptedPolicy
 
-    policy = CheckpointPolicy(config.checkpoint)
+    policy: Policy
+    if config.checkpoint is not None:
+        trained = CheckpointPolicy(config.checkpoint)
+        policy, cameras = trained, trained.cameras
+        identity = (str(config.checkpoint.resolve()), trained.sha256, str(trained.record["backbone"]))
+        source = f"{config.checkpoint} (sha256 {trained.sha256[:12]})"
+    else:
+        knobs = {
+            "speed": config.script_speed,
+            "delay_s": config.script_delay_s,
+            "ignore_partner": config.ignore_partner,
+        }
+        policy, cameras = ScriptedPolicy(config.scripted, config.robot, **knobs), ()  # type: ignore[arg-type]
+        identity = ("", "", f"scripted:{config.scripted}")
+        source = f"the scripted {config.scripted} policy"
     bus = Bus(config.bus)
     node = PolicyNode(
         policy,
         config.robot,
         bus,
         config.name,
-        policy.cameras,
+        cameras,
         console=config.console,
         alpha=config.alpha,
-        checkpoint=str(config.checkpoint.resolve()),
-        sha256=policy.sha256,
-        backbone=policy.record["backbone"],
+        checkpoint=identity[0],
+        sha256=identity[1],
+        backbone=identity[2],
     )
     node.start()
-    print(
-        f"policy: {node.name} drives robot {config.robot} from {config.checkpoint} (sha256 {policy.sha256[:12]})",
-        flush=True,
-    )
+    print(f"policy: {node.name} drives robot {config.robot} from {source}", flush=True)
     deadline = time.monotonic() + config.duration_s if config.duration_s > 0 else float("inf")
     try:
         while time.monotonic() < deadline:

@@ -15,8 +15,16 @@ from .executors import DEFAULT_ALPHA
 class PolicyNodeConfig:
     robot: str
     """The robot this policy drives (A or B)."""
-    checkpoint: Path
-    """A checkpoint written by `sai-console train`."""
+    checkpoint: Path | None = None
+    """A checkpoint written by `sai-console train` (or give --scripted)."""
+    scripted: str = ""
+    """Instead of a checkpoint: the scripted policy for this task (painting, tablecloth)."""
+    script_speed: float = 1.0
+    """Scripted policy: phase speed (0.5 = half speed)."""
+    script_delay_s: float = 0.0
+    """Scripted policy: start this late."""
+    ignore_partner: bool = False
+    """Scripted policy: never wait for a partner that lags."""
     name: str = ""
     """Policy name on the bus (sai/v1/policy/NAME/proposal); default policy-<robot>."""
     alpha: float = DEFAULT_ALPHA
@@ -29,3 +37,5 @@ class PolicyNodeConfig:
     def __post_init__(self) -> None:
         if self.robot not in ROBOT_IDS:
             raise ValueError(f"unknown robot {self.robot!r}; robots: {', '.join(ROBOT_IDS)}")
+        if (self.checkpoint is None) == (not self.scripted):
+            raise ValueError("give either --checkpoint PATH or --scripted TASK")

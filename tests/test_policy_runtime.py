@@ -85,9 +85,10 @@ class SlowModel:
         return chunk_of(*[observation.tick + j for j in range(self.chunk)])
 
 
-def test_a_slow_model_never_stalls_the_50_hz_loop_and_late_chunks_line_up() -> None:
+@pytest.mark.parametrize("executor", [TemporalEnsembler, ChunkExecutor])
+def test_a_slow_model_never_stalls_the_50_hz_loop_and_late_chunks_line_up(executor: type) -> None:
     runner = AsyncPolicyRunner(SlowModel())
-    ens = TemporalEnsembler(chunk=SlowModel.chunk)
+    ens = executor(chunk=SlowModel.chunk)
     history = HistoryBuffer()
     work_s: list[float] = []
     actions: dict[int, np.ndarray] = {}
