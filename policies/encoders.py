@@ -83,7 +83,7 @@ class BackboneConfig:
     gru_hidden: int = 128
     history_frames: int = 12
     cameras: tuple[str, ...] = ()
-    backbone: str = "small_cnn"  # or a local path to a TorchScript backbone (frozen), never a download
+    backbone: str = "small_cnn"  # or a local torch.export .pt2 file (frozen), never a download
     dropout: float = 0.1
 
     @classmethod

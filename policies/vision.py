@@ -1,6 +1,6 @@
 """Visual backbones, by name (an explicit registry). The default is a small CNN trained from
-scratch. A frozen pretrained backbone is loaded only from a local TorchScript file the user
-supplies: nothing is ever downloaded."""
+scratch. A frozen pretrained backbone (e.g. a DINO ViT the user exported) is loaded only from a
+local torch.export file the user supplies: nothing is ever downloaded."""
 
 from __future__ import annotations
 
@@ -28,18 +28,21 @@ class SmallCnn(nn.Module):
 
 
 class FrozenBackbone(nn.Module):
-    """A local TorchScript module mapping (N, 3, H, W) in [0, 1] to (N, C, h, w); never trained."""
+    """A local exported program (`torch.export.save`, .pt2) mapping (N, 3, H, W) in [0, 1] to
+    (N, C, h, w), exported with N, H and W dynamic; never trained, never downloaded."""
 
     def __init__(self, path: Path) -> None:
         super().__init__()
         if not path.is_file():
-            raise FileNotFoundError(f"no visual backbone at {path} (a TorchScript file; nothing is downloaded)")
-        self.net = torch.jit.load(str(path), map_location="cpu")
-        self.net.eval()
+            raise FileNotFoundError(f"no visual backbone at {path} (a torch.export .pt2 file; nothing is downloaded)")
+        try:
+            self.net = torch.export.load(str(path)).module()
+        except Exception as error:
+            raise ValueError(f"{path} is not a torch.export program ({type(error).__name__}: {error})") from None
         for parameter in self.net.parameters():
             parameter.requires_grad_(False)
         with torch.no_grad():
-            self.channels = int(self.net(torch.zeros(1, 3, 64, 64)).shape[1])
+            self.channels = int(self.net(torch.zeros(2, 3, 64, 64)).shape[1])
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():

@@ -142,3 +142,25 @@ def test_a_small_diffusion_model_overfits_a_tiny_recorded_dataset(tiny_dataset: 
         predicted = policy.model.predict_actions(batch, generator=torch.Generator().manual_seed(0))[0].numpy()
         error = np.abs(predicted - sample["target"])[sample["loss_mask"]].mean()
         assert error < 0.03, f"sample {index}: predicted actions are off by {error:.3f}"
+
+
+def test_a_frozen_pretrained_backbone_loads_from_a_local_file_and_never_trains(tmp_path: Path) -> None:
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 8, 3, stride=4), torch.nn.ReLU())
+    path = tmp_path / "backbone.pt2"
+    n, h, w = torch.export.Dim("n"), torch.export.Dim("h", min=16, max=2048), torch.export.Dim("w", min=16, max=2048)
+    program = torch.export.export(net, (torch.zeros(2, 3, 64, 64),), dynamic_shapes=({0: n, 2: h, 3: w},))
+    torch.export.save(program, str(path))
+    model = ActPolicyModel(ActConfig(chunk=K, cameras=("top",), backbone=str(path), use_cvae=False))
+    backbone = model.encoder_history.backbone
+    assert backbone is not None and backbone.channels == 8
+    assert not any(p.requires_grad for p in backbone.parameters()), "a pretrained backbone stays frozen"
+    batch = fake_batch(2)
+    batch["image_top"] = torch.randint(0, 255, (2, 12, 48, 64, 3), dtype=torch.uint8)
+    prediction, _ = model(batch)
+    prediction.sum().backward()
+    assert all(p.grad is None for p in backbone.parameters())
+    with pytest.raises(FileNotFoundError, match="nothing is downloaded"):
+        ActPolicyModel(ActConfig(chunk=K, cameras=("top",), backbone=str(tmp_path / "missing.pt2")))
+    (tmp_path / "junk.pt2").write_bytes(b"not a program")
+    with pytest.raises(ValueError, match=r"not a torch\.export program"):
+        ActPolicyModel(ActConfig(chunk=K, cameras=("top",), backbone=str(tmp_path / "junk.pt2")))
