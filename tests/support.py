@@ -49,17 +49,44 @@ def sim_process(
 ) -> Iterator[BackendProcess]:
     """`sai-console sim ARGS` listening on `endpoint` (default: a free loopback port);
     terminated (SIGTERM, then SIGKILL) on exit. With endpoint="" it listens nowhere."""
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}" if endpoint is None else endpoint
-    listen = ["--bus.listen", endpoint] if endpoint else ["--bus.listen"]
-    log_path = os.path.join(tmp_path, f"sim-{port}.log")
     env = dict(os.environ, MUJOCO_GL=gl or os.environ.get("MUJOCO_GL", "egl"))
-    process = spawn_cli(["sim", "--name", name, *listen, "--no-status-line", *args], log_path, env)
-    backend = BackendProcess(endpoint, name, process, log_path)
+    chosen = endpoint
+
+    def start(port: int) -> tuple[subprocess.Popen[bytes], str]:
+        nonlocal chosen
+        chosen = f"tcp/127.0.0.1:{port}" if endpoint is None else endpoint
+        listen = ["--bus.listen", chosen] if chosen else ["--bus.listen"]
+        log_path = os.path.join(tmp_path, f"sim-{port}.log")
+        return spawn_cli(["sim", "--name", name, *listen, "--no-status-line", *args], log_path, env), log_path
+
+    process, log_path = start_on_free_port(start, "sim: task", retry=endpoint is None)
+    backend = BackendProcess(chosen or "", name, process, log_path)
     try:
         yield backend
     finally:
         stop_process(process)
+
+
+PORT_TRIES = 5
+
+
+def start_on_free_port(
+    start: Callable[[int], tuple[subprocess.Popen[bytes], str]], ready: str, retry: bool = True
+) -> tuple[subprocess.Popen[bytes], str]:
+    """Start a process on a port free_port() picked. Another process may take that port between
+    the pick and the bind (a race every free-port helper has): then pick again."""
+    tries = PORT_TRIES if retry else 1
+    for attempt in range(tries):
+        process, log_path = start(free_port())
+
+        def settled(process: subprocess.Popen[bytes] = process, log_path: str = log_path) -> bool:
+            return ready in read_log(log_path) or process.poll() is not None
+
+        wait_until(settled, START_TIMEOUT_S, 0.05)
+        lost_the_port = process.poll() is not None and "in use" in read_log(log_path).lower()
+        if not lost_the_port or attempt == tries - 1:
+            return process, log_path
+    raise AssertionError("unreachable")
 
 
 def spawn_cli(argv: list[str], log_path: str, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
@@ -308,25 +335,19 @@ def console_process(
 ) -> Iterator[ConsoleProcess]:
     """`sai-console serve` connected to `backend`, web UI on a free port, recording to `dataset`
     (a fresh directory under tmp_path by default); waits for its URL line."""
-    port = free_port()
-    log_path = os.path.join(tmp_path, f"console-{port}.log")
-    dataset = dataset or os.path.join(tmp_path, f"dataset-{port}")
-    argv = [
-        "serve",
-        "--bus.connect",
-        backend.endpoint,
-        "--port",
-        str(port),
-        "--host",
-        host,
-        "--backend",
-        backend.name,
-        "--dataset",
-        dataset,
-        *args,
-    ]
-    process = spawn_cli(argv, log_path)
-    console = ConsoleProcess("console", f"http://127.0.0.1:{port}", process, log_path, dataset)
+    chosen = {"port": 0, "dataset": dataset or ""}
+
+    def start(port: int) -> tuple[subprocess.Popen[bytes], str]:
+        chosen["port"] = port
+        chosen["dataset"] = dataset or os.path.join(tmp_path, f"dataset-{port}")
+        log_path = os.path.join(tmp_path, f"console-{port}.log")
+        argv = ["serve", "--bus.connect", backend.endpoint, "--port", str(port), "--host", host]
+        argv += ["--backend", backend.name, "--dataset", str(chosen["dataset"]), *args]
+        return spawn_cli(argv, log_path), log_path
+
+    process, log_path = start_on_free_port(start, "console: open")
+    port = chosen["port"]
+    console = ConsoleProcess("console", f"http://127.0.0.1:{port}", process, log_path, str(chosen["dataset"]))
     try:
         if not wait_until(
             lambda: "console: open" in console.log() or process.poll() is not None, START_TIMEOUT_S, 0.05
