@@ -248,12 +248,12 @@ def test_policies_yield_to_people_and_to_the_estop() -> None:
         core.run_policy("bob", "A", "pi_a")
     assert refused.value.code == "held"
     core.run_policy("bob", "B", "pi_b")
-    core.take_control("alice", "B", "Alice")  # the person takes B: the policy run ends
-    assert core.policies == {}
+    core.take_control("alice", "B", "Alice")  # the person intervenes on B: the policy stays deployed
+    assert set(core.policies) == {"B"}
     kinds = [e.kind for e in core.drain_events()]
-    assert kinds == ["control_taken", "policy_started", "policy_stopped", "control_taken"]
+    assert kinds == ["control_taken", "policy_started", "intervention_started", "control_taken"]
     core.release("alice")
-    core.run_policy("bob", "B", "pi_b")
+    assert [e.kind for e in core.drain_events()] == ["intervention_ended", "control_released"]
     core.tick()
     core.estop_all("bob")
     stop = core.tick()
@@ -268,3 +268,65 @@ def test_policies_yield_to_people_and_to_the_estop() -> None:
     with pytest.raises(ControlError) as refused:
         token_core.run_policy("alice", "B", "pi_b")
     assert refused.value.code == "bad_token"
+
+
+def test_an_intervention_mixes_the_chosen_dims_and_hands_back_without_a_jump() -> None:
+    core, clock = ready_core()
+    core.run_policy("bob", "A", "pi_a")
+    policy = np.full(ACTION_DIM, 0.1)
+    policy[list(BASE)] = [0.04, 0.0, 0.0]
+    core.offer_policy_action("pi_a", "A", policy)
+    running = core.tick()["A"]
+    core.take_control("alice", "A", "Alice")
+    core.select_source("alice", "bus:rig")
+    core.set_correction("alice", list(BASE))  # stop the base, keep the policy's arms
+    operator = policy.copy()
+    operator[list(BASE)] = 0.0
+    operator[LEFT_ARM[0]] = 0.4  # the person's arm input is not used: the arms stay the policy's
+    ticked = core.tick_detailed()["A"]  # the takeover tick: from the running command, within the clamp
+    assert np.abs(ticked.action - running).max() <= 0.1 + 1e-9
+    running = ticked.action
+    for _ in range(5):
+        clock.now += 0.02
+        core.offer_device_command("rig", "A", operator)
+        core.offer_policy_action("pi_a", "A", policy)
+        ticked = core.tick_detailed()["A"]
+        assert np.abs(ticked.action - running).max() <= 0.1 + 1e-9, "no jump beyond the per-step limit"
+        running = ticked.action
+    assert ticked.human_dims.tolist() == [d in BASE for d in range(ACTION_DIM)]
+    np.testing.assert_allclose(ticked.action[list(BASE)], 0.0)
+    np.testing.assert_allclose(ticked.action[3:], policy[3:])  # unselected dims: the policy's
+    with pytest.raises(ControlError):
+        core.set_correction("alice", [99])
+    core.release("alice")  # hand back: the policy drives again, from where the person left it
+    clock.now += 0.02
+    core.offer_policy_action("pi_a", "A", policy)
+    back = core.tick_detailed()["A"]
+    assert not back.human_dims.any() and back.action[0] == pytest.approx(0.04)
+
+
+def test_a_partner_pause_holds_for_its_duration_and_is_reported() -> None:
+    core, clock = ready_core()
+    core.run_policy("bob", "B", "pi_b")
+    moving = np.full(ACTION_DIM, 0.1)
+    moving[0] = 0.05
+    core.offer_policy_action("pi_b", "B", moving)
+    core.tick()
+    core.pause("alice", "B", 1.0)
+    held_ticks = 0
+    for _ in range(60):
+        clock.now += 0.02
+        core.offer_policy_action("pi_b", "B", moving)
+        action = core.tick()["B"]
+        if action[0] == 0.0:
+            held_ticks += 1
+    assert held_ticks == 50 - 1 or held_ticks == 50, held_ticks  # 1.0 s at 50 Hz, +- one tick
+    events = {e.kind: e.detail for e in core.drain_events()}
+    assert events["pause_ended"]["planned_s"] == "1.000"
+    assert abs(float(events["pause_ended"]["actual_s"]) - 1.0) <= 0.02
+    with pytest.raises(ControlError):
+        core.pause("alice", "B", 0.0)
+    core.pause("alice", "A")  # until resumed
+    core.resume("alice", "A")
+    with pytest.raises(ControlError):
+        core.resume("alice", "A")

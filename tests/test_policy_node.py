@@ -92,10 +92,12 @@ def test_a_deployed_policy_node_drives_its_robot_and_hears_nothing_of_the_partne
             after_b = np.array(robots.rx.latest_state("B").position)  # type: ignore[union-attr]
             assert np.abs(after_b[3:] - before_b[3:]).max() < 0.02, "robot B moved"
             assert operator.call("episode_stop", outcome="success").ok
-            # A person taking over ends the deployment; the robot is theirs.
+            # A person taking over intervenes: the policy stays deployed and drives again after.
             assert operator.call("take_control", robot="A", operator="Ada").ok
-            assert operator.call("status").status.policies == {}
+            assert operator.call("status").status.policies == {"A": "turner"}
             assert operator.call("release").ok
+            assert operator.call("stop_policy", robot="A").ok
+            assert operator.call("status").status.policies == {}
         finally:
             node.close()
             node_bus.close()

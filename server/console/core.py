@@ -38,6 +38,16 @@ class Holder:
 
 
 @dataclass(frozen=True)
+class Pause:
+    start_s: float
+    until_s: float | None  # None: until resumed
+    planned_s: float | None
+
+
+MAX_PAUSE_S = 60.0
+
+
+@dataclass(frozen=True)
 class CoreEvent:
     kind: str
     detail: dict[str, str]
@@ -99,6 +109,8 @@ class ConsoleCore:
         self.policies: dict[str, BusDeviceInput] = {}  # robot -> the policy node deployed on it
         self.deployments: dict[str, PolicyDescription] = {}  # robot -> what that node said it is
         self._pending_stop: set[str] = set()
+        self.correction = ALL_HUMAN_DIMS.copy()  # dims the holder corrects (a policy keeps the rest)
+        self.paused: dict[str, Pause] = {}
         self._events: list[CoreEvent] = []
 
     # ------------------------------------------------------------------ clients
@@ -150,10 +162,9 @@ class ConsoleCore:
             current = self.holder
             if current is not None and current.client != client and not force:
                 raise ControlError("held", f"robot {current.robot} is held by {current.operator}; force to take over")
-            if robot in self.policies:
-                self._end_policy(robot, "operator_took_control")
             if current is not None:
-                self._stop_robot(current.robot)
+                if current.robot != robot:
+                    self._hand_back(current)
                 if current.client != client:
                     self._emit(
                         "control_forced",
@@ -164,7 +175,13 @@ class ConsoleCore:
             if current is None or current.client != client:
                 self.source = BROWSER  # each holder picks their own device; the browser is the default
             self.holder = Holder(client, operator.strip(), robot, self.clock())
-            self._start_from_measured(robot)
+            self.correction = ALL_HUMAN_DIMS.copy()  # a new holder corrects everything until they choose
+            if robot in self.policies and robot in self.last_command:
+                # An intervention on a policy rollout: start from the command the robot runs now.
+                self.browser.reset_to(self.last_command[robot])
+                self._emit("intervention_started", robot=robot, operator=operator.strip(), dims="all")
+            else:
+                self._start_from_measured(robot)
             self._pending_stop.discard(robot)
             for replay in self.replays.values():
                 replay.started_s = None
@@ -203,8 +220,57 @@ class ConsoleCore:
         if holder is None:
             return
         self.holder = None
-        self._stop_robot(holder.robot)
+        self._hand_back(holder)
         self._emit("control_released", robot=holder.robot, operator=holder.operator, reason=reason)
+
+    def _hand_back(self, holder: Holder) -> None:
+        """A robot a person let go of: its deployed policy drives it again (smoothly: its next
+        commands pass the per-step clamp from where the person left it), or it stops."""
+        if holder.robot in self.policies:
+            self._emit("intervention_ended", robot=holder.robot, operator=holder.operator)
+        else:
+            self._stop_robot(holder.robot)
+
+    def set_correction(self, client: str, dims: list[int]) -> None:
+        """The dims the holder corrects; on a robot running a policy the others stay the policy's."""
+        with self._lock:
+            holder = self._require_holder(client)
+            if not dims or any(not 0 <= d < ACTION_DIM for d in dims):
+                raise ControlError("invalid", f"correction dims must be a non-empty subset of 0..{ACTION_DIM - 1}")
+            self.correction = np.zeros(ACTION_DIM, dtype=bool)
+            self.correction[dims] = True
+            self._emit("correction_selected", robot=holder.robot, dims=",".join(map(str, sorted(set(dims)))))
+
+    # ------------------------------------------------------------------ partner pauses
+    def pause(self, client: str, robot: str, duration_s: float | None = None) -> None:
+        """Hold `robot` for `duration_s` (None: until resume), whatever drives it."""
+        with self._lock:
+            if client not in self.clients:
+                raise ControlError("unknown_client", f"client {client!r} is not connected")
+            if robot not in self.robots:
+                raise ControlError("unknown_robot", f"no robot {robot!r}")
+            if duration_s is not None and not (np.isfinite(duration_s) and 0 < duration_s <= MAX_PAUSE_S):
+                raise ControlError("invalid", f"pause duration must be in (0, {MAX_PAUSE_S:g}] s")
+            now = self.clock()
+            self.paused[robot] = Pause(now, None if duration_s is None else now + duration_s, duration_s)
+            self._emit("pause_started", robot=robot, planned_s="" if duration_s is None else f"{duration_s:.3f}")
+
+    def pause_left(self) -> dict[str, float]:
+        """robot -> seconds of pause left (-1 until resumed)."""
+        with self._lock:
+            now = self.clock()
+            return {r: -1.0 if p.until_s is None else max(0.0, p.until_s - now) for r, p in self.paused.items()}
+
+    def resume(self, client: str, robot: str) -> None:
+        with self._lock:
+            if robot not in self.paused:
+                raise ControlError("not_paused", f"robot {robot} is not paused")
+            self._end_pause(robot, self.clock())
+
+    def _end_pause(self, robot: str, now: float) -> None:
+        pause = self.paused.pop(robot)
+        planned = "" if pause.planned_s is None else f"{pause.planned_s:.3f}"
+        self._emit("pause_ended", robot=robot, planned_s=planned, actual_s=f"{now - pause.start_s:.3f}")
 
     def _require_holder(self, client: str) -> Holder:
         if self.holder is None or self.holder.client != client:
@@ -361,20 +427,33 @@ class ConsoleCore:
             self._pending_stop.clear()
             if self.estop:
                 return out
+            for robot, pause in list(self.paused.items()):
+                if pause.until_s is not None and now >= pause.until_s:
+                    self._end_pause(robot, now)
+                elif robot not in out and robot in self.last_command:
+                    action = self.limiter.apply(stop_action(self.last_command[robot]), self.last_command[robot])
+                    self.last_command[robot] = action
+                    out[robot] = TickedCommand(action, None, NO_HUMAN_DIMS)
+            holder = self.holder
             for robot, policy in self.policies.items():
-                if robot not in out:
+                if robot not in out and (holder is None or holder.robot != robot):
                     previous = self.last_command[robot]
                     action = self.limiter.apply(policy.desired(previous, now), previous)
                     self.last_command[robot] = action
                     out[robot] = TickedCommand(action, None, NO_HUMAN_DIMS)
-            holder = self.holder
             if holder is None or holder.robot in out:
                 return out
             previous = self.last_command[holder.robot]
-            desired = self._input().desired(previous, now)
+            operator = self._input().desired(previous, now)
+            policy = self.policies.get(holder.robot)
+            if policy is not None:  # an intervention: the person's dims, the policy's elsewhere
+                dims = self.correction
+                desired = np.where(dims, operator, policy.desired(previous, now))
+            else:
+                dims, desired = ALL_HUMAN_DIMS, operator
             command = self.limiter.apply(desired, previous)
             self.last_command[holder.robot] = command
-            out[holder.robot] = TickedCommand(command, self.limiter.bound(desired, previous), ALL_HUMAN_DIMS)
+            out[holder.robot] = TickedCommand(command, self.limiter.bound(operator, previous), dims.copy())
             return out
 
     # ------------------------------------------------------------------ views

@@ -144,6 +144,8 @@ class ConsoleNode:
             episode_stage=episode.stage,
             recording_error=episode.error,
             policies={robot: policy.device for robot, policy in core.policies.items()},
+            correction=[int(d) for d in np.flatnonzero(core.correction)] if holder else [],
+            paused=core.pause_left(),
         )
 
     def _publish_commands(self, commands: dict[str, TickedCommand]) -> None:

@@ -53,6 +53,9 @@ class OperatorApi:
             "episode_stop": lambda r: self.episodes.stop(r.outcome, r.notes),
             "run_policy": self._run_policy,
             "stop_policy": lambda r: self.core.stop_policy(r.client, r.robot),
+            "set_correction": lambda r: self.core.set_correction(r.client, r.dims),
+            "pause": lambda r: self.core.pause(r.client, r.robot, r.duration_s or None),
+            "resume": lambda r: self.core.resume(r.client, r.robot),
             "status": lambda r: None,
         }
         for action, handler in handlers.items():

@@ -376,6 +376,8 @@ class ConsoleStatus(_Base):
     episode_stage: str = ""  # its stage label
     recording_error: str = ""  # why the last episode stopped on its own or could not start
     policies: dict[str, str] = {}  # robot -> the policy node driving it
+    correction: list[int] = []  # dims the holder corrects (the deployed policy keeps the others)
+    paused: dict[str, float] = {}  # robot -> seconds of pause left (-1: until resumed)
 
 
 class OperatorRequest(_Base):
@@ -394,6 +396,8 @@ class OperatorRequest(_Base):
     outcome: str = ""  # episode_stop: success, failure or aborted
     notes: str = ""  # episode_start / episode_stop: free text kept in the episode's metadata
     variation: DeploymentVariation | None = None  # run_policy: the deployment variation to apply
+    dims: list[int] = []  # set_correction: the dims (0..16) the holder corrects
+    duration_s: float = 0.0  # pause: how long; 0 holds until resume
 
     def __post_init__(self) -> None:
         if not 0 < len(self.client) <= 128:

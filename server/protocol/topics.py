@@ -178,6 +178,9 @@ OPERATOR_ACTIONS = (
     "episode_stop",
     "run_policy",
     "stop_policy",
+    "set_correction",
+    "pause",
+    "resume",
     "status",
 )
 OPERATOR_API = {
