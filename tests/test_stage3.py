@@ -1,0 +1,93 @@
+"""A headless Stage 3 session over the bus: both robots run scripted policy nodes, the operator
+intervenes on A's base only, and the recording and the training reader show exactly that."""
+
+from __future__ import annotations
+
+import bisect
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+
+from datastore import channels as ch
+from datastore.layout import DatasetLayout
+from datastore.reader import DatasetReader, ReaderConfig
+from policies.node import PolicyNode
+from policies.scripted import ScriptedPolicy
+from server.protocol.layout import BASE
+from tests.support import OperatorClient, RobotClient, client_bus, console_process, sim_process, wait_until
+
+BASE_DIMS = list(BASE)
+
+
+def test_an_intervention_on_the_base_only_is_executed_and_recorded_tick_for_tick(tmp_path: Path) -> None:
+    with (
+        sim_process("--cameras.no-enabled", tmp_path=str(tmp_path)) as backend,
+        console_process(backend, tmp_path=str(tmp_path)) as console,
+    ):
+        robots = RobotClient(backend)
+        bus = client_bus(backend.endpoint)
+        nodes = [PolicyNode(ScriptedPolicy("painting", r), r, bus, name=f"pi-{r}") for r in "AB"]
+        try:
+            robots.wait_ready()
+            operator = OperatorClient(robots.bus, "op")
+            operator.wait_console()
+            for node in nodes:
+                node.start()
+            assert wait_until(lambda: all(node.proposed > 0 for node in nodes), 20.0)
+            for robot in "AB":
+                assert operator.call("run_policy", robot=robot, source=f"pi-{robot}").ok
+            assert wait_until(lambda: operator.call("episode_start", stage="stage3").ok, 20.0, 0.2)
+            time.sleep(1.0)
+            assert operator.call("take_control", robot="A", operator="Ada").ok
+            assert operator.call("select_source", source="bus:rig").ok
+            assert operator.call("set_correction", dims=BASE_DIMS).ok
+            end = time.monotonic() + 1.5
+            while time.monotonic() < end:  # the operator holds A's base still; the arms stay the policy's
+                state = robots.rx.latest_state("A")
+                assert state is not None
+                operator.teleop("rig", "A", np.concatenate([np.zeros(3), np.array(state.position)[3:]]))
+                time.sleep(0.02)
+            assert operator.call("release").ok
+            time.sleep(1.0)
+            assert operator.call("episode_stop", outcome="success").ok
+        finally:
+            for node in nodes:
+                node.close()
+            bus.close()
+            robots.close()
+    episode = DatasetLayout(Path(console.dataset)).episode_files()[-1]
+    topics: dict[str, list[tuple[int, dict]]] = {}
+    with open(episode, "rb") as stream:
+        for _, channel, message in make_reader(stream).iter_messages():
+            if channel.message_encoding == ch.JSON:
+                topics.setdefault(channel.topic, []).append((message.log_time, json.loads(message.data)))
+    commands = topics[ch.COMMAND.key("A")]
+    masks = {m["header"]["seq"]: m["mask"] for _, m in topics[ch.MASK.key("A")]}
+    proposals = topics[ch.POLICY.key("A")]
+    proposal_times = [t for t, _ in proposals]
+    corrected = 0
+    for log_ns, command in commands:
+        mask = masks[command["header"]["seq"]]  # one mask per command, tick for tick
+        assert mask in ([False] * 17, [i in BASE for i in range(17)]), mask
+        if not any(mask):
+            continue
+        corrected += 1
+        # The proposal the console had when it sent this command: the latest one before it.
+        latest = proposals[bisect.bisect_left(proposal_times, log_ns) - 1][1]
+        action, proposed = np.array(command["action"]), np.array(latest["action"])
+        assert np.abs(action[3:] - proposed[3:]).max() < 0.051, "unselected dims follow the policy"
+    assert corrected > 50, f"only {corrected} corrected ticks recorded"
+    kinds = [e["kind"] for _, e in topics[ch.EVENTS.key()]]
+    assert "intervention_started" in kinds and "intervention_ended" in kinds
+
+    reader = DatasetReader(Path(console.dataset), ReaderConfig(chunk=10, robots=("A",), intervention_weight=4.0))
+    weights = []
+    for i in range(len(reader)):
+        sample = reader.sample(i)
+        rows = sample["loss_mask"][sample["loss_mask"].any(axis=1)]
+        assert all(row.tolist() == [d in BASE for d in range(17)] for row in rows), "only the base is supervised"
+        weights.append(float(sample["weight"]))
+    assert 4.0 in weights and 1.0 in weights, "corrected ticks are up-weighted, the ones before them are not"
