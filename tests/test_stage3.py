@@ -14,12 +14,14 @@ from mcap.reader import make_reader
 from datastore import channels as ch
 from datastore.layout import DatasetLayout
 from datastore.reader import DatasetReader, ReaderConfig
+from policies.interface import Observation
 from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
-from server.protocol.layout import BASE
+from server.protocol.layout import BASE, LEFT_ARM
 from tests.support import OperatorClient, RobotClient, client_bus, console_process, sim_process, wait_until
 
 BASE_DIMS = list(BASE)
+WAIST = LEFT_ARM[0]
 
 
 def test_an_intervention_on_the_base_only_is_executed_and_recorded_tick_for_tick(tmp_path: Path) -> None:
@@ -91,3 +93,71 @@ def test_an_intervention_on_the_base_only_is_executed_and_recorded_tick_for_tick
         assert all(row.tolist() == [d in BASE for d in range(17)] for row in rows), "only the base is supervised"
         weights.append(float(sample["weight"]))
     assert 4.0 in weights and 1.0 in weights, "corrected ticks are up-weighted, the ones before them are not"
+
+
+class SweepWaist:
+    """Sweeps the left waist around the first pose it sees, 0.5 Hz: every tick's command differs."""
+
+    chunk = 20
+
+    def __init__(self) -> None:
+        self.start: np.ndarray | None = None
+
+    def reset(self) -> None:
+        pass
+
+    def predict(self, observation: Observation) -> np.ndarray:
+        if self.start is None:
+            self.start = observation.state[-1, :17].copy()
+        ticks = observation.tick + np.arange(self.chunk)
+        chunk = np.repeat(self.start[None], self.chunk, axis=0)
+        chunk[:, BASE_DIMS] = 0.0
+        chunk[:, WAIST] += 0.3 * np.sin(2 * np.pi * 0.5 * ticks * 0.02)
+        return chunk
+
+
+def test_a_one_second_partner_pause_holds_the_robot_for_fifty_ticks_and_is_recorded(tmp_path: Path) -> None:
+    with (
+        sim_process("--cameras.no-enabled", tmp_path=str(tmp_path)) as backend,
+        console_process(backend, tmp_path=str(tmp_path)) as console,
+    ):
+        robots = RobotClient(backend)
+        bus = client_bus(backend.endpoint)
+        node = PolicyNode(SweepWaist(), "B", bus, name="sweep-B")
+        try:
+            robots.wait_ready()
+            operator = OperatorClient(robots.bus, "op")
+            operator.wait_console()
+            node.start()
+            assert wait_until(lambda: node.proposed > 0, 20.0)
+            assert operator.call("run_policy", robot="B", source="sweep-B").ok
+            assert wait_until(lambda: operator.call("episode_start", stage="eval").ok, 20.0, 0.2)
+            time.sleep(1.0)
+            reply = operator.call("pause", robot="B", duration_s=1.0)
+            assert reply.ok and 0.9 < reply.status.paused["B"] <= 1.0
+            time.sleep(2.0)
+            assert operator.call("status").status.paused == {}
+            assert operator.call("episode_stop", outcome="success").ok
+        finally:
+            node.close()
+            bus.close()
+            robots.close()
+    episode = DatasetLayout(Path(console.dataset)).episode_files()[-1]
+    waists, events = [], []
+    with open(episode, "rb") as stream:
+        for _, channel, message in make_reader(stream).iter_messages():
+            if channel.topic == ch.COMMAND.key("B"):
+                waists.append(json.loads(message.data)["action"][WAIST])
+            elif channel.topic == ch.EVENTS.key():
+                events.append(json.loads(message.data))
+    still = np.abs(np.diff(waists)) < 1e-12  # the sweep changes the waist every tick, except while held
+    longest = run = 0
+    for flag in still:
+        run = run + 1 if flag else 0
+        longest = max(longest, run)
+    # Held commands repeat the last moving one: `longest` of them in a row.
+    print(f"the pause held B for {longest} commands")
+    assert 49 <= longest <= 51, f"held for {longest} commands (1.0 s is 50 at 50 Hz, +- one tick)"
+    ended = [e for e in events if e["kind"] == "pause_ended"]
+    assert len(ended) == 1 and ended[0]["detail"]["planned_s"] == "1.000"
+    assert abs(float(ended[0]["detail"]["actual_s"]) - 1.0) <= 0.02
