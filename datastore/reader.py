@@ -182,8 +182,8 @@ class DatasetReader:
                 out[i] = _decode(stream.data[j], cv2.IMREAD_GRAYSCALE, f"{topic} partner mask") > 0
         return out
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        """Every sample stacked (images excluded): for small datasets and tests."""
+    def arrays(self, images: bool = False) -> dict[str, np.ndarray]:
+        """Every sample stacked (images only when asked): for small datasets, training, tests."""
         samples = [self.sample(i) for i in range(len(self))]
-        keys = [key for key in samples[0] if not key.startswith("image_")] if samples else []
+        keys = [key for key in samples[0] if images or not key.startswith("image_")] if samples else []
         return {key: np.stack([s[key] for s in samples]) for key in keys}

@@ -43,12 +43,6 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _stack(reader: DatasetReader) -> dict[str, torch.Tensor]:
-    samples = [reader.sample(i) for i in range(len(reader))]
-    keys = [k for k in samples[0] if k != "robot"]
-    return {k: torch.from_numpy(np.stack([np.asarray(s[k]) for s in samples])) for k in keys}
-
-
 def train(config: TrainConfig, progress: bool = True) -> TrainResult:
     torch.manual_seed(config.seed)
     model_config = config.model_config()
@@ -70,7 +64,7 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
         raise ValueError(
             f"no supervised samples of robot {config.robot} in stages {', '.join(config.stages)} of {config.dataset}"
         )
-    data = _stack(reader)
+    data = {key: torch.from_numpy(value) for key, value in reader.arrays(images=True).items() if key != "robot"}
     model = build_model(config.backbone, model_config)
     model.fit_normalization(data)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
