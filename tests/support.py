@@ -418,3 +418,33 @@ class OperatorClient:
                 action=list(map(float, action)),
             )
         )
+
+
+@dataclass
+class PolicyStack:
+    """The real simulator (no cameras) and console, a test's view of the robots, an operator
+    client with the console ready, and a bus session for in-process policy nodes."""
+
+    backend: BackendProcess
+    console: ConsoleProcess
+    robots: RobotClient
+    operator: OperatorClient
+    bus: Bus
+
+
+@contextlib.contextmanager
+def policy_stack(tmp_path: str, operator: str = "op") -> Iterator[PolicyStack]:
+    with (
+        sim_process("--cameras.no-enabled", tmp_path=tmp_path) as backend,
+        console_process(backend, tmp_path=tmp_path) as console,
+    ):
+        robots = RobotClient(backend)
+        bus = client_bus(backend.endpoint)
+        try:
+            robots.wait_ready()
+            client = OperatorClient(robots.bus, operator)
+            client.wait_console()
+            yield PolicyStack(backend, console, robots, client, bus)
+        finally:
+            bus.close()
+            robots.close()

@@ -20,10 +20,8 @@ from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.layout import BASE, LEFT_ARM
 from tests.support import (
-    OperatorClient,
     RobotClient,
-    client_bus,
-    console_process,
+    policy_stack,
     read_log,
     sim_process,
     spawn_cli,
@@ -56,17 +54,10 @@ class TurnLeftWaist:
 
 
 def test_a_deployed_policy_node_drives_its_robot_and_hears_nothing_of_the_partner(tmp_path: Path) -> None:
-    with (
-        sim_process("--cameras.no-enabled", tmp_path=str(tmp_path)) as backend,
-        console_process(backend, tmp_path=str(tmp_path)) as console,
-    ):
-        robots = RobotClient(backend)
-        node_bus = client_bus(backend.endpoint)
-        node = PolicyNode(TurnLeftWaist(), "A", node_bus, name="turner")
+    with policy_stack(str(tmp_path), operator="script") as stack:
+        robots, operator, console = stack.robots, stack.operator, stack.console
+        node = PolicyNode(TurnLeftWaist(), "A", stack.bus, name="turner")
         try:
-            robots.wait_ready()
-            operator = OperatorClient(robots.bus, "script")
-            operator.wait_console()
             node.start()
             assert wait_until(lambda: node.proposed > 10, 20.0), "the node proposes nothing"
             before_a = np.array(robots.rx.latest_state("A").position)  # type: ignore[union-attr]
@@ -100,8 +91,6 @@ def test_a_deployed_policy_node_drives_its_robot_and_hears_nothing_of_the_partne
             assert operator.call("status").status.policies == {}
         finally:
             node.close()
-            node_bus.close()
-            robots.close()
     assert node.received_keys, "the node heard nothing"
     assert not [k for k in node.received_keys if "/robot/B/" in k or "/policy/" in k], node.received_keys
     assert {t.STATE.key(robot="A"), t.EXECUTED.key(robot="A")} <= node.received_keys

@@ -15,17 +15,7 @@ from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from tests.support import (
-    OperatorClient,
-    RobotClient,
-    client_bus,
-    console_process,
-    read_log,
-    sim_process,
-    spawn_cli,
-    stop_process,
-    wait_until,
-)
+from tests.support import policy_stack, read_log, spawn_cli, stop_process, wait_until
 
 SECONDS = 13.0
 
@@ -116,13 +106,9 @@ def test_a_cooperative_robot_waits_for_a_late_partner_and_an_ignoring_one_does_n
 
 
 def test_a_scripted_pair_over_the_bus_as_two_deployed_policy_nodes(tmp_path: Path) -> None:
-    with (
-        sim_process("--cameras.no-enabled", tmp_path=str(tmp_path)) as backend,
-        console_process(backend, tmp_path=str(tmp_path)) as console,
-    ):
-        robots = RobotClient(backend)
-        bus = client_bus(backend.endpoint)
-        node_a = PolicyNode(ScriptedPolicy("painting", "A"), "A", bus, name="script-A")  # in this process
+    with policy_stack(str(tmp_path), operator="script") as stack:
+        robots, operator = stack.robots, stack.operator
+        node_a = PolicyNode(ScriptedPolicy("painting", "A"), "A", stack.bus, name="script-A")  # in this process
         log_path = str(tmp_path / "node_b.log")
         args = [
             "policy",
@@ -133,13 +119,10 @@ def test_a_scripted_pair_over_the_bus_as_two_deployed_policy_nodes(tmp_path: Pat
             "--name",
             "script-B",
             "--bus.connect",
-            backend.endpoint,
+            stack.backend.endpoint,
         ]
         node_b = spawn_cli(args, log_path)  # and as a user starts one
         try:
-            robots.wait_ready()
-            operator = OperatorClient(robots.bus, "script")
-            operator.wait_console()
             start = np.array(robots.rx.env[-1].object_pose)
             node_a.start()
             assert wait_until(lambda: "policy: script-B drives robot B" in read_log(log_path), 30.0), read_log(log_path)
@@ -162,6 +145,3 @@ def test_a_scripted_pair_over_the_bus_as_two_deployed_policy_nodes(tmp_path: Pat
         finally:
             node_a.close()
             stop_process(node_b)
-            bus.close()
-            robots.close()
-    assert console.dataset

@@ -18,24 +18,17 @@ from policies.interface import Observation
 from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
 from server.protocol.layout import BASE, LEFT_ARM
-from tests.support import OperatorClient, RobotClient, client_bus, console_process, sim_process, wait_until
+from tests.support import policy_stack, wait_until
 
 BASE_DIMS = list(BASE)
 WAIST = LEFT_ARM[0]
 
 
 def test_an_intervention_on_the_base_only_is_executed_and_recorded_tick_for_tick(tmp_path: Path) -> None:
-    with (
-        sim_process("--cameras.no-enabled", tmp_path=str(tmp_path)) as backend,
-        console_process(backend, tmp_path=str(tmp_path)) as console,
-    ):
-        robots = RobotClient(backend)
-        bus = client_bus(backend.endpoint)
-        nodes = [PolicyNode(ScriptedPolicy("painting", r), r, bus, name=f"pi-{r}") for r in "AB"]
+    with policy_stack(str(tmp_path)) as stack:
+        robots, operator, console = stack.robots, stack.operator, stack.console
+        nodes = [PolicyNode(ScriptedPolicy("painting", r), r, stack.bus, name=f"pi-{r}") for r in "AB"]
         try:
-            robots.wait_ready()
-            operator = OperatorClient(robots.bus, "op")
-            operator.wait_console()
             for node in nodes:
                 node.start()
             assert wait_until(lambda: all(node.proposed > 0 for node in nodes), 20.0)
@@ -58,8 +51,6 @@ def test_an_intervention_on_the_base_only_is_executed_and_recorded_tick_for_tick
         finally:
             for node in nodes:
                 node.close()
-            bus.close()
-            robots.close()
     episode = DatasetLayout(Path(console.dataset)).episode_files()[-1]
     topics: dict[str, list[tuple[int, dict]]] = {}
     with open(episode, "rb") as stream:
@@ -117,17 +108,10 @@ class SweepWaist:
 
 
 def test_a_one_second_partner_pause_holds_the_robot_for_fifty_ticks_and_is_recorded(tmp_path: Path) -> None:
-    with (
-        sim_process("--cameras.no-enabled", tmp_path=str(tmp_path)) as backend,
-        console_process(backend, tmp_path=str(tmp_path)) as console,
-    ):
-        robots = RobotClient(backend)
-        bus = client_bus(backend.endpoint)
-        node = PolicyNode(SweepWaist(), "B", bus, name="sweep-B")
+    with policy_stack(str(tmp_path)) as stack:
+        operator, console = stack.operator, stack.console
+        node = PolicyNode(SweepWaist(), "B", stack.bus, name="sweep-B")
         try:
-            robots.wait_ready()
-            operator = OperatorClient(robots.bus, "op")
-            operator.wait_console()
             node.start()
             assert wait_until(lambda: node.proposed > 0, 20.0)
             assert operator.call("run_policy", robot="B", source="sweep-B").ok
@@ -140,8 +124,6 @@ def test_a_one_second_partner_pause_holds_the_robot_for_fifty_ticks_and_is_recor
             assert operator.call("episode_stop", outcome="success").ok
         finally:
             node.close()
-            bus.close()
-            robots.close()
     episode = DatasetLayout(Path(console.dataset)).episode_files()[-1]
     waists, events = [], []
     with open(episode, "rb") as stream:
