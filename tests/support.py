@@ -422,8 +422,9 @@ class OperatorClient:
 
 @dataclass
 class PolicyStack:
-    """The real simulator (no cameras) and console, a test's view of the robots, an operator
-    client with the console ready, and a bus session for in-process policy nodes."""
+    """The real simulator (no cameras) and console, a test's view of the robots (states and an
+    environment state received), an operator client with the console ready, and a bus session
+    for in-process policy nodes."""
 
     backend: BackendProcess
     console: ConsoleProcess
@@ -442,6 +443,7 @@ def policy_stack(tmp_path: str, operator: str = "op") -> Iterator[PolicyStack]:
         bus = client_bus(backend.endpoint)
         try:
             robots.wait_ready()
+            assert wait_until(lambda: bool(robots.rx.env), START_TIMEOUT_S), "no environment state from the sim"
             client = OperatorClient(robots.bus, operator)
             client.wait_console()
             yield PolicyStack(backend, console, robots, client, bus)
