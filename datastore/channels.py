@@ -23,6 +23,7 @@ from google.protobuf import descriptor_pb2
 from google.protobuf.descriptor import FileDescriptor
 from google.protobuf.message import Message as ProtoMessage
 
+from server.intervention.stages import STAGES as STAGE_RULES
 from server.protocol import messages as m
 
 PROFILE = "sai"  # MCAP header profile
@@ -36,7 +37,7 @@ OUTCOME_METADATA = "episode_end"  # written when it ends (or by recovery: outcom
 SESSION_METADATA = "session"
 MODEL_ATTACHMENT = "robot_model.xml"  # the backend's MJCF; its assets as "assets/<name>"
 
-STAGES = ("stage1", "stage2", "stage3", "eval")
+STAGES = tuple(STAGE_RULES)
 OUTCOMES = ("success", "failure", "aborted", "interrupted")
 
 

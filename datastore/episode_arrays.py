@@ -30,6 +30,7 @@ class RobotArrays:
     torques: np.ndarray  # (T, 12)
     action: np.ndarray  # (T, 17) what the robot applied
     mask: np.ndarray  # (T, 17) bool: dims a person drove on that tick
+    override: np.ndarray  # (T,) bool: a safety override drove it (never a training label)
     log_ns: np.ndarray  # (T,) when the console received each tick
 
 
@@ -90,15 +91,17 @@ def load_episode(path: Path, robots: tuple[str, ...] = ("A", "B"), images: bool 
         torques = sorted(rows.get(ch.TORQUES.key(robot), []), key=lambda row: row[1])
         state_at = _latest_at_or_before(np.array([row[1] for row in states], dtype=np.int64), stamps)
         torque_at = _latest_at_or_before(np.array([row[1] for row in torques], dtype=np.int64), stamps)
-        masks = {row[2]["header"]["seq"]: row[2]["mask"] for row in rows.get(ch.MASK.key(robot), [])}
-        no_mask = [False] * ACTION_DIM
+        masks = {row[2]["header"]["seq"]: row[2] for row in rows.get(ch.MASK.key(robot), [])}
+        no_mask = {"mask": [False] * ACTION_DIM, "label": True}
+        tick_masks = [masks.get(row[2]["command_seq"], no_mask) for row in executed]
         arrays[robot] = RobotArrays(
             stamp_ns=stamps,
             position=_hold(np.array([row[2]["position"] for row in states]), state_at, ACTION_DIM),
             velocity=_hold(np.array([row[2]["velocity"] for row in states]), state_at, ACTION_DIM),
             torques=_hold(np.array([row[2]["torques"] for row in torques]), torque_at, TORQUE_DIM),
             action=np.array([row[2]["action"] for row in executed], dtype=np.float64),
-            mask=np.array([masks.get(row[2]["command_seq"], no_mask) for row in executed], dtype=bool),
+            mask=np.array([mask["mask"] for mask in tick_masks], dtype=bool),
+            override=np.array([not mask.get("label", True) for mask in tick_masks], dtype=bool),
             log_ns=np.array([row[0] for row in executed], dtype=np.int64),
         )
     streams = {

@@ -8,7 +8,7 @@ A sample at tick t of one robot:
 - target: the K actions from t on (zero past the episode end);
 - loss mask (K x 17): all ones for a demonstration (the teleoperated robot of a stage 1 or
   stage 2 episode), the recorded per-dim correction mask for a stage 3 intervention episode,
-  zero for a robot nobody drove, and zero past the episode end;
+  zero for a robot nobody drove, on ticks a safety override drove, and past the episode end;
 - weight: `intervention_weight` when a person corrected any dim at t, else 1.
 Episodes are chosen by stage, robot, task and outcome from their metadata (no full scan).
 """
@@ -80,12 +80,15 @@ def episode_matches(info: EpisodeInfo, config: ReaderConfig) -> bool:
     )
 
 
-def loss_mask_for(info: EpisodeInfo, robot: str, recorded: np.ndarray) -> np.ndarray:
+def loss_mask_for(info: EpisodeInfo, robot: str, recorded: np.ndarray, override: np.ndarray) -> np.ndarray:
+    """Ticks a safety override drove are never labels, whatever the stage."""
     if info.stage in DEMONSTRATION_STAGES and info.teleoperated == robot:
-        return np.ones_like(recorded, dtype=bool)
-    if info.stage == INTERVENTION_STAGE:
-        return recorded.astype(bool)
-    return np.zeros_like(recorded, dtype=bool)
+        mask = np.ones_like(recorded, dtype=bool)
+    elif info.stage == INTERVENTION_STAGE:
+        mask = recorded.astype(bool)
+    else:
+        return np.zeros_like(recorded, dtype=bool)
+    return mask & ~override[:, None]
 
 
 def _decode(data: bytes, flags: int, what: str) -> np.ndarray:
@@ -106,7 +109,7 @@ class DatasetReader:
         for info in self.episodes:
             episode = load_episode(info.path, self.config.robots, images=bool(self.config.cameras))
             for robot, arrays in episode.robots.items():
-                track = _Track(episode, robot, arrays, loss_mask_for(info, robot, arrays.mask))
+                track = _Track(episode, robot, arrays, loss_mask_for(info, robot, arrays.mask, arrays.override))
                 track.camera_topics = [self._camera_topic(episode, robot, name) for name in self.config.cameras]
                 number = len(self._tracks)
                 self._tracks.append(track)
@@ -140,7 +143,9 @@ class DatasetReader:
         inside = future < steps
         target = np.where(inside[:, None], arrays.action[np.clip(future, None, steps - 1)], 0.0)
         loss_mask = np.where(inside[:, None], track.loss_mask[np.clip(future, None, steps - 1)], False)
-        intervening = track.episode.info.stage == INTERVENTION_STAGE and bool(arrays.mask[t].any())
+        intervening = (
+            track.episode.info.stage == INTERVENTION_STAGE and bool(arrays.mask[t].any()) and not arrays.override[t]
+        )
         out = {
             "state": np.concatenate([arrays.position[at], arrays.velocity[at]], axis=1).astype(np.float32),
             "torques": arrays.torques[at].astype(np.float32),

@@ -380,7 +380,7 @@ class OperatorClient:
         source: str = "",
         **episode: Any,
     ) -> m.OperatorReply:
-        """One operator API call; `episode` takes the episode fields (stage, seed, outcome, notes)."""
+        """One operator API call; `episode` takes the other request fields (stage, seed, override, ...)."""
         request = m.OperatorRequest(
             header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID),
             client=self.client,

@@ -19,8 +19,10 @@ from datastore.layout import DatasetLayout
 from server.console.app import ConsoleApp
 from server.console.config import ConsoleConfig
 from server.console.tab_lease import MISSES_TO_RELEASE, PERIOD_S, TIMEOUT_S
+from server.protocol import messages as m
+from server.protocol import topics as t
 from server.protocol.bus import BusConfig
-from server.protocol.layout import LEFT_ARM
+from server.protocol.layout import BASE, LEFT_ARM
 from tests.support import (
     BackendProcess,
     OperatorClient,
@@ -286,9 +288,38 @@ def test_a_frozen_tab_cannot_keep_its_robot_moving(stack: Stack, browser) -> Non
         page.close()
 
 
+def test_a_correction_mask_and_a_partner_pause_chosen_in_the_page(stack: Stack, browser) -> None:
+    events: list[m.Event] = []
+    stack.robots.bus.subscribe(t.EVENTS, lambda event, _key: events.append(event), key=t.EVENTS.wildcard())
+    page = open_page(browser, stack.url)
+    try:
+        page.get_by_role("button", name="stage3", exact=True).click()
+        assert wait_until(lambda: stack.operator.call("status").status.stage == "stage3", 30.0, 0.2)
+        take_control_in(page, stack, "Hedy")  # stage 3 teleoperates (intervenes on) robot A
+        page.get_by_text("Hedy holds A (teleop), correcting all dims").wait_for(timeout=30_000)
+        for label in ("Left arm", "Left gripper", "Right arm", "Right gripper"):
+            page.get_by_role("checkbox", name=label, exact=True).click()
+        assert wait_until(lambda: stack.operator.call("status").status.correction == list(BASE), 30.0, 0.2)
+        page.get_by_text("correcting base").wait_for(timeout=30_000)
+        page.get_by_role("button", name="Pause", exact=True).click()  # robot B, 1.0 s: the defaults
+        assert wait_until(lambda: "B" in stack.operator.call("status").status.paused, 10.0, 0.05)
+        page.get_by_text("B paused").wait_for(timeout=30_000)
+        assert wait_until(lambda: not stack.operator.call("status").status.paused, 10.0, 0.1)
+        ended = [e for e in events if e.kind == "pause_ended"]
+        assert ended and ended[-1].detail["robot"] == "B" and ended[-1].detail["planned_s"] == "1.000"
+        assert abs(float(ended[-1].detail["actual_s"]) - 1.0) <= 0.02
+        selected = [e for e in events if e.kind == "correction_selected"]
+        assert selected[-1].detail == {"robot": "A", "dims": "0,1,2"}
+    finally:
+        stack.operator.call("release")
+        page.close()
+
+
 def test_an_episode_started_and_stopped_in_the_page_is_recorded(stack: Stack, browser) -> None:
     page = open_page(browser, stack.url)
     try:
+        page.get_by_role("button", name="stage1", exact=True).click()
+        assert wait_until(lambda: stack.operator.call("status").status.stage == "stage1", 30.0, 0.2)
         take_control_in(page, stack, "Grace")
         page.get_by_role("button", name="Start episode").click()
         assert wait_until(lambda: stack.operator.call("status").status.episode > 0, 30.0, 0.2)

@@ -330,3 +330,35 @@ def test_a_partner_pause_holds_for_its_duration_and_is_reported() -> None:
     core.resume("alice", "A")
     with pytest.raises(ControlError):
         core.resume("alice", "A")
+
+
+def test_the_stage_decides_who_is_teleoperated_and_an_override_is_never_a_label() -> None:
+    core, _ = ready_core()
+    core.take_control("alice", "B", "Alice")  # no stage yet: free driving
+    with pytest.raises(ControlError) as refused:
+        core.set_stage("alice", "stage1")
+    assert refused.value.code == "held", "stage 1 does not teleoperate B: release it first"
+    core.set_stage("alice", "stage2")
+    assert core.stage is not None and core.stage.teleoperated == "B" and core.missing_policies() == ["A"]
+    assert core.tick_detailed()["B"].label, "B's commands are stage 2's labels"
+    core.release("alice")
+    with pytest.raises(ControlError) as refused:
+        core.set_stage("alice", "stage9")
+    assert refused.value.code == "invalid" and "stage1" in str(refused.value)
+    core.run_policy("bob", "A", "pi_a")
+    core.run_policy("bob", "B", "pi_b")
+    core.set_stage("bob", "stage3")
+    assert core.missing_policies() == []
+    with pytest.raises(ControlError) as refused:
+        core.take_control("alice", "B", "Alice")
+    assert refused.value.code == "not_teleoperated" and "safety override" in str(refused.value)
+    core.take_control("alice", "B", "Alice", override=True)
+    assert core.holder is not None and core.holder.override
+    ticked = core.tick_detailed()["B"]
+    assert ticked.human_dims.all() and not ticked.label, "a safety override on B is not a training label"
+    core.release("alice")
+    core.take_control("alice", "A", "Alice")  # the intervention stage 3 is for: a label
+    assert core.holder is not None and not core.holder.override
+    assert core.tick_detailed()["A"].label
+    kinds = [e.kind for e in core.drain_events()]
+    assert kinds.count("stage_selected") == 2 and kinds.count("safety_override") == 1

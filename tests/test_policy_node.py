@@ -83,8 +83,12 @@ def test_a_deployed_policy_node_drives_its_robot_and_hears_nothing_of_the_partne
             after_b = np.array(robots.rx.latest_state("B").position)  # type: ignore[union-attr]
             assert np.abs(after_b[3:] - before_b[3:]).max() < 0.02, "robot B moved"
             assert operator.call("episode_stop", outcome="success").ok
-            # A person taking over intervenes: the policy stays deployed and drives again after.
-            assert operator.call("take_control", robot="A", operator="Ada").ok
+            # Stage 2 teleoperates B: taking A needs a safety override; the policy stays deployed
+            # and drives again after.
+            refused = operator.call("take_control", robot="A", operator="Ada")
+            assert not refused.ok and refused.error.startswith("not_teleoperated"), refused.error
+            reply = operator.call("take_control", robot="A", operator="Ada", override=True)
+            assert reply.ok and reply.status.override, reply.error
             assert operator.call("status").status.policies == {"A": "turner"}
             assert operator.call("release").ok
             assert operator.call("stop_policy", robot="A").ok

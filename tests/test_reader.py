@@ -17,9 +17,16 @@ T0 = 1_800_000_000_000_000_000
 TICK_NS = 20_000_000
 
 
-def record_robot(recorder: Recorder, robot: str, ticks: int, commands: dict[int, list[bool] | None]) -> None:
+def record_robot(
+    recorder: Recorder,
+    robot: str,
+    ticks: int,
+    commands: dict[int, list[bool] | None],
+    overrides: frozenset[int] = frozenset(),
+) -> None:
     """Tick i: position i, velocity 10 + i, torques 20 + i, action 0.01 i; ticks in `commands`
-    applied console command seq 100 + i, whose recorded mask is commands[i] (None: no mask)."""
+    applied console command seq 100 + i, whose recorded mask is commands[i] (None: no mask);
+    ticks in `overrides` were a safety override's (label false)."""
     for i in range(ticks):
         stamp = T0 + i * TICK_NS
 
@@ -38,7 +45,8 @@ def record_robot(recorder: Recorder, robot: str, ticks: int, commands: dict[int,
         recorder.record(ch.EXECUTED.key(robot), executed, log_ns)
         mask = commands.get(i)
         if mask is not None:
-            recorder.record(ch.MASK.key(robot), m.InterventionMask(header=header(seq), mask=mask), log_ns)
+            label = i not in overrides
+            recorder.record(ch.MASK.key(robot), m.InterventionMask(header=header(seq), mask=mask, label=label), log_ns)
 
 
 def record_demo(root: Path, robot: str = "A", ticks: int = 40, episodes: int = 1) -> Path:
@@ -63,10 +71,11 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("reader")
     recorder = Recorder(root)
     try:
-        # 1: stage 3, the operator corrects A's base on ticks 3 and 4; B runs a policy.
+        # 1: stage 3, the operator corrects A's base on ticks 3 and 4; B runs a policy, with a
+        # safety override on ticks 1 and 2 (driven by a person, but not a label).
         recorder.start_episode(EpisodeMeta(stage="stage3", task="painting", teleoperated="A", operator="Ada"))
         record_robot(recorder, "A", 8, {2: [False] * 17, 3: base_only(), 4: base_only(), 5: [False] * 17})
-        record_robot(recorder, "B", 8, {})
+        record_robot(recorder, "B", 8, {1: [True] * 17, 2: [True] * 17}, overrides=frozenset({1, 2}))
         recorder.stop_episode("success")
         # 2: stage 1, B teleoperated for 5 ticks.
         recorder.start_episode(EpisodeMeta(stage="stage1", task="tablecloth", teleoperated="B", operator="Bo"))
@@ -102,7 +111,7 @@ def find(reader: DatasetReader, episode: int, robot: str, tick: int) -> dict[str
 
 def test_an_intervention_sample_has_its_history_chunk_mask_and_weight(dataset: Path) -> None:
     reader = DatasetReader(dataset, ReaderConfig(**{**CONFIG.__dict__, "stages": ("stage3",)}))
-    # Robot A, supervised while a correction lies ahead (ticks 0..4); robot B nobody drove.
+    # Robot A, supervised while a correction lies ahead (ticks 0..4); robot B only by an override.
     assert sorted((str(reader.sample(i)["robot"]), int(reader.sample(i)["tick"])) for i in range(len(reader))) == [
         ("A", t) for t in range(5)
     ]

@@ -17,6 +17,7 @@ from datastore.reader import DatasetReader, ReaderConfig
 from policies.interface import Observation
 from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
+from server.console.limits import default_max_step
 from server.protocol.layout import BASE, LEFT_ARM
 from tests.support import policy_stack, wait_until
 
@@ -73,6 +74,11 @@ def test_an_intervention_on_the_base_only_is_executed_and_recorded_tick_for_tick
         action, proposed = np.array(command["action"]), np.array(latest["action"])
         assert np.abs(action[3:] - proposed[3:]).max() < 0.051, "unselected dims follow the policy"
     assert corrected > 50, f"only {corrected} corrected ticks recorded"
+    # Takeover and hand-back included, no command moved further than the per-step limit.
+    actions = np.array([command["action"] for _, command in commands])
+    worst = float((np.abs(np.diff(actions, axis=0)) / default_max_step()).max())
+    print(f"largest step between A's commands: {worst:.3f} of the per-step limit")
+    assert worst <= 1.0 + 1e-9, worst
     kinds = [e["kind"] for _, e in topics[ch.EVENTS.key()]]
     assert "intervention_started" in kinds and "intervention_ended" in kinds
 
@@ -110,11 +116,15 @@ class SweepWaist:
 def test_a_one_second_partner_pause_holds_the_robot_for_fifty_ticks_and_is_recorded(tmp_path: Path) -> None:
     with policy_stack(str(tmp_path)) as stack:
         operator, console = stack.operator, stack.console
-        node = PolicyNode(SweepWaist(), "B", stack.bus, name="sweep-B")
+        nodes = [PolicyNode(SweepWaist(), r, stack.bus, name=f"sweep-{r}") for r in "AB"]
         try:
-            node.start()
-            assert wait_until(lambda: node.proposed > 0, 20.0)
-            assert operator.call("run_policy", robot="B", source="sweep-B").ok
+            for node in nodes:
+                node.start()
+            assert wait_until(lambda: all(node.proposed > 0 for node in nodes), 20.0)
+            refused = operator.call("episode_start", stage="eval")
+            assert not refused.ok and refused.error.startswith("needs_policy"), refused.error
+            for robot in "AB":
+                assert operator.call("run_policy", robot=robot, source=f"sweep-{robot}").ok
             assert wait_until(lambda: operator.call("episode_start", stage="eval").ok, 20.0, 0.2)
             time.sleep(1.0)
             reply = operator.call("pause", robot="B", duration_s=1.0)
@@ -123,7 +133,8 @@ def test_a_one_second_partner_pause_holds_the_robot_for_fifty_ticks_and_is_recor
             assert operator.call("status").status.paused == {}
             assert operator.call("episode_stop", outcome="success").ok
         finally:
-            node.close()
+            for node in nodes:
+                node.close()
     episode = DatasetLayout(Path(console.dataset)).episode_files()[-1]
     waists, events = [], []
     with open(episode, "rb") as stream:

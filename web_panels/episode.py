@@ -1,4 +1,4 @@
-"""Episode panel: pick the stage, start an episode, stop it with an outcome and notes."""
+"""Episode panel: start an episode of the chosen stage (Stage panel), stop it with an outcome and notes."""
 
 from __future__ import annotations
 
@@ -10,6 +10,8 @@ from datastore import channels as ch
 from server.console.core import ControlError
 from server.console.episodes import EpisodeControl
 
+from .estop import browser_client_id
+
 END_OUTCOMES = tuple(o for o in ch.OUTCOMES if o != "interrupted")  # "interrupted" is for crashes
 
 
@@ -18,14 +20,13 @@ class EpisodePanel:
         self.episodes = episodes
         gui = server.gui
         with gui.add_folder("Episode", order=1.5):
-            self.stage = gui.add_dropdown("Stage", options=ch.STAGES, initial_value=ch.STAGES[0])
             self.start = gui.add_button("Start episode", color="green")
             self.outcome = gui.add_dropdown("Outcome", options=END_OUTCOMES, initial_value=END_OUTCOMES[0])
             self.notes = gui.add_text("Notes", initial_value="")
             self.stop = gui.add_button("Stop episode")
             self.state = gui.add_markdown("No episode is recording.")
         self.message = ""
-        self.start.on_click(lambda _event: self._run(self._start))
+        self.start.on_click(lambda event: self._run(lambda: self._start(browser_client_id(event.client))))
         self.stop.on_click(lambda _event: self._run(self._stop))
 
     def _run(self, action: Callable[[], str]) -> None:
@@ -35,8 +36,8 @@ class EpisodePanel:
             self.message = f"**Refused**: {refused}"
         self.refresh()
 
-    def _start(self) -> str:
-        index = self.episodes.start(self.stage.value, notes=self.notes.value)
+    def _start(self, client: str) -> str:
+        index = self.episodes.start(notes=self.notes.value, client=client)
         return f"Started episode {index}."
 
     def _stop(self) -> str:

@@ -17,6 +17,8 @@ from web_panels.control import ControlPanel
 from web_panels.episode import EpisodePanel
 from web_panels.estop import EStopPanel, browser_client_id
 from web_panels.health import HealthPanel
+from web_panels.intervention import InterventionPanel
+from web_panels.stage import StagePanel
 from web_panels.teleop import TeleopPanel
 
 from .config import ConsoleConfig
@@ -65,6 +67,8 @@ class ConsoleApp:
         self.status_md = self.server.gui.add_markdown("Waiting for the robot backend's scene description ...")
         self.estop_panel = EStopPanel(self.server, self.core)
         self.teleop_panel = TeleopPanel(self.server, self.core)
+        self.stage_panel = StagePanel(self.server, self.core, self.node.episodes, self.node.deployer, config.variation)
+        self.intervention_panel = InterventionPanel(self.server, self.core)
         self.episode_panel = EpisodePanel(self.server, self.node.episodes)
         self.camera_panel = CameraPanel(self.server)
         self.health_panel = HealthPanel(self.server, self.node.monitor, self.node.bus)
@@ -133,6 +137,8 @@ class ConsoleApp:
         self.estop_panel.refresh()
         self.teleop_panel.refresh()
         self.episode_panel.refresh()
+        self.stage_panel.refresh()
+        self.intervention_panel.refresh()
         for panel in list(self.control_panels.values()):
             panel.refresh()
         self.camera_panel.refresh(dict(self.node.frames))

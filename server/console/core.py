@@ -5,8 +5,10 @@ and a test do the same thing the same way. No viser, no Zenoh here: the node (no
 states and inputs in, calls tick() at the control rate and publishes what it returns.
 
 Rules: at most one holder at a time, of one robot; taking it from someone needs force=True;
-a holder's control ends when its client goes; commands pass CommandLimiter; e-stop stops both
-robots and latches until reset_estop(). A robot nobody holds gets no commands (it holds).
+once a collection stage is chosen, taking a robot the stage does not teleoperate needs
+override=True and is a safety override (recorded, never a training label); a holder's control
+ends when its client goes; commands pass CommandLimiter; e-stop stops both robots and latches
+until reset_estop(). A robot nobody holds gets no commands (it holds).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from typing import Protocol
 
 import numpy as np
 
+from server.intervention.stages import StageRules, stage_rules
 from server.protocol.layout import ACTION_DIM, BASE, ROBOT_IDS
 from server.protocol.messages import DeploymentVariation, PolicyDescription
 from server.teleop.inputs import BrowserInput, BusDeviceInput, ReplayInput, stop_action
@@ -35,6 +38,7 @@ class Holder:
     operator: str
     robot: str
     since_s: float
+    override: bool = False  # a robot the stage does not teleoperate: its commands are not labels
 
 
 @dataclass(frozen=True)
@@ -66,6 +70,7 @@ class TickedCommand:
     action: np.ndarray
     operator: np.ndarray | None
     human_dims: np.ndarray
+    label: bool = True  # False while a safety override drives it
 
 
 class VariationLimits(Protocol):
@@ -111,6 +116,7 @@ class ConsoleCore:
         self._pending_stop: set[str] = set()
         self.correction = ALL_HUMAN_DIMS.copy()  # dims the holder corrects (a policy keeps the rest)
         self.paused: dict[str, Pause] = {}
+        self.stage: StageRules | None = None  # None: no stage chosen yet, any robot may be teleoperated
         self._events: list[CoreEvent] = []
 
     # ------------------------------------------------------------------ clients
@@ -154,11 +160,21 @@ class ConsoleCore:
             self.measured[robot] = np.asarray(position, dtype=float)
 
     # ------------------------------------------------------------------ control lock
-    def take_control(self, client: str, robot: str, operator: str, token: str = "", force: bool = False) -> Holder:
+    def take_control(
+        self, client: str, robot: str, operator: str, token: str = "", force: bool = False, override: bool = False
+    ) -> Holder:
         with self._lock:
             if not operator.strip():
                 raise ControlError("no_operator", "name yourself to take control")
             self._check_request(client, robot, token, "take control")
+            is_override = self.stage is not None and not self.stage.is_label(robot)
+            if is_override and not override:
+                assert self.stage is not None
+                raise ControlError(
+                    "not_teleoperated",
+                    f"{self.stage.title} does not teleoperate robot {robot}; take it only as a safety override"
+                    " (recorded, never a training label)",
+                )
             current = self.holder
             if current is not None and current.client != client and not force:
                 raise ControlError("held", f"robot {current.robot} is held by {current.operator}; force to take over")
@@ -174,7 +190,7 @@ class ConsoleCore:
                     )
             if current is None or current.client != client:
                 self.source = BROWSER  # each holder picks their own device; the browser is the default
-            self.holder = Holder(client, operator.strip(), robot, self.clock())
+            self.holder = Holder(client, operator.strip(), robot, self.clock(), is_override)
             self.correction = ALL_HUMAN_DIMS.copy()  # a new holder corrects everything until they choose
             if robot in self.policies and robot in self.last_command:
                 # An intervention on a policy rollout: start from the command the robot runs now.
@@ -186,7 +202,45 @@ class ConsoleCore:
             for replay in self.replays.values():
                 replay.started_s = None
             self._emit("control_taken", robot=robot, operator=self.holder.operator, client=client, source=self.source)
+            if is_override:
+                self._emit("safety_override", robot=robot, operator=self.holder.operator, stage=self.stage_name)
             return self.holder
+
+    # ------------------------------------------------------------------ stages
+    @property
+    def stage_name(self) -> str:
+        return self.stage.name if self.stage is not None else ""
+
+    def set_stage(self, client: str, stage: str) -> StageRules:
+        """Choose the collection stage (server.intervention.stages): it decides which robot is
+        teleoperated (its commands are labels) and which must run policies for an episode."""
+        with self._lock:
+            if client not in self.clients:
+                raise ControlError("unknown_client", f"client {client!r} is not connected")
+            try:
+                rules = stage_rules(stage)
+            except ValueError as error:
+                raise ControlError("invalid", str(error)) from None
+            holder = self.holder
+            if holder is not None and not rules.is_label(holder.robot) and not holder.override:
+                raise ControlError(
+                    "held",
+                    f"{holder.operator} holds robot {holder.robot}, which {rules.title} does not teleoperate;"
+                    " release it first",
+                )
+            if holder is not None and rules.is_label(holder.robot) and holder.override:
+                self.holder = Holder(holder.client, holder.operator, holder.robot, holder.since_s, False)
+            if self.stage != rules:
+                self.stage = rules
+                self._emit("stage_selected", stage=rules.name, client=client)
+            return rules
+
+    def missing_policies(self) -> list[str]:
+        """Robots the stage needs a policy on that have none deployed."""
+        with self._lock:
+            if self.stage is None:
+                return []
+            return [robot for robot in self.stage.policy_robots if robot not in self.policies]
 
     def _check_request(self, client: str, robot: str, token: str, what: str) -> None:
         """Who may move a robot: a connected client, with the token when one is required, of a
@@ -453,7 +507,8 @@ class ConsoleCore:
                 dims, desired = ALL_HUMAN_DIMS, operator
             command = self.limiter.apply(desired, previous)
             self.last_command[holder.robot] = command
-            out[holder.robot] = TickedCommand(command, self.limiter.bound(operator, previous), dims.copy())
+            bounded = self.limiter.bound(operator, previous)
+            out[holder.robot] = TickedCommand(command, bounded, dims.copy(), label=not holder.override)
             return out
 
     # ------------------------------------------------------------------ views

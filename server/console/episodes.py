@@ -39,17 +39,36 @@ class EpisodeControl:
             raise ControlError("recording_off", "this console was started with recording off")
         return self.recorder
 
-    def start(self, stage: str, seed: int = 0, notes: str = "") -> int:
+    def set_stage(self, client: str, stage: str) -> None:
+        """Choose the collection stage; not while an episode records (its label would lie)."""
+        if self.recorder is not None and self.recorder.episode_index:
+            raise ControlError("recording", f"episode {self.recorder.episode_index} is recording; stop it first")
+        self.core.set_stage(client, stage)
+
+    def start(self, stage: str = "", seed: int = 0, notes: str = "", client: str = "") -> int:
+        """Start an episode of `stage` ("" for the console's stage; another one is chosen first,
+        on behalf of `client`). The stage's policies must be running."""
         recorder = self._recorder()
         if not self.task:
             raise ControlError("no_scene", "the backend's scene description has not arrived yet")
+        if stage and stage != self.core.stage_name:
+            self.set_stage(client, stage)
+        rules = self.core.stage
+        if rules is None:
+            raise ControlError("no_stage", "choose the collection stage first")
+        missing = self.core.missing_policies()
+        if missing:
+            raise ControlError(
+                "needs_policy", f"{rules.title} needs a policy running on robot {' and '.join(missing)}; run one first"
+            )
         holder = self.core.holder
+        labelled = holder is not None and holder.robot == rules.teleoperated
         try:
             meta = EpisodeMeta(
-                stage=stage,
+                stage=rules.name,
                 task=self.task,
-                teleoperated=holder.robot if holder else "",
-                operator=holder.operator if holder else "",
+                teleoperated=rules.teleoperated,
+                operator=holder.operator if holder is not None and labelled else "",
                 seed=seed,
                 policies={
                     robot: {"policy": d.policy, "checkpoint": d.checkpoint, "sha256": d.sha256, "backbone": d.backbone}
@@ -67,8 +86,10 @@ class EpisodeControl:
                 index = recorder.start_episode(meta)
             except RecordingError as error:
                 raise ControlError("recording_failed", str(error)) from None
-            self._stage = stage
-        self.core.note_event("episode_started", episode=str(index), stage=stage, task=self.task, operator=meta.operator)
+            self._stage = rules.name
+        self.core.note_event(
+            "episode_started", episode=str(index), stage=rules.name, task=self.task, operator=meta.operator
+        )
         return index
 
     def stop(self, outcome: str, notes: str = "") -> EpisodeResult:

@@ -12,6 +12,7 @@ import numpy as np
 
 from datastore import channels as ch
 from datastore.recorder import Recorder
+from server.intervention.deploy import PolicyDeployer
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus, BusError, TypedPublisher
@@ -46,7 +47,8 @@ class ConsoleNode:
         }
         self._events = self.bus.publisher(t.EVENTS, source=config.name)
         self._status = self.bus.publisher(t.CONSOLE_STATUS, console=config.name)
-        self.api = OperatorApi(self.bus, core, self.episodes, config.name, self.status, config.variation)
+        self.deployer = PolicyDeployer(self.bus, core, config.variation)
+        self.api = OperatorApi(self.bus, core, self.episodes, config.name, self.status, self.deployer)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="console-control", daemon=True)
         self.ticks = 0
@@ -65,6 +67,7 @@ class ConsoleNode:
         self.bus.subscribe(t.PROPOSAL, self._on_proposal, key=t.PROPOSAL.wildcard())
         self.bus.subscribe(t.CAMERA, self._on_frame, key=t.CAMERA.wildcard())
         self.bus.subscribe(t.STATUS, self._on_backend_status, backend=self.config.backend)
+        self.deployer.start()
         self.api.start()
         self.bus.declare_alive(t.Role.CONSOLE, self.config.name)
         self._thread.start()
@@ -146,6 +149,8 @@ class ConsoleNode:
             policies={robot: policy.device for robot, policy in core.policies.items()},
             correction=[int(d) for d in np.flatnonzero(core.correction)] if holder else [],
             paused=core.pause_left(),
+            stage=core.stage_name,
+            override=bool(holder and holder.override),
         )
 
     def _publish_commands(self, commands: dict[str, TickedCommand]) -> None:
@@ -158,7 +163,7 @@ class ConsoleNode:
                 continue
             # The command, the mask and the operator's input share the command's stamp: one tick.
             self.recorder.record(ch.COMMAND.key(robot), command, header.stamp_ns)
-            mask = m.InterventionMask(header=header, mask=ticked.human_dims.tolist())
+            mask = m.InterventionMask(header=header, mask=ticked.human_dims.tolist(), label=ticked.label)
             self.recorder.record(ch.MASK.key(robot), mask, header.stamp_ns)
             if ticked.operator is not None:
                 teleop = m.TeleopCommand(header=header, action=ticked.operator.tolist())

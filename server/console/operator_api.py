@@ -11,11 +11,11 @@ import threading
 import time
 from collections.abc import Callable
 
+from server.intervention.deploy import PolicyDeployer
 from server.protocol import messages as m
 from server.protocol import topics as t
-from server.protocol.bus import Bus, BusError
+from server.protocol.bus import Bus
 
-from .config import VariationBounds
 from .core import ConsoleCore, ControlError
 from .episodes import EpisodeControl
 
@@ -30,12 +30,12 @@ class OperatorApi:
         episodes: EpisodeControl,
         console: str,
         status: Callable[[], m.ConsoleStatus],
-        bounds: VariationBounds,
+        deployer: PolicyDeployer,
     ) -> None:
         self.bus = bus
         self.core = core
         self.episodes = episodes
-        self.bounds = bounds
+        self.deployer = deployer
         self.console = console
         self.status = status
         self._alive: set[str] = set()
@@ -49,9 +49,10 @@ class OperatorApi:
             "estop": lambda r: self.core.estop_all(r.client),
             "reset_estop": lambda r: self.core.reset_estop(r.client),
             "select_source": lambda r: self.core.select_source(r.client, r.source),
-            "episode_start": lambda r: self.episodes.start(r.stage, r.seed, r.notes),
+            "set_stage": lambda r: self.episodes.set_stage(r.client, r.stage),
+            "episode_start": lambda r: self.episodes.start(r.stage, r.seed, r.notes, r.client),
             "episode_stop": lambda r: self.episodes.stop(r.outcome, r.notes),
-            "run_policy": self._run_policy,
+            "run_policy": lambda r: self.deployer.deploy(r.client, r.robot, r.source, r.token, r.variation),
             "stop_policy": lambda r: self.core.stop_policy(r.client, r.robot),
             "set_correction": lambda r: self.core.set_correction(r.client, r.dims),
             "pause": lambda r: self.core.pause(r.client, r.robot, r.duration_s or None),
@@ -81,26 +82,9 @@ class OperatorApi:
                 "no_liveliness",
                 f"declare the liveliness token {OPERATOR_PREFIX}{request.client} before taking control",
             )
-        self.core.take_control(request.client, request.robot, request.operator, request.token, request.force)
-
-    def _run_policy(self, request: m.OperatorRequest) -> None:
-        """Check, then set the node's deployment variation (it answers with what it is), then
-        deploy it: the console records that description with every episode the node drives."""
-        variation = request.variation or m.DeploymentVariation()
-        self.core.check_deploy(request.client, request.robot, request.source, request.token)
-        self.core.check_variation(variation, self.bounds)
-        configure = m.PolicyConfigure(
-            header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID), variation=variation
+        self.core.take_control(
+            request.client, request.robot, request.operator, request.token, request.force, request.override
         )
-        try:
-            description = self.bus.request(
-                t.POLICY_CONFIGURE, configure, m.PolicyDescription, timeout_s=2.0, policy=request.source
-            )
-        except BusError as error:
-            raise ControlError(
-                "policy_unreachable", f"policy node {request.source!r} did not answer: {error}"
-            ) from None
-        self.core.run_policy(request.client, request.robot, request.source, request.token, description)
 
     def _wrap(self, handler: Callable[[m.OperatorRequest], object]) -> Callable[[m.OperatorRequest], m.OperatorReply]:
         def serve(request: m.OperatorRequest) -> m.OperatorReply:

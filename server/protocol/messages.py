@@ -350,6 +350,7 @@ class InterventionMask(_Base):
 
     header: Header
     mask: list[bool]
+    label: bool = True  # False: a safety override (a robot the stage does not teleoperate), never a label
 
     def __post_init__(self) -> None:
         _check_robot(self.header.robot, allow_env=False)
@@ -378,6 +379,8 @@ class ConsoleStatus(_Base):
     policies: dict[str, str] = {}  # robot -> the policy node driving it
     correction: list[int] = []  # dims the holder corrects (the deployed policy keeps the others)
     paused: dict[str, float] = {}  # robot -> seconds of pause left (-1: until resumed)
+    stage: str = ""  # the collection stage chosen (stage1, stage2, stage3, eval); "" before one is
+    override: bool = False  # the holder took a robot the stage does not teleoperate (safety override)
 
 
 class OperatorRequest(_Base):
@@ -389,9 +392,10 @@ class OperatorRequest(_Base):
     operator: str = ""  # the person's name, shown and recorded (take_control)
     robot: str = ""  # take_control
     force: bool = False  # take_control: take over from another holder
+    override: bool = False  # take_control: take a robot the stage does not teleoperate (safety override)
     token: str = ""  # take_control when the console requires an operator token
     source: str = ""  # select_source
-    stage: str = ""  # episode_start: stage1, stage2, stage3 or eval
+    stage: str = ""  # set_stage, episode_start (empty: the console's stage): stage1, stage2, stage3 or eval
     seed: int = 0  # episode_start: the seed the scene was reset with
     outcome: str = ""  # episode_stop: success, failure or aborted
     notes: str = ""  # episode_start / episode_stop: free text kept in the episode's metadata

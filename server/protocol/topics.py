@@ -174,6 +174,7 @@ OPERATOR_ACTIONS = (
     "estop",
     "reset_estop",
     "select_source",
+    "set_stage",
     "episode_start",
     "episode_stop",
     "run_policy",

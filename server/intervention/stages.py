@@ -1,0 +1,51 @@
+"""The SAI collection stages, written down once: who is teleoperated, who runs a policy.
+
+- stage1: an operator teleoperates robot A; its partner is a compliant human or passive one
+  (in the simulator: the compliant partner, or a policy node standing in for it).
+- stage2: robot A runs its frozen policy (with bounded deployment variation) and the operator
+  teleoperates robot B against it.
+- stage3: both robots run policies; the operator intervenes on robot A, on the dims chosen.
+- eval: both robots run policies; nobody teleoperates (pauses test yielding).
+
+A person may always take a robot the stage does not teleoperate, as a safety override: it is
+allowed, recorded, and flagged so that the training reader never uses it as a label.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class StageRules:
+    name: str
+    title: str
+    teleoperated: str  # the robot whose operator commands are this stage's training labels; "" for none
+    policy_robots: tuple[str, ...]  # robots that must run a deployed policy while an episode records
+    varied_robot: str  # the robot whose deployment variation the stage exposes; "" for none
+
+    def is_label(self, robot: str) -> bool:
+        return robot == self.teleoperated
+
+    def describe(self) -> str:
+        who = f"robot {self.teleoperated} is teleoperated" if self.teleoperated else "nobody is teleoperated"
+        runs = f"policies run on {' and '.join(self.policy_robots)}" if self.policy_robots else "no policy needed"
+        return f"{self.title}: {who}; {runs}"
+
+
+STAGES: dict[str, StageRules] = {
+    rules.name: rules
+    for rules in (
+        StageRules("stage1", "Stage 1 (bootstrap A)", "A", (), ""),
+        StageRules("stage2", "Stage 2 (teleoperate B against A's policy)", "B", ("A",), "A"),
+        StageRules("stage3", "Stage 3 (intervene on A)", "A", ("A", "B"), ""),
+        StageRules("eval", "Evaluation (both policies)", "", ("A", "B"), ""),
+    )
+}
+
+
+def stage_rules(name: str) -> StageRules:
+    try:
+        return STAGES[name]
+    except KeyError:
+        raise ValueError(f"unknown stage {name!r}; stages: {', '.join(STAGES)}") from None

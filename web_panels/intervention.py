@@ -1,0 +1,130 @@
+"""Intervention panel: which dims the holder corrects (by group or one by one, before or during
+an intervention), partner pauses with a countdown, and a one-line session summary readable at
+a glance (stage, who holds what, the dims corrected, pauses)."""
+
+from __future__ import annotations
+
+import threading
+
+import viser
+
+from server.console.core import ConsoleCore, ControlError
+from server.protocol.layout import DIMS, GROUP_NAMES, GROUPS
+
+from .estop import browser_client_id
+
+GROUP_LABELS = {
+    "base": "Base",
+    "left_arm": "Left arm",
+    "left_gripper": "Left gripper",
+    "right_arm": "Right arm",
+    "right_gripper": "Right gripper",
+}
+
+
+def describe_dims(dims: set[int]) -> str:
+    """'base, left arm' for whole groups, dim names for the rest."""
+    if len(dims) == len(DIMS):
+        return "all dims"
+    parts: list[str] = []
+    rest = set(dims)
+    for group in GROUP_NAMES:
+        members = set(GROUPS[group])
+        if members <= rest:
+            parts.append(GROUP_LABELS[group].lower())
+            rest -= members
+    parts += [DIMS[d].name for d in sorted(rest)]
+    return ", ".join(parts) if parts else "nothing"
+
+
+def session_line(core: ConsoleCore) -> str:
+    stage = core.stage.title if core.stage else "No stage"
+    holder = core.holder
+    if holder is None:
+        held = "nobody holds a robot"
+    else:
+        kind = "safety override" if holder.override else "intervening" if holder.robot in core.policies else "teleop"
+        held = f"**{holder.operator}** holds **{holder.robot}** ({kind}), correcting {describe_dims(_dims(core))}"
+    pauses = [
+        f"**{robot} paused** ({'until resumed' if left < 0 else f'{left:.1f} s left'})"
+        for robot, left in sorted(core.pause_left().items())
+    ]
+    parts = [f"**{stage}**", held, *pauses]
+    if core.estop:
+        parts.insert(0, "**E-STOP**")
+    return " · ".join(parts)
+
+
+def _dims(core: ConsoleCore) -> set[int]:
+    return {int(d) for d, on in enumerate(core.correction) if on}
+
+
+class InterventionPanel:
+    def __init__(self, server: viser.ViserServer, core: ConsoleCore) -> None:
+        self.core = core
+        self._edit = threading.Lock()  # viser runs callbacks concurrently: one read-modify-write at a time
+        gui = server.gui
+        self.glance = gui.add_markdown(session_line(core), order=-1)
+        with gui.add_folder("Intervention", order=1.8):
+            gui.add_markdown("Dims the holder corrects; a deployed policy keeps the others.")
+            self.groups = {group: gui.add_checkbox(GROUP_LABELS[group], initial_value=True) for group in GROUP_NAMES}
+            with gui.add_folder("Single dims", expand_by_default=False):
+                self.dims = [gui.add_checkbox(dim.name, initial_value=True) for dim in DIMS]
+            self.pause_robot = gui.add_dropdown("Pause robot", options=list(core.robots), initial_value=core.robots[-1])
+            self.pause_s = gui.add_number("Pause for (s, 0 = until resumed)", initial_value=1.0, min=0.0, step=0.1)
+            self.pause = gui.add_button("Pause")
+            self.resume = gui.add_button("Resume")
+            self.message = gui.add_markdown("")
+        for group, box in self.groups.items():
+            box.on_update(lambda event, g=group: self._group_changed(event.client, g))
+        for dim, box in zip(DIMS, self.dims, strict=True):
+            box.on_update(lambda event, d=dim.index: self._dim_changed(event.client, d))
+        self.pause.on_click(lambda event: self._call(self._pause, event.client))
+        self.resume.on_click(lambda event: self._call(self._resume, event.client))
+
+    def _call(self, action, client: viser.ClientHandle | None) -> None:
+        try:
+            action(browser_client_id(client))
+            self.message.content = ""
+        except ControlError as refused:
+            self.message.content = f"**Refused:** {refused}"
+        self.refresh()
+
+    def _group_changed(self, client: viser.ClientHandle | None, group: str) -> None:
+        if client is None:
+            return  # set from the server side (refresh), not by an operator
+        members = set(GROUPS[group])
+        with self._edit:
+            dims = _dims(self.core)
+            dims = dims | members if self.groups[group].value else dims - members
+            self._call(lambda c: self.core.set_correction(c, sorted(dims)), client)
+
+    def _dim_changed(self, client: viser.ClientHandle | None, dim: int) -> None:
+        if client is None:
+            return
+        with self._edit:
+            dims = _dims(self.core)
+            dims = dims | {dim} if self.dims[dim].value else dims - {dim}
+            self._call(lambda c: self.core.set_correction(c, sorted(dims)), client)
+
+    def _pause(self, client: str) -> None:
+        seconds = float(self.pause_s.value)
+        self.core.pause(client, self.pause_robot.value, seconds if seconds > 0 else None)
+
+    def _resume(self, client: str) -> None:
+        self.core.resume(client, self.pause_robot.value)
+
+    def refresh(self) -> None:
+        """Checkboxes follow the core (a new holder, the API, a refused change); the glance line
+        and the pause countdown follow the session."""
+        dims = _dims(self.core)
+        for group, box in self.groups.items():
+            checked = set(GROUPS[group]) <= dims
+            if box.value != checked:
+                box.value = checked
+        for dim, box in zip(DIMS, self.dims, strict=True):
+            if box.value != (dim.index in dims):
+                box.value = dim.index in dims
+        text = session_line(self.core)
+        if self.glance.content != text:
+            self.glance.content = text

@@ -1,0 +1,118 @@
+"""Stage panel: choose the collection stage, deploy policy nodes on robots, and (Stage 2) set the
+deployment variation of robot A's policy. Calls the same EpisodeControl and PolicyDeployer as
+the operator API."""
+
+from __future__ import annotations
+
+import viser
+
+from server.console.config import VariationBounds
+from server.console.core import ConsoleCore, ControlError
+from server.console.episodes import EpisodeControl
+from server.intervention.deploy import PolicyDeployer
+from server.intervention.stages import STAGES
+from server.protocol import messages as m
+
+from .estop import browser_client_id
+
+NO_NODE: str = "(no policy node on the bus)"
+
+
+class StagePanel:
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        core: ConsoleCore,
+        episodes: EpisodeControl,
+        deployer: PolicyDeployer,
+        bounds: VariationBounds,
+    ) -> None:
+        self.core = core
+        self.episodes = episodes
+        self.deployer = deployer
+        gui = server.gui
+        with gui.add_folder("Stage", order=0.5):
+            self.stages = gui.add_button_group("Stage", options=list(STAGES))
+            self.summary = gui.add_markdown("No stage chosen: free driving, no episodes.")
+            self.robot = gui.add_dropdown("Policy robot", options=list(core.robots), initial_value=core.robots[0])
+            self.node = gui.add_dropdown("Policy node", options=[str(NO_NODE)], initial_value=str(NO_NODE))
+            # Stage 2's deployment variation of robot A's policy; shown only in that stage.
+            self.speed = gui.add_slider(
+                "Speed scale", min=bounds.speed_low, max=bounds.speed_high, step=0.05, initial_value=1.0
+            )
+            self.noise = gui.add_slider(
+                "Action noise std", min=0.0, max=bounds.noise_std_max, step=0.005, initial_value=0.0
+            )
+            self.delay = gui.add_slider(
+                "Timing offset (ticks)", min=0, max=bounds.delay_ticks_max, step=1, initial_value=0
+            )
+            self.seed = gui.add_number("Noise seed", initial_value=0, min=0, step=1)
+            self.variation_inputs = (self.speed, self.noise, self.delay, self.seed)
+            for handle in self.variation_inputs:
+                handle.visible = False
+            self.run = gui.add_button("Run policy", color="green")
+            self.stop = gui.add_button("Stop policy")
+            self.message = gui.add_markdown("")
+        self.stages.on_click(lambda event: self._call(self.episodes.set_stage, event.client, self.stages.value))
+        self.run.on_click(lambda event: self._call(self._deploy, event.client))
+        self.stop.on_click(lambda event: self._call(self._stop, event.client))
+
+    def _call(self, action, client: viser.ClientHandle | None, *args: object) -> None:
+        try:
+            action(browser_client_id(client), *args)
+            self.message.content = ""
+        except ControlError as refused:
+            self.message.content = f"**Refused:** {refused}"
+        self.refresh()
+
+    def _variation(self) -> m.DeploymentVariation:
+        stage = self.core.stage
+        if stage is None or stage.varied_robot != self.robot.value:
+            return m.DeploymentVariation()
+        try:
+            return m.DeploymentVariation(
+                speed=float(self.speed.value),
+                noise_std=float(self.noise.value),
+                delay_ticks=int(self.delay.value),
+                seed=int(self.seed.value),
+            )
+        except ValueError as error:
+            raise ControlError("out_of_bounds", str(error)) from None
+
+    def _deploy(self, client: str) -> None:
+        if self.node.value == NO_NODE:
+            raise ControlError("unknown_source", "no policy node is on the bus: start one (sai-console policy)")
+        self.deployer.deploy(client, self.robot.value, self.node.value, variation=self._variation())
+
+    def _stop(self, client: str) -> None:
+        self.core.stop_policy(client, self.robot.value)
+
+    def refresh(self) -> None:
+        stage = self.core.stage
+        nodes = self.deployer.nodes() or [NO_NODE]
+        if tuple(nodes) != tuple(self.node.options):
+            self.node.options = nodes
+        lines = [f"**{stage.describe()}**" if stage else "No stage chosen: free driving, no episodes."]
+        deployments = self.core.deployments
+        for robot in self.core.robots:
+            policy = self.core.policies.get(robot)
+            if policy is None:
+                lines.append(f"- Robot {robot}: no policy")
+                continue
+            described = deployments.get(robot)
+            checkpoint = f", `{described.checkpoint}`" if described and described.checkpoint else ""
+            varied = ""
+            if described is not None and described.variation != m.DeploymentVariation():
+                v = described.variation
+                varied = f" (speed {v.speed:g}, noise {v.noise_std:g}, offset {v.delay_ticks} ticks)"
+            lines.append(f"- Robot {robot}: policy **{policy.device}**{checkpoint}{varied}")
+        missing = self.core.missing_policies()
+        if missing:
+            lines.append(f"- Needs a policy on {' and '.join(missing)} before an episode")
+        text = "\n".join(lines)
+        if self.summary.content != text:
+            self.summary.content = text
+        varied_stage = stage is not None and bool(stage.varied_robot)
+        for handle in self.variation_inputs:
+            if handle.visible != varied_stage:
+                handle.visible = varied_stage
