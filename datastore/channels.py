@@ -61,6 +61,7 @@ COMMAND = Channel("/robot/{robot}/command", m.RobotCommand)  # what the console 
 TELEOP = Channel("/robot/{robot}/teleop", m.TeleopCommand)  # operator input: within bounds, before the step clamp
 MASK = Channel("/robot/{robot}/mask", m.InterventionMask)  # per control tick
 POLICY = Channel("/robot/{robot}/policy", m.PolicyProposal)  # a deployed policy node's proposals
+POLICY_ACTION = Channel("/robot/{robot}/policy_action", m.PolicyProposal)  # the one used per tick
 CAMERA = Channel("/robot/{robot}/camera/{camera}", None, CompressedImage)  # robot "env": shared cameras
 TF = Channel("/tf", None, FrameTransforms)  # world -> "{robot}/base", world -> "board"
 ENV_STATE = Channel("/env/state", m.EnvState)
@@ -73,6 +74,7 @@ CHANNELS = (
     TORQUES,
     EXECUTED,
     COMMAND,
+    POLICY_ACTION,
     TELEOP,
     MASK,
     POLICY,

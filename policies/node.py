@@ -96,9 +96,15 @@ class PolicyNode:
         )
 
     def _on_configure(self, request: m.PolicyConfigure) -> m.PolicyDescription:
+        """A deployment starts: the new variation, and a fresh start (the scene may have been
+        reset since the last one: an old history or chunk would act on a world that is gone)."""
         with self._lock:
             self.variation.configure(request.variation)
-        log.info("%s: deployment variation %s", self.name, request.variation)
+            self.history.reset()
+            self.ensembler.reset()
+        self.runner.discard()
+        self.policy.reset()
+        log.info("%s: deployed with variation %s", self.name, request.variation)
         return self.description()
 
     def _seen(self, key: str) -> None:

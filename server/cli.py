@@ -16,6 +16,7 @@ from datastore.mcap_file import RecordingError
 from policies.node_config import PolicyNodeConfig
 from policies.train_config import TrainConfig
 from server.console.config import ConsoleConfig, DemoConfig
+from server.eval.config import EvalConfig
 from server.router import RouterConfig, run_router
 from server.sim.config import ExportSceneConfig, SimConfig
 
@@ -91,6 +92,12 @@ def run_policy(config: PolicyNodeConfig) -> None:
     run_policy_node(config)
 
 
+def run_eval_rollouts(config: EvalConfig) -> None:
+    from server.eval.runner import run_eval
+
+    run_eval(config)
+
+
 def run_export_scene(config: ExportSceneConfig) -> None:
     from server.sim.export import export_scene
 
@@ -106,6 +113,7 @@ COMMANDS: dict[str, tuple[type, Callable[[Any], object], str]] = {
     "data": (DataConfig, run_data, "list, inspect, check and recover recorded episodes"),
     "train": (TrainConfig, run_train, "behaviour cloning for one robot from chosen stages of a dataset"),
     "policy": (PolicyNodeConfig, run_policy, "run a trained policy for one robot on the bus (the console deploys it)"),
+    "eval": (EvalConfig, run_eval_rollouts, "N evaluation rollouts of both deployed policies, with phase checkpoints"),
 }
 
 

@@ -3,7 +3,6 @@ intervenes on A's base only, and the recording and the training reader show exac
 
 from __future__ import annotations
 
-import bisect
 import json
 import time
 from pathlib import Path
@@ -17,7 +16,7 @@ from datastore.reader import DatasetReader, ReaderConfig
 from policies.interface import Observation
 from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
-from server.console.limits import default_max_step
+from server.console.limits import CommandLimiter, default_max_step
 from server.protocol.layout import BASE, LEFT_ARM
 from tests.support import policy_stack, wait_until
 
@@ -60,19 +59,24 @@ def test_an_intervention_on_the_base_only_is_executed_and_recorded_tick_for_tick
                 topics.setdefault(channel.topic, []).append((message.log_time, json.loads(message.data)))
     commands = topics[ch.COMMAND.key("A")]
     masks = {m["header"]["seq"]: m["mask"] for _, m in topics[ch.MASK.key("A")]}
-    proposals = topics[ch.POLICY.key("A")]
-    proposal_times = [t for t, _ in proposals]
-    corrected = 0
-    for log_ns, command in commands:
-        mask = masks[command["header"]["seq"]]  # one mask per command, tick for tick
+    used = {p["header"]["seq"]: np.array(p["action"]) for _, p in topics[ch.POLICY_ACTION.key("A")]}
+    teleop = {p["header"]["seq"]: np.array(p["action"]) for _, p in topics[ch.TELEOP.key("A")]}
+    limiter = CommandLimiter()
+    corrected = arms_are_the_policys = 0
+    previous = np.zeros(17)
+    for _, command in commands:
+        seq, action = command["header"]["seq"], np.array(command["action"])
+        mask = masks[seq]  # one mask per command, tick for tick
         assert mask in ([False] * 17, [i in BASE for i in range(17)]), mask
-        if not any(mask):
-            continue
-        corrected += 1
-        # The proposal the console had when it sent this command: the latest one before it.
-        latest = proposals[bisect.bisect_left(proposal_times, log_ns) - 1][1]
-        action, proposed = np.array(command["action"]), np.array(latest["action"])
-        assert np.abs(action[3:] - proposed[3:]).max() < 0.051, "unselected dims follow the policy"
+        if any(mask):
+            corrected += 1
+            # Exactly the policy's action on the arms and the operator's on the base, through the limits.
+            expected = limiter.apply(np.where(mask, teleop[seq], used[seq]), previous)
+            np.testing.assert_allclose(action, expected, atol=1e-9)
+            arms_are_the_policys += bool(np.abs(action[3:] - used[seq][3:]).max() < 1e-9)
+        previous = action
+    # Off the clamp (the policy's arms rarely move more than a step per tick), the arms are the policy's.
+    assert arms_are_the_policys >= 0.9 * corrected, (arms_are_the_policys, corrected)
     assert corrected > 50, f"only {corrected} corrected ticks recorded"
     # Takeover and hand-back included, no command moved further than the per-step limit.
     actions = np.array([command["action"] for _, command in commands])

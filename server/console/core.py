@@ -71,6 +71,7 @@ class TickedCommand:
     operator: np.ndarray | None
     human_dims: np.ndarray
     label: bool = True  # False while a safety override drives it
+    policy: np.ndarray | None = None  # the deployed policy's action used (within bounds, before the clamp)
 
 
 class VariationLimits(Protocol):
@@ -492,23 +493,28 @@ class ConsoleCore:
             for robot, policy in self.policies.items():
                 if robot not in out and (holder is None or holder.robot != robot):
                     previous = self.last_command[robot]
-                    action = self.limiter.apply(policy.desired(previous, now), previous)
+                    proposed = policy.desired(previous, now)
+                    action = self.limiter.apply(proposed, previous)
                     self.last_command[robot] = action
-                    out[robot] = TickedCommand(action, None, NO_HUMAN_DIMS)
+                    out[robot] = TickedCommand(
+                        action, None, NO_HUMAN_DIMS, policy=self.limiter.bound(proposed, previous)
+                    )
             if holder is None or holder.robot in out:
                 return out
             previous = self.last_command[holder.robot]
             operator = self._input().desired(previous, now)
             policy = self.policies.get(holder.robot)
+            proposed = None
             if policy is not None:  # an intervention: the person's dims, the policy's elsewhere
                 dims = self.correction
-                desired = np.where(dims, operator, policy.desired(previous, now))
+                proposed = self.limiter.bound(policy.desired(previous, now), previous)
+                desired = np.where(dims, operator, proposed)
             else:
                 dims, desired = ALL_HUMAN_DIMS, operator
             command = self.limiter.apply(desired, previous)
             self.last_command[holder.robot] = command
             bounded = self.limiter.bound(operator, previous)
-            out[holder.robot] = TickedCommand(command, bounded, dims.copy(), label=not holder.override)
+            out[holder.robot] = TickedCommand(command, bounded, dims.copy(), label=not holder.override, policy=proposed)
             return out
 
     # ------------------------------------------------------------------ views

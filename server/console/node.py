@@ -168,6 +168,9 @@ class ConsoleNode:
             if ticked.operator is not None:
                 teleop = m.TeleopCommand(header=header, action=ticked.operator.tolist())
                 self.recorder.record(ch.TELEOP.key(robot), teleop, header.stamp_ns)
+            if ticked.policy is not None:
+                used = m.PolicyProposal(header=header, action=ticked.policy.tolist())
+                self.recorder.record(ch.POLICY_ACTION.key(robot), used, header.stamp_ns)
 
     def _publish_events(self) -> None:
         for event in self.core.drain_events():

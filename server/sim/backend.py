@@ -335,19 +335,7 @@ class SimBackend:
         self.env_pub.put(self.env_state(stamp_ns))
 
     def env_state(self, stamp_ns: int) -> m.EnvState:
-        spec = self.world.spec
-        grasps = [m.Grasp(gripper=g, target=target) for g, target in sorted(self.world.grasps.held.items())]
-        if spec.partner is not None:
-            grasps += [m.Grasp(gripper=g.gripper, target=g.target) for g in spec.partner.grasps]
-        cloth = self.world.cloth_vertices()
-        return m.EnvState(
-            header=m.Header(stamp_ns=stamp_ns, seq=self.env_pub.seq.next(), robot=m.ENV_ID),
-            task=spec.task,
-            object_pose=self.world.object_pose().tolist(),
-            cloth_vertices=cloth.ravel().tolist(),
-            cloth_shape=[spec.cloth.rows, spec.cloth.cols] if spec.cloth else [],
-            grasps=grasps,
-        )
+        return env_state_of(self.world, stamp_ns, self.env_pub.seq.next())
 
     def _publish_frame(self, frame: EncodedFrame) -> None:
         stream = frame.stream
@@ -432,3 +420,20 @@ class SimBackend:
             self._event("backend_stopping")
         self.cameras.stop()
         self.bus.close()
+
+
+def env_state_of(world: SimWorld, stamp_ns: int, seq: int) -> m.EnvState:
+    """The privileged environment state of the world now (for display and evaluation)."""
+    spec = world.spec
+    grasps = [m.Grasp(gripper=g, target=target) for g, target in sorted(world.grasps.held.items())]
+    if spec.partner is not None:
+        grasps += [m.Grasp(gripper=g.gripper, target=g.target) for g in spec.partner.grasps]
+    cloth = world.cloth_vertices()
+    return m.EnvState(
+        header=m.Header(stamp_ns=stamp_ns, seq=seq, robot=m.ENV_ID),
+        task=spec.task,
+        object_pose=world.object_pose().tolist(),
+        cloth_vertices=cloth.ravel().tolist(),
+        cloth_shape=[spec.cloth.rows, spec.cloth.cols] if spec.cloth else [],
+        grasps=grasps,
+    )

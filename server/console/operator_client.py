@@ -1,0 +1,73 @@
+"""A headless operator on the bus (scripts, test rigs, the eval runner): the liveliness token
+the console needs to know the client, operator API calls, an optional teleop device."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from server.protocol import messages as m
+from server.protocol import topics as t
+from server.protocol.bus import Bus, TypedPublisher
+
+START_TIMEOUT_S = 60.0
+
+
+class OperatorClient:
+    def __init__(self, bus: Bus, client: str, console: str = "console") -> None:
+        self.bus = bus
+        self.client = client
+        self.console = console
+        self.token = bus.declare_alive(t.Role.OPERATOR, client)
+        self._teleop: dict[str, TypedPublisher[m.TeleopCommand]] = {}
+
+    def call(
+        self,
+        action: str,
+        robot: str = "",
+        operator: str = "",
+        force: bool = False,
+        token: str = "",
+        source: str = "",
+        **episode: Any,
+    ) -> m.OperatorReply:
+        """One operator API call; `episode` takes the other request fields (stage, seed, override, ...)."""
+        request = m.OperatorRequest(
+            header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID),
+            client=self.client,
+            robot=robot,
+            operator=operator,
+            force=force,
+            token=token,
+            source=source,
+            **episode,
+        )
+        return self.bus.request(t.OPERATOR_API[action], request, m.OperatorReply, timeout_s=5.0, console=self.console)
+
+    def wait_console(self, timeout_s: float = START_TIMEOUT_S, robots: tuple[str, ...] = ("A", "B")) -> m.OperatorReply:
+        """Wait until the console answers and can hand out control of `robots`."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                reply = self.call("status")
+                if set(robots) <= set(reply.status.robots_online):
+                    return reply
+            except Exception:
+                if time.monotonic() > deadline:
+                    raise
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"console {self.console!r} never had robots {', '.join(robots)} ready")
+            time.sleep(0.1)
+
+    def teleop(self, device: str, robot: str, action: np.ndarray) -> None:
+        pub = self._teleop.get(device)
+        if pub is None:
+            pub = self._teleop[device] = self.bus.publisher(t.TELEOP, device=device)
+        pub.put(
+            m.TeleopCommand(
+                header=m.Header(stamp_ns=time.time_ns(), seq=pub.seq.next(), robot=robot),
+                action=list(map(float, action)),
+            )
+        )

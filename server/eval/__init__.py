@@ -1,0 +1,1 @@
+"""Evaluation rollouts: phase checkpoints from privileged environment state, and the runner."""

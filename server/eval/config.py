@@ -1,0 +1,69 @@
+"""Configuration of `sai-console eval`: N rollouts of both deployed policies."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from server.protocol.bus import DEFAULT_ENDPOINT, BusConfig
+
+from .checkpoints import checkpoints
+
+
+@dataclass(frozen=True)
+class PausePlan:
+    """Hold `robot` for `seconds` when the rollout reaches `checkpoint` (a yield opportunity)."""
+
+    checkpoint: str
+    robot: str
+    seconds: float
+
+    @staticmethod
+    def parse(text: str, task: str) -> PausePlan:
+        """'lift:B:1.0' -> pause B for 1.0 s once the 'lift' checkpoint is reached."""
+        parts = text.split(":")
+        if len(parts) != 3:
+            raise ValueError(f"pause {text!r}: write CHECKPOINT:ROBOT:SECONDS, e.g. lift:B:1.0")
+        name, robot, seconds_text = parts
+        names = [c.name for c in checkpoints(task)]
+        if name not in names:
+            raise ValueError(f"pause {text!r}: {task} has checkpoints {', '.join(names)}")
+        if robot not in ("A", "B"):
+            raise ValueError(f"pause {text!r}: robot must be A or B")
+        try:
+            seconds = float(seconds_text)
+        except ValueError:
+            raise ValueError(f"pause {text!r}: {seconds_text!r} is not a number of seconds") from None
+        if not (math.isfinite(seconds) and 0.0 < seconds <= 60.0):
+            raise ValueError(f"pause {text!r}: seconds must be in (0, 60]")
+        return PausePlan(name, robot, seconds)
+
+
+@dataclass
+class EvalConfig:
+    policy_a: str
+    """The policy node to deploy on robot A (its name on the bus)."""
+    policy_b: str
+    """The policy node to deploy on robot B."""
+    rollouts: int = 10
+    first_seed: int = 0
+    """Rollout i resets the scene with seed first_seed + i."""
+    perturbation: float = 1.0
+    """Scale of the seeded object-pose perturbation at each reset (0 = none)."""
+    pause: list[str] = field(default_factory=list)
+    """Partner pauses at phases, CHECKPOINT:ROBOT:SECONDS (e.g. lift:B:1.0); repeat for more."""
+    timeout_s: float = 30.0
+    """A rollout that has not reached its last checkpoint by then is a failure."""
+    settle_s: float = 1.0
+    """Kept recording after the last checkpoint."""
+    console: str = "console"
+    backend: str = "sim"
+    client: str = "eval"
+    """This runner's operator-API client name (and the source of its events)."""
+    bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))
+
+    def __post_init__(self) -> None:
+        if self.rollouts < 1:
+            raise ValueError("rollouts must be at least 1")
+        if not (self.timeout_s > 0 and self.settle_s >= 0):
+            raise ValueError("timeout_s must be positive and settle_s not negative")

@@ -1,0 +1,191 @@
+"""Evaluation rollouts over the bus, as a headless operator: reset the scene, deploy both
+policies, record an `eval` episode, mark phase checkpoints from the environment state, pause a
+partner at chosen checkpoints, and end with the outcome (success: every checkpoint reached).
+
+The checkpoints go on the bus as `phase_checkpoint` events, so the console records them in the
+episode beside its own pause events; the review issue's metrics read them from there.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+from dataclasses import dataclass, field
+
+from rich.console import Console
+from rich.progress import Progress
+
+from server.console.operator_client import OperatorClient
+from server.protocol import messages as m
+from server.protocol import topics as t
+from server.protocol.bus import Bus, BusError
+
+from .checkpoints import CheckpointTracker, Reached, checkpoints
+from .config import EvalConfig, PausePlan
+
+ROBOTS = ("A", "B")
+ENV_WAIT_S = 10.0
+
+
+class EvalError(RuntimeError):
+    pass
+
+
+@dataclass
+class RolloutResult:
+    rollout: int
+    seed: int
+    episode: int
+    reached: list[Reached] = field(default_factory=list)
+    pauses: list[PausePlan] = field(default_factory=list)
+    outcome: str = "failure"
+    duration_s: float = 0.0
+
+
+class EvalRunner:
+    def __init__(self, config: EvalConfig, bus: Bus, out: Console | None = None) -> None:
+        self.config = config
+        self.bus = bus
+        self.out = out or Console(stderr=True)
+        self.operator = OperatorClient(bus, config.client, config.console)
+        self._env: queue.Queue[m.EnvState] = queue.Queue(maxsize=1000)
+        self._events = bus.publisher(t.EVENTS, source=config.client)
+        bus.subscribe(t.ENV_STATE, self._on_env)
+        self.task = ""
+        self.pauses: list[PausePlan] = []
+
+    def _on_env(self, env: m.EnvState, _key: str) -> None:
+        try:
+            self._env.put_nowait(env)
+        except queue.Full:  # nobody is reading (between rollouts): keep the newest
+            self._drain()
+            self._env.put_nowait(env)
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                self._env.get_nowait()
+            except queue.Empty:
+                return
+
+    def _call(self, action: str, **fields: object) -> m.OperatorReply:
+        reply = self.operator.call(action, **fields)  # type: ignore[arg-type]
+        if not reply.ok:
+            raise EvalError(f"{action}: {reply.error}")
+        return reply
+
+    def _next_env(self, timeout_s: float) -> m.EnvState:
+        try:
+            return self._env.get(timeout=timeout_s)
+        except queue.Empty:
+            raise EvalError(f"no environment state from backend {self.config.backend!r} for {timeout_s:g} s") from None
+
+    def prepare(self) -> None:
+        """Wait for the console and the scene, learn the task, check the pause plan, choose eval."""
+        self.operator.wait_console()
+        self.task = self._next_env(ENV_WAIT_S).task
+        self.pauses = [PausePlan.parse(text, self.task) for text in self.config.pause]
+        self._call("set_stage", stage="eval")
+
+    def run(self) -> list[RolloutResult]:
+        self.prepare()
+        results: list[RolloutResult] = []
+        with Progress(console=self.out, transient=True) as progress:
+            bar = progress.add_task(f"eval {self.task}", total=self.config.rollouts)
+            for i in range(self.config.rollouts):
+                results.append(self.rollout(i))
+                progress.advance(bar)
+        return results
+
+    def _reset(self, seed: int) -> None:
+        request = m.ResetRequest(
+            header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID),
+            seed=seed,
+            perturbation=self.config.perturbation,
+        )
+        try:
+            reply = self.bus.request(t.RESET, request, m.Reply, timeout_s=5.0, backend=self.config.backend)
+        except BusError as error:
+            raise EvalError(f"reset: {error}") from None
+        if not reply.ok:
+            raise EvalError(f"reset: {reply.error}")
+
+    def _stop_policies(self) -> None:
+        status = self._call("status").status
+        for robot in status.policies:
+            self._call("stop_policy", robot=robot)
+
+    def rollout(self, i: int) -> RolloutResult:
+        config = self.config
+        seed = config.first_seed + i
+        self._stop_policies()
+        self._reset(seed)
+        reset_ns = time.time_ns()
+        self._drain()
+        for robot, policy in zip(ROBOTS, (config.policy_a, config.policy_b), strict=True):
+            self._call("run_policy", robot=robot, source=policy)
+        notes = f"eval rollout {i + 1}/{config.rollouts}"
+        episode = self._call("episode_start", stage="eval", seed=seed, notes=notes).status.episode
+        result = RolloutResult(i, seed, episode)
+        tracker = CheckpointTracker(self.task)
+        started = time.monotonic()
+        done_at: float | None = None
+        try:
+            while time.monotonic() - started < config.timeout_s:
+                env = self._next_env(ENV_WAIT_S)
+                if env.header.stamp_ns < reset_ns:
+                    continue  # from before the reset
+                for reached in tracker.update(env):
+                    self._checkpoint(result, reached)
+                if tracker.done and done_at is None:
+                    done_at = time.monotonic()
+                if done_at is not None and time.monotonic() - done_at >= config.settle_s:
+                    break
+        finally:
+            result.duration_s = time.monotonic() - started
+            result.outcome = "success" if tracker.done else "failure"
+            total = len(checkpoints(self.task))
+            self._call(
+                "episode_stop", outcome=result.outcome, notes=f"{notes}: {len(result.reached)}/{total} checkpoints"
+            )
+            self._stop_policies()
+        self.out.print(
+            f"rollout {i + 1}: seed {seed}, episode {episode}, "
+            f"{len(result.reached)}/{total} checkpoints, {result.outcome}"
+        )
+        return result
+
+    def _checkpoint(self, result: RolloutResult, reached: Reached) -> None:
+        result.reached.append(reached)
+        self._events.put(
+            m.Event(
+                header=m.Header(stamp_ns=reached.stamp_ns, seq=self._events.seq.next(), robot=m.ENV_ID),
+                source=self.config.client,
+                kind="phase_checkpoint",
+                detail={
+                    "rollout": str(result.rollout),
+                    "episode": str(result.episode),
+                    "index": str(reached.index),
+                    "name": reached.name,
+                },
+            )
+        )
+        for plan in self.pauses:
+            if plan.checkpoint == reached.name:
+                self._call("pause", robot=plan.robot, duration_s=plan.seconds)
+                result.pauses.append(plan)
+
+
+def run_eval(config: EvalConfig) -> None:
+    bus = Bus(config.bus)
+    try:
+        runner = EvalRunner(config, bus)
+        results = runner.run()
+    except EvalError as error:
+        raise SystemExit(f"sai-console eval: {error}") from None
+    finally:
+        bus.close()
+    successes = sum(r.outcome == "success" for r in results)
+    reached = sum(len(r.reached) for r in results)
+    total = len(results) * len(checkpoints(runner.task))
+    print(f"eval: {successes}/{len(results)} rollouts succeeded; {reached}/{total} checkpoints reached", flush=True)

@@ -1,0 +1,115 @@
+"""Eval mode: phase checkpoints proposed from the simulator's environment state line up with the
+scripted phases that produce them, and `sai-console eval`'s runner records N rollouts with
+checkpoints, partner pauses and outcomes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from datastore import channels as ch
+from datastore.catalog import list_episodes
+from policies.history import HistoryBuffer
+from policies.node import PolicyNode
+from policies.scripted import ScriptedPolicy
+from server.eval.checkpoints import CheckpointTracker, Reached, checkpoints
+from server.eval.config import EvalConfig, PausePlan
+from server.eval.runner import EvalRunner
+from server.sim.backend import env_state_of
+from server.sim.scenes import build_scene
+from server.sim.world import SimWorld
+from tests.support import policy_stack, wait_until
+
+TICK_S = 0.02
+# The scripted phase during which each checkpoint must first hold.
+EXPECTED_PHASE = {
+    "painting": {"grasp": "grasp", "lift": "lift", "enter_path": "carry", "transport": "carry", "place": "release"},
+    "tablecloth": {"grasp": "grasp", "spread": "lift", "place": "release"},
+}
+
+
+def scripted_rollout(task: str, seed: int, knobs: dict[str, dict[str, object]]) -> list[tuple[Reached, str]]:
+    """Each checkpoint reached, with robot A's scripted phase at that tick."""
+    build = build_scene(task)
+    world = SimWorld(build.xml, build.spec)
+    world.reset(seed)
+    policies = {robot: ScriptedPolicy(task, robot, **knobs.get(robot, {})) for robot in "AB"}  # type: ignore[arg-type]
+    history = {robot: HistoryBuffer() for robot in "AB"}
+    last = {robot: np.zeros(17) for robot in "AB"}
+    tracker = CheckpointTracker(task)
+    out: list[tuple[Reached, str]] = []
+    for tick in range(int(12.0 / TICK_S)):
+        for robot, policy in policies.items():
+            position, velocity = world.robot_state(robot)
+            history[robot].push(tick, position, velocity, last[robot], world.arm_torques(robot))
+            last[robot] = policy.predict(history[robot].observation())[0]
+            world.apply(robot, last[robot])
+        world.step()
+        phase = policies["A"].phase_at(policies["A"]._clock_s)[0]
+        out += [(reached, phase) for reached in tracker.update(env_state_of(world, tick, tick))]
+    return out
+
+
+@pytest.mark.parametrize(("task", "seed"), [("painting", 0), ("painting", 2), ("tablecloth", 1)])
+def test_checkpoints_are_reached_in_order_during_the_scripted_phases_that_make_them(task: str, seed: int) -> None:
+    reached = scripted_rollout(task, seed, {})
+    names = [r.name for r, _ in reached]
+    assert names == [c.name for c in checkpoints(task)], names
+    assert [r.index for r, _ in reached] == list(range(1, len(names) + 1))
+    for r, phase in reached:
+        assert phase == EXPECTED_PHASE[task][r.name], f"{r.name} reached during {phase}"
+
+
+def test_a_pair_that_falls_out_of_phase_reaches_no_later_checkpoints() -> None:
+    # A does not wait for a partner 3 s late: the painting is never held by both.
+    knobs: dict[str, dict[str, object]] = {"A": {"ignore_partner": True}, "B": {"delay_s": 3.0}}
+    assert [r.name for r, _ in scripted_rollout("painting", 1, knobs)] == []
+
+
+def test_a_pause_plan_is_checked_against_the_task() -> None:
+    assert PausePlan.parse("lift:B:1.5", "painting") == PausePlan("lift", "B", 1.5)
+    for bad, why in [("lift:B", "CHECKPOINT:ROBOT:SECONDS"), ("fold:B:1", "checkpoints grasp"), ("lift:C:1", "A or B")]:
+        with pytest.raises(ValueError, match=why):
+            PausePlan.parse(bad, "painting")
+    with pytest.raises(ValueError, match="seconds"):
+        PausePlan.parse("lift:B:nan", "painting")
+    with pytest.raises(ValueError, match="no phase checkpoints"):
+        checkpoints("laundry")
+
+
+def test_the_eval_runner_records_rollouts_with_checkpoints_pauses_and_outcomes(tmp_path: Path) -> None:
+    with policy_stack(str(tmp_path)) as stack:
+        nodes = [PolicyNode(ScriptedPolicy("painting", r), r, stack.bus, name=f"pi-{r}") for r in "AB"]
+        try:
+            for node in nodes:
+                node.start()
+            assert wait_until(lambda: all(node.proposed > 0 for node in nodes), 20.0)
+            config = EvalConfig(
+                policy_a="pi-A", policy_b="pi-B", rollouts=2, first_seed=3, pause=["enter_path:B:0.5"], timeout_s=20.0
+            )
+            results = EvalRunner(config, stack.bus).run()
+        finally:
+            for node in nodes:
+                node.close()
+    assert [r.seed for r in results] == [3, 4]
+    assert all(r.outcome == ("success" if len(r.reached) == 5 else "failure") for r in results)
+    assert any(r.outcome == "success" for r in results), [(r.seed, [c.name for c in r.reached]) for r in results]
+    infos, problems = list_episodes(Path(stack.console.dataset))
+    assert not problems
+    assert [(i.stage, i.outcome, i.meta["seed"]) for i in infos] == [("eval", r.outcome, str(r.seed)) for r in results]
+    for info, result in zip(infos, results, strict=True):
+        assert set(info.policies) == {"A", "B"}
+        events = []
+        with open(info.path, "rb") as stream:
+            for _, _channel, message in make_reader(stream).iter_messages(topics=[ch.EVENTS.key()]):
+                events.append(json.loads(message.data))
+        marked = [e["detail"]["name"] for e in events if e["kind"] == "phase_checkpoint"]
+        assert marked == [r.name for r in result.reached], "every checkpoint is in the episode, in order"
+        pauses = [e for e in events if e["kind"] == "pause_ended"]
+        if "enter_path" in marked:  # the planned partner pause happened there, and was recorded
+            assert len(pauses) == 1 and pauses[0]["detail"]["robot"] == "B"
+            assert pauses[0]["detail"]["planned_s"] == "0.500"
