@@ -12,16 +12,19 @@ import sys
 import threading
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from policies.history import HistoryBuffer
+from policies.interface import Policy
 from server.console.operator_client import OperatorClient
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus, BusConfig, TypedPublisher
 from server.protocol.layout import ACTION_DIM
+from server.sim.world import SimWorld
 
 START_TIMEOUT_S = 60.0
 
@@ -390,3 +393,18 @@ def policy_stack(tmp_path: str, operator: str = "op") -> Iterator[PolicyStack]:
         finally:
             bus.close()
             robots.close()
+
+
+def run_in_world(world: SimWorld, policies: Mapping[str, Policy], seconds: float) -> Iterator[int]:
+    """Step an in-process SimWorld with each robot's policy at 50 Hz (each acts on its own
+    history, first action of each chunk); yields each tick after the world stepped."""
+    history = {robot: HistoryBuffer() for robot in policies}
+    last = {robot: np.zeros(ACTION_DIM) for robot in policies}
+    for tick in range(int(seconds / 0.02)):
+        for robot, policy in policies.items():
+            position, velocity = world.robot_state(robot)
+            history[robot].push(tick, position, velocity, last[robot], world.arm_torques(robot))
+            last[robot] = policy.predict(history[robot].observation())[0]
+            world.apply(robot, last[robot])
+        world.step()
+        yield tick

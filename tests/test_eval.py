@@ -7,13 +7,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 from mcap.reader import make_reader
 
 from datastore import channels as ch
 from datastore.catalog import list_episodes
-from policies.history import HistoryBuffer
 from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
 from server.eval.checkpoints import CheckpointTracker, Reached, checkpoints
@@ -22,7 +20,7 @@ from server.eval.runner import EvalRunner
 from server.sim.backend import env_state_of
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from tests.support import policy_stack, wait_until
+from tests.support import policy_stack, run_in_world, wait_until
 
 TICK_S = 0.02
 # The scripted phase during which each checkpoint must first hold.
@@ -38,17 +36,9 @@ def scripted_rollout(task: str, seed: int, knobs: dict[str, dict[str, object]]) 
     world = SimWorld(build.xml, build.spec)
     world.reset(seed)
     policies = {robot: ScriptedPolicy(task, robot, **knobs.get(robot, {})) for robot in "AB"}  # type: ignore[arg-type]
-    history = {robot: HistoryBuffer() for robot in "AB"}
-    last = {robot: np.zeros(17) for robot in "AB"}
     tracker = CheckpointTracker(task)
     out: list[tuple[Reached, str]] = []
-    for tick in range(int(12.0 / TICK_S)):
-        for robot, policy in policies.items():
-            position, velocity = world.robot_state(robot)
-            history[robot].push(tick, position, velocity, last[robot], world.arm_torques(robot))
-            last[robot] = policy.predict(history[robot].observation())[0]
-            world.apply(robot, last[robot])
-        world.step()
+    for tick in run_in_world(world, policies, 12.0):
         phase = policies["A"].phase_at(policies["A"]._clock_s)[0]
         out += [(reached, phase) for reached in tracker.update(env_state_of(world, tick, tick))]
     return out

@@ -15,7 +15,7 @@ from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from tests.support import policy_stack, read_log, spawn_cli, stop_process, wait_until
+from tests.support import policy_stack, read_log, run_in_world, spawn_cli, stop_process, wait_until
 
 SECONDS = 13.0
 
@@ -30,18 +30,10 @@ def run_pair(task: str, seed: int, policies: dict[str, ScriptedPolicy]) -> dict[
     build = build_scene(task)
     world = SimWorld(build.xml, build.spec)
     world.reset(seed)
-    history = {robot: HistoryBuffer() for robot in policies}
-    last = {robot: np.zeros(17) for robot in policies}
     start_pose = world.object_pose().copy() if task == "painting" else None
     rest = world.cloth_vertices().reshape(-1, 3).copy() if task == "tablecloth" else None
     peak, worst_tilt = 0.0, 0.0
-    for tick in range(int(SECONDS / 0.02)):
-        for robot, policy in policies.items():
-            position, velocity = world.robot_state(robot)
-            history[robot].push(tick, position, velocity, last[robot], world.arm_torques(robot))
-            last[robot] = policy.predict(history[robot].observation())[0]
-            world.apply(robot, last[robot])
-        world.step()
+    for _ in run_in_world(world, policies, SECONDS):
         if start_pose is not None:
             pose = world.object_pose()
             peak = max(peak, pose[2] - start_pose[2])

@@ -19,6 +19,11 @@ class ControlPanel:
             self.robot = gui.add_dropdown("Robot", options=list(core.robots), initial_value=core.robots[0])
             self.take = gui.add_button("Take control", color="green")
             self.force = gui.add_checkbox("Confirm take-over from another operator", initial_value=False)
+            self.override = gui.add_checkbox(
+                "Safety override",
+                initial_value=False,
+                hint="Take a robot the stage does not teleoperate: recorded, never used as a training label",
+            )
             self.release = gui.add_button("Release control")
             self.message = gui.add_markdown("")
         self.take.on_click(lambda _event: self._take())
@@ -27,12 +32,18 @@ class ControlPanel:
     def _take(self) -> None:
         try:
             self.core.take_control(
-                self.client_id, self.robot.value, self.operator.value, self.token.value, force=self.force.value
+                self.client_id,
+                self.robot.value,
+                self.operator.value,
+                self.token.value,
+                force=self.force.value,
+                override=self.override.value,
             )
             self.message.content = ""
         except ControlError as refused:
             self.message.content = f"**Refused:** {refused}"
         self.force.value = False
+        self.override.value = False
 
     def _release(self) -> None:
         try:
@@ -47,6 +58,8 @@ class ControlPanel:
             text = "**Nobody holds control.** Robots hold still."
         elif holder.client == self.client_id:
             text = f"**You ({holder.operator}) hold robot {holder.robot}.**"
+            if holder.override:
+                text += "  \n**Safety override**: not recorded as a training label."
         else:
             text = f"**Robot {holder.robot} is held by {holder.operator}.**"
         if self.core.estop:

@@ -31,7 +31,7 @@ class StagePanel:
         self.episodes = episodes
         self.deployer = deployer
         gui = server.gui
-        with gui.add_folder("Stage", order=0.5):
+        with gui.add_folder("Stage", order=1.2):
             self.stages = gui.add_button_group("Stage", options=list(STAGES))
             self.summary = gui.add_markdown("No stage chosen: free driving, no episodes.")
             self.robot = gui.add_dropdown("Policy robot", options=list(core.robots), initial_value=core.robots[0])
