@@ -37,6 +37,8 @@ class AsyncPolicyRunner:
         self.replaced = 0  # observations superseded before the model got to them
         self.failures = 0
         self.last_error = ""
+        self._generation = 0  # bumped by restart(): answers of an older generation are dropped
+        self._reset_pending = False
         self._thread = threading.Thread(target=self._run, name="policy-inference", daemon=True)
         self._thread.start()
 
@@ -53,11 +55,14 @@ class AsyncPolicyRunner:
             self._done.clear()
             return done
 
-    def discard(self) -> None:
-        """Drop the waiting observation and unread answers (control went to a person)."""
+    def restart(self) -> None:
+        """Start afresh: discard, and reset the policy on the inference thread before its next
+        prediction (never while one runs); an answer still being computed is dropped."""
         with self._lock:
             self._pending = None
             self._done.clear()
+            self._generation += 1
+            self._reset_pending = True
 
     def close(self) -> None:
         with self._lock:
@@ -75,8 +80,12 @@ class AsyncPolicyRunner:
                 assert self._pending is not None
                 observation, stamp_ns = self._pending
                 self._pending = None
+                generation = self._generation
+                reset, self._reset_pending = self._reset_pending, False
             started = time.perf_counter()
             try:
+                if reset:
+                    self.policy.reset()
                 chunk = check_chunk(self.policy.predict(observation), self.policy.chunk)
             except Exception as error:
                 self.failures += 1
@@ -86,4 +95,5 @@ class AsyncPolicyRunner:
             latency = time.perf_counter() - started
             self.latencies_s.append(latency)
             with self._lock:
-                self._done.append(Prediction(observation.tick, chunk, latency, stamp_ns))
+                if generation == self._generation:
+                    self._done.append(Prediction(observation.tick, chunk, latency, stamp_ns))

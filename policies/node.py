@@ -102,8 +102,7 @@ class PolicyNode:
             self.variation.configure(request.variation)
             self.history.reset()
             self.ensembler.reset()
-        self.runner.discard()
-        self.policy.reset()
+        self.runner.restart()
         log.info("%s: deployed with variation %s", self.name, request.variation)
         return self.description()
 
@@ -134,8 +133,7 @@ class PolicyNode:
             with self._lock:
                 self.ensembler.reset()
                 self.variation.reset()
-            self.runner.discard()
-            self.policy.reset()
+            self.runner.restart()
         self._held = held
 
     def _on_executed(self, executed: m.ExecutedCommand, key: str) -> None:

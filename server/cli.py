@@ -11,12 +11,13 @@ from typing import Annotated, Any, Union
 
 import tyro
 
+from datastore.catalog import DatasetError
 from datastore.cli import DataConfig, run_data
 from datastore.mcap_file import RecordingError
 from policies.node_config import PolicyNodeConfig
 from policies.train_config import TrainConfig
 from server.console.config import ConsoleConfig, DemoConfig
-from server.eval.config import EvalConfig
+from server.eval.config import EvalConfig, MetricsConfig
 from server.router import RouterConfig, run_router
 from server.sim.config import ExportSceneConfig, SimConfig
 
@@ -98,6 +99,12 @@ def run_eval_rollouts(config: EvalConfig) -> None:
     run_eval(config)
 
 
+def run_metrics_table(config: MetricsConfig) -> None:
+    from server.eval.metrics_cli import run_metrics
+
+    run_metrics(config)
+
+
 def run_export_scene(config: ExportSceneConfig) -> None:
     from server.sim.export import export_scene
 
@@ -114,6 +121,7 @@ COMMANDS: dict[str, tuple[type, Callable[[Any], object], str]] = {
     "train": (TrainConfig, run_train, "behaviour cloning for one robot from chosen stages of a dataset"),
     "policy": (PolicyNodeConfig, run_policy, "run a trained policy for one robot on the bus (the console deploys it)"),
     "eval": (EvalConfig, run_eval_rollouts, "N evaluation rollouts of both deployed policies, with phase checkpoints"),
+    "metrics": (MetricsConfig, run_metrics_table, "Success, Phase Sync and Yield/Wait per task x method (CSV too)"),
 }
 
 
@@ -130,7 +138,7 @@ def main(argv: list[str] | None = None) -> None:
         if isinstance(config, cls):
             try:
                 run(config)
-            except (ValueError, FileNotFoundError, RecordingError) as error:  # a clear message, no traceback
+            except (ValueError, FileNotFoundError, RecordingError, DatasetError) as error:  # one clear line
                 raise SystemExit(f"sai-console: error: {error}") from None
             return
 

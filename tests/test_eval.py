@@ -4,23 +4,28 @@ checkpoints, partner pauses and outcomes."""
 
 from __future__ import annotations
 
+import bisect
 import json
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
 from datastore import channels as ch
 from datastore.catalog import list_episodes
+from policies.interface import Observation
 from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
 from server.eval.checkpoints import CheckpointTracker, Reached, checkpoints
 from server.eval.config import EvalConfig, PausePlan
+from server.eval.proposals import propose
 from server.eval.runner import EvalRunner
 from server.sim.backend import env_state_of
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from tests.support import policy_stack, run_in_world, wait_until
+from tests.support import PolicyStack, policy_stack, run_in_world, wait_until
 
 TICK_S = 0.02
 # The scripted phase during which each checkpoint must first hold.
@@ -71,27 +76,58 @@ def test_a_pause_plan_is_checked_against_the_task() -> None:
         checkpoints("laundry")
 
 
+class LoggedScript(ScriptedPolicy):
+    """A scripted policy that logs (wall clock, phase) at each prediction: the ground truth."""
+
+    def __init__(self, task: str, robot: str, **knobs: object) -> None:
+        self.log: list[tuple[int, str]] = []
+        super().__init__(task, robot, **knobs)  # type: ignore[arg-type]
+
+    def predict(self, observation: Observation) -> np.ndarray:
+        chunk = super().predict(observation)
+        self.log.append((time.time_ns(), self.phase_at(self._clock_s)[0]))
+        return chunk
+
+    def phase_then(self, stamp_ns: int) -> str:
+        stamps = [stamp for stamp, _ in self.log]
+        return self.log[max(0, bisect.bisect_right(stamps, stamp_ns) - 1)][1]
+
+
+def run_eval(stack: PolicyStack, suffix: str, rollouts: int, **knobs: object) -> tuple[list, LoggedScript]:
+    scripts = {robot: LoggedScript("painting", robot, **(knobs if robot == "A" else {})) for robot in "AB"}
+    nodes = [PolicyNode(scripts[r], r, stack.bus, name=f"pi-{r}{suffix}") for r in "AB"]
+    try:
+        for node in nodes:
+            node.start()
+        assert wait_until(lambda: all(node.proposed > 0 for node in nodes), 20.0)
+        config = EvalConfig(
+            policy_a=f"pi-A{suffix}",
+            policy_b=f"pi-B{suffix}",
+            rollouts=rollouts,
+            first_seed=3,
+            pause=["enter_path:B:0.5"],
+            timeout_s=20.0,
+        )
+        return EvalRunner(config, stack.bus).run(), scripts["A"]
+    finally:
+        for node in nodes:
+            node.close()
+
+
 def test_the_eval_runner_records_rollouts_with_checkpoints_pauses_and_outcomes(tmp_path: Path) -> None:
     with policy_stack(str(tmp_path)) as stack:
-        nodes = [PolicyNode(ScriptedPolicy("painting", r), r, stack.bus, name=f"pi-{r}") for r in "AB"]
-        try:
-            for node in nodes:
-                node.start()
-            assert wait_until(lambda: all(node.proposed > 0 for node in nodes), 20.0)
-            config = EvalConfig(
-                policy_a="pi-A", policy_b="pi-B", rollouts=2, first_seed=3, pause=["enter_path:B:0.5"], timeout_s=20.0
-            )
-            results = EvalRunner(config, stack.bus).run()
-        finally:
-            for node in nodes:
-                node.close()
+        results, script_a = run_eval(stack, "", rollouts=2)
+        # A partner that does not wait: B's planned pause is an opportunity A misses.
+        ignoring, _ = run_eval(stack, "-ignoring", rollouts=1, ignore_partner=True)
     assert [r.seed for r in results] == [3, 4]
     assert all(r.outcome == ("success" if len(r.reached) == 5 else "failure") for r in results)
     assert any(r.outcome == "success" for r in results), [(r.seed, [c.name for c in r.reached]) for r in results]
     infos, problems = list_episodes(Path(stack.console.dataset))
     assert not problems
-    assert [(i.stage, i.outcome, i.meta["seed"]) for i in infos] == [("eval", r.outcome, str(r.seed)) for r in results]
-    for info, result in zip(infos, results, strict=True):
+    assert [(i.stage, i.outcome, i.meta["seed"]) for i in infos] == [
+        ("eval", r.outcome, str(r.seed)) for r in [*results, *ignoring]
+    ]
+    for info, result in zip(infos, results, strict=False):
         assert set(info.policies) == {"A", "B"}
         events = []
         with open(info.path, "rb") as stream:
@@ -103,3 +139,16 @@ def test_the_eval_runner_records_rollouts_with_checkpoints_pauses_and_outcomes(t
         if "enter_path" in marked:  # the planned partner pause happened there, and was recorded
             assert len(pauses) == 1 and pauses[0]["detail"]["robot"] == "B"
             assert pauses[0]["detail"]["planned_s"] == "0.500"
+        # Proposed afterwards from the recording: the same checkpoints, each during the scripted
+        # phase that makes it (the ground truth, logged by the policy itself).
+        proposed = propose(info.path, info)
+        assert [c.name for c in proposed.checkpoints if c.reached] == [r.name for r in result.reached]
+        for checkpoint in proposed.checkpoints:
+            if checkpoint.reached:
+                phase = script_a.phase_then(info.start_ns + int(checkpoint.time_s * 1e9))
+                assert phase == EXPECTED_PHASE["painting"][checkpoint.name], (checkpoint, phase)
+        assert proposed.outcome == result.outcome
+        if result.outcome == "success":
+            assert [y.robot for y in proposed.yields] == ["A"] and proposed.yields[0].correct, "A waited for B"
+    missed = propose(infos[-1].path, infos[-1])
+    assert len(missed.yields) == 1 and not missed.yields[0].correct, "the ignoring A kept going"

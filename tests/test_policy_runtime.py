@@ -4,6 +4,7 @@ matching the training reader, and a slow model that never stalls a 50 Hz loop.""
 from __future__ import annotations
 
 import math
+import threading
 import time
 from pathlib import Path
 
@@ -137,3 +138,45 @@ def test_deployment_variation_warps_time_adds_seeded_noise_and_delays() -> None:
     np.testing.assert_array_equal(again.perturb(np.zeros(17)), noisy[0])  # seeded: reproducible
     with pytest.raises(ValueError, match="speed"):
         m.DeploymentVariation(speed=5.0)
+
+
+class StatefulModel(SlowModel):
+    """Remembers the first tick it answered since its last reset, and which thread reset it."""
+
+    def __init__(self) -> None:
+        self.first: int | None = None
+        self.reset_threads: list[str] = []
+        self.busy = False
+
+    def reset(self) -> None:
+        assert not self.busy, "reset while a prediction runs"
+        self.reset_threads.append(threading.current_thread().name)
+        self.first = None
+
+    def predict(self, observation: Observation) -> np.ndarray:
+        self.busy = True
+        if self.first is None:
+            self.first = observation.tick
+        chunk = super().predict(observation)
+        self.busy = False
+        return chunk + 1000.0 * self.first
+
+
+def test_a_restart_resets_the_policy_between_predictions_and_drops_the_answer_in_flight() -> None:
+    model = StatefulModel()
+    runner = AsyncPolicyRunner(model)
+    history = HistoryBuffer()
+    try:
+        history.push(1, np.zeros(17), np.zeros(17), np.zeros(17))
+        runner.submit(history.observation())
+        time.sleep(0.05)  # the model is busy with tick 1
+        runner.restart()  # a new deployment: the answer for tick 1 belongs to the old one
+        history.push(2, np.zeros(17), np.zeros(17), np.zeros(17))
+        runner.submit(history.observation())
+        time.sleep(0.5)
+        answers = runner.poll()
+    finally:
+        runner.close()
+    assert [a.tick for a in answers] == [2], "the answer computed before the restart is dropped"
+    assert answers[0].chunk[0, 0] == pytest.approx(2 + 1000.0 * 2), "the model started afresh at tick 2"
+    assert model.reset_threads == ["policy-inference"], "reset on the inference thread, between predictions"

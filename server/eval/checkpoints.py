@@ -25,6 +25,8 @@ TRANSPORTED_M = 0.18  # horizontal travel of a completed transport
 CLOTH_LIFTED_M = 0.05
 CLOTH_SPREAD = 0.9  # the cloth's extent, as a fraction of its extent at rest (both axes)
 CLOTH_DOWN_M = 0.02
+# Largest gap between the two robots' grasps (or releases) of a synchronized checkpoint.
+SYNC_TOLERANCE_S = {"painting": 1.0, "tablecloth": 1.0}
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
+
+import tyro
 
 from server.protocol.bus import DEFAULT_ENDPOINT, BusConfig
 
@@ -67,3 +70,17 @@ class EvalConfig:
             raise ValueError("rollouts must be at least 1")
         if not (self.timeout_s > 0 and self.settle_s >= 0):
             raise ValueError("timeout_s must be positive and settle_s not negative")
+
+
+@dataclass
+class MetricsConfig:
+    """Success, Phase Sync and Yield/Wait per task x method over a dataset's rollouts."""
+
+    dataset: tyro.conf.Positional[Path]
+    stages: tuple[str, ...] = ("eval",)
+    """Stages whose episodes count as rollouts."""
+    csv: Path | None = None
+    """Also write the table as CSV here."""
+    auto: bool = True
+    """Propose checkpoints, outcomes and yield opportunities from the recordings (simulator
+    episodes); --no-auto uses only the human labels."""

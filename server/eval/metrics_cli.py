@@ -1,0 +1,36 @@
+"""`sai-console metrics DATASET`: the paper's table over a dataset, printed and as CSV."""
+
+from __future__ import annotations
+
+from rich.console import Console
+from rich.progress import track
+from rich.table import Table
+
+from datastore.catalog import list_episodes
+from datastore.labels import EpisodeLabels, load_labels, merge
+
+from .config import MetricsConfig
+from .metrics import HEADER, compute, table_rows, write_csv
+from .proposals import method_of, propose
+
+
+def run_metrics(config: MetricsConfig) -> None:
+    out = Console()
+    infos, problems = list_episodes(config.dataset)
+    for problem in problems:
+        out.print(f"[yellow]skipped[/yellow] {problem}")
+    rollouts = [info for info in infos if info.stage in config.stages]
+    if not rollouts:
+        raise ValueError(f"{config.dataset}: no episodes of stage {', '.join(config.stages)}")
+    episodes = []
+    for info in track(rollouts, description="labels", console=out, transient=True):
+        proposed = propose(info.path, info) if config.auto else EpisodeLabels(method=method_of(info))
+        episodes.append((info, merge(proposed, load_labels(info.path)), proposed.outcome))
+    rows = compute(episodes)
+    table = Table(*HEADER, title=f"{config.dataset}: {len(rollouts)} rollouts")
+    for cells in table_rows(rows):
+        table.add_row(*cells)
+    out.print(table)
+    if config.csv is not None:
+        write_csv(rows, config.csv)
+        out.print(f"metrics: wrote {config.csv}")
