@@ -13,6 +13,7 @@ import tyro
 
 from datastore.catalog import DatasetError
 from datastore.cli import DataConfig, run_data
+from datastore.export_config import ExportConfig
 from datastore.mcap_file import RecordingError
 from policies.node_config import PolicyNodeConfig
 from policies.train_config import TrainConfig
@@ -105,6 +106,12 @@ def run_metrics_table(config: MetricsConfig) -> None:
     run_metrics(config)
 
 
+def run_export_dataset(config: ExportConfig) -> None:
+    from datastore.lerobot_export import run_export
+
+    run_export(config)
+
+
 def run_export_scene(config: ExportSceneConfig) -> None:
     from server.sim.export import export_scene
 
@@ -118,6 +125,7 @@ COMMANDS: dict[str, tuple[type, Callable[[Any], object], str]] = {
     "router": (RouterConfig, run_router, "run a Zenoh router session for multi-machine setups"),
     "export-scene": (ExportSceneConfig, run_export_scene, "write a built-in scene as MJCF + 17-dim mapping JSON"),
     "data": (DataConfig, run_data, "list, inspect, check and recover recorded episodes"),
+    "export": (ExportConfig, run_export_dataset, "write episodes as a LeRobot v3.0 dataset (parquet + mp4)"),
     "train": (TrainConfig, run_train, "behaviour cloning for one robot from chosen stages of a dataset"),
     "policy": (PolicyNodeConfig, run_policy, "run a trained policy for one robot on the bus (the console deploys it)"),
     "eval": (EvalConfig, run_eval_rollouts, "N evaluation rollouts of both deployed policies, with phase checkpoints"),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +22,7 @@ def record_robot(
     recorder: Recorder,
     robot: str,
     ticks: int,
-    commands: dict[int, list[bool] | None],
+    commands: Mapping[int, list[bool] | None],
     overrides: frozenset[int] = frozenset(),
 ) -> None:
     """Tick i: position i, velocity 10 + i, torques 20 + i, action 0.01 i; ticks in `commands`

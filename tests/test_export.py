@@ -1,0 +1,173 @@
+"""`sai-console export --format lerobot`: the LeRobot v3.0 layout, checked field by field, with
+SAI's intervention flag, mask, stage and robot id; loaded with LeRobot itself where installed."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from datastore import channels as ch
+from datastore.recorder import EpisodeMeta, Recorder
+from server.protocol import messages as m
+from server.protocol.layout import BASE
+from tests.support import read_log, spawn_cli
+from tests.test_reader import T0, TICK_NS, record_robot
+
+TICKS = 30
+FRAME_NS = 40_000_000  # the top camera at 25 Hz
+DEFAULT_FEATURES = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64", "index": "int64"}
+
+
+def shade(k: int) -> int:
+    return 20 + 7 * k  # frame k of an episode is a flat grey of this level
+
+
+def record_camera(recorder: Recorder, frames: int) -> None:
+    for k in range(frames):
+        image = np.full((48, 64, 3), shade(k), np.uint8)
+        ok, jpeg = cv2.imencode(".jpg", image)
+        assert ok
+        stamp = T0 + k * FRAME_NS
+        header = m.Header(stamp_ns=stamp, seq=k, robot="env")
+        frame = m.CameraFrame(header=header, camera="top", encoding="jpeg", width=64, height=48, data=jpeg.tobytes())
+        recorder.record_frame(ch.CAMERA.key("env", "top"), frame, stamp)
+        time.sleep(0.002)  # within the recorder's frame queue
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("export")
+    recorder = Recorder(root)
+    try:
+        recorder.start_episode(EpisodeMeta(stage="stage1", task="painting", teleoperated="A"))
+        record_robot(recorder, "A", TICKS, {i: [True] * 17 for i in range(TICKS)})
+        record_camera(recorder, 19)
+        recorder.stop_episode("success")
+        # Stage 3: the base corrected on ticks 10..14; a safety override of A on tick 20.
+        recorder.start_episode(EpisodeMeta(stage="stage3", task="painting", teleoperated="A"))
+        masks = {i: [False] * 17 for i in range(TICKS)} | {i: [d in BASE for d in range(17)] for i in range(10, 15)}
+        masks[20] = [True] * 17
+        record_robot(recorder, "A", TICKS, masks, overrides=frozenset({20}))
+        record_robot(recorder, "B", TICKS, {})
+        record_camera(recorder, 19)
+        recorder.stop_episode("success")
+    finally:
+        recorder.close()
+    return root
+
+
+def export(dataset: Path, out: Path, *args: str) -> tuple[int, str]:
+    log_path = str(out.parent / f"export-{time.monotonic_ns()}.log")
+    process = spawn_cli(["export", str(dataset), "--out", str(out), "--cameras", "top", *args], log_path)
+    return process.wait(timeout=120), read_log(log_path)
+
+
+def test_the_export_follows_the_lerobot_v3_layout_field_by_field(dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "lerobot"
+    rc, log = export(dataset, out)
+    assert rc == 0, log
+    assert "2 episodes, 60 frames of robot A" in log
+    info = json.loads((out / "meta/info.json").read_text())
+    assert set(info) == {
+        "codebase_version", "robot_type", "total_episodes", "total_frames", "total_tasks", "chunks_size",
+        "data_files_size_in_mb", "video_files_size_in_mb", "fps", "splits", "data_path", "video_path", "features",
+    }  # fmt: skip
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 50
+    assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (2, 60, 1)
+    assert info["splits"] == {"train": "0:2"}
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    features = info["features"]
+    for key, dtype in {**DEFAULT_FEATURES, "task_index": "int64"}.items():
+        assert features[key] == {"dtype": dtype, "shape": [1], "names": None}
+    assert features["action"]["shape"] == [17] and features["action"]["names"][0] == "base_vx"
+    assert features["action_mask"]["dtype"] == "bool" and features["action_mask"]["shape"] == [17]
+    video = features["observation.images.top"]
+    assert video["dtype"] == "video" and video["shape"] == [48, 64, 3]
+    assert video["names"] == ["height", "width", "channels"] and video["info"]["video.fps"] == 50
+
+    # Data: one column per non-video feature, with its dtype and length; global frame order.
+    table = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    non_video = {k for k, f in features.items() if f["dtype"] != "video"}
+    assert set(table.column_names) == non_video
+    for key, feature in features.items():
+        if key in non_video and feature["shape"] != [1]:
+            assert table.schema.field(key).type.list_size == feature["shape"][0], key
+    rows = table.to_pydict()
+    assert rows["index"] == list(range(60))
+    assert rows["episode_index"] == [0] * 30 + [1] * 30 and rows["frame_index"] == list(range(30)) * 2
+    np.testing.assert_allclose(rows["timestamp"][:3], [0.0, 0.02, 0.04], atol=1e-6)
+    np.testing.assert_allclose(rows["action"][33][0], 0.01 * 3, atol=1e-6)  # record_robot: action 0.01 i
+    # SAI's extras: the intervention flag and mask of stage 3, never the safety override.
+    second = slice(30, 60)
+    assert [i for i, flag in enumerate(rows["intervention"][second]) if flag] == list(range(10, 15))
+    assert rows["action_mask"][30 + 12] == [d in BASE for d in range(17)]
+    assert not any(rows["action_mask"][30 + 20]), "a safety override is never a label"
+    assert all(rows["action_mask"][5]), "a stage 1 demonstration is supervised everywhere"
+    assert set(rows["stage"][second]) == {"stage3"} and set(rows["robot_id"]) == {"A"}
+
+    # Episodes and tasks metadata.
+    episodes = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    for index, row in enumerate(episodes):
+        assert row["episode_index"] == index and row["length"] == 30 and row["tasks"] == [rows_task(out)]
+        assert (row["dataset_from_index"], row["dataset_to_index"]) == (30 * index, 30 * index + 30)
+        assert (row["data/chunk_index"], row["data/file_index"]) == (0, 0)
+        assert row["videos/observation.images.top/from_timestamp"] == pytest.approx(0.6 * index)
+        assert row["videos/observation.images.top/to_timestamp"] == pytest.approx(0.6 * index + 0.6)
+    tasks = pq.read_table(out / "meta/tasks.parquet")
+    assert tasks.column("task_index").to_pylist() == [0]
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
+
+    stats = json.loads((out / "meta/stats.json").read_text())
+    assert set(stats) == non_video - {"action_mask", "stage", "robot_id"} | {"observation.images.top"}
+    assert len(stats["action"]["mean"]) == 17 and stats["action"]["count"] == [60]
+    assert np.array(stats["observation.images.top"]["mean"]).shape == (3, 1, 1)
+
+    # The video holds every frame of both episodes, each the camera image of its tick.
+    capture = cv2.VideoCapture(str(out / "videos/observation.images.top/chunk-000/file-000.mp4"))
+    levels = []
+    while True:
+        ok, image = capture.read()
+        if not ok:
+            break
+        levels.append(float(image.mean()))
+    assert len(levels) == 60
+    for tick in (0, 7, 29):  # tick t (20 ms) shows the last frame received (40 ms apart)
+        frame_index = (tick * TICK_NS + 1_000_000) // FRAME_NS
+        assert abs(levels[tick] - shade(frame_index)) < 4, (tick, levels[tick], shade(frame_index))
+
+
+def rows_task(out: Path) -> str:
+    return pq.read_table(out / "meta/tasks.parquet").column("task").to_pylist()[0]
+
+
+def test_export_refuses_what_it_cannot_do_cleanly(dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "busy"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    rc, log = export(dataset, out)
+    assert rc != 0 and "not empty" in log and (out / "keep.txt").exists()
+    rc, log = export(dataset, tmp_path / "none", "--stages", "eval")
+    assert rc != 0 and "no episode of robot A" in log and not (tmp_path / "none").exists()
+    rc, log = export(dataset, tmp_path / "odd", "--fps", "30")
+    assert rc != 0 and "must divide" in log
+    rc, log = export(dataset, tmp_path / "half", "--fps", "25", "--robot", "B")
+    assert rc == 0, log
+    assert json.loads((tmp_path / "half/meta/info.json").read_text())["total_frames"] == 15
+
+
+def test_lerobot_loads_the_export(dataset: Path, tmp_path: Path) -> None:
+    lerobot = pytest.importorskip("lerobot.datasets.lerobot_dataset", reason="LeRobot is not installed here")
+    out = tmp_path / "lerobot"
+    assert export(dataset, out)[0] == 0
+    loaded = lerobot.LeRobotDataset("local/sai", root=out)
+    assert len(loaded) == 60 and loaded.num_episodes == 2
+    item = loaded[42]
+    assert item["observation.images.top"].shape == (3, 48, 64)
+    assert bool(item["intervention"]) and item["stage"] == "stage3"
