@@ -1,4 +1,4 @@
-"""Run the benchmarks: `python -m benchmarks [sim] [latency] [console] [recording] [policy]` (default: all)."""
+"""Run the benchmarks: `python -m benchmarks [sim] [latency] [console] [recording] [policy] [review]` (default: all)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from benchmarks import console, latency, policy, recording, sim_speed
+from benchmarks import console, latency, policy, recording, review, sim_speed
 
 SUITES = {
     "sim": sim_speed.run,
@@ -15,6 +15,7 @@ SUITES = {
     "console": console.run,
     "recording": recording.run,
     "policy": policy.run,
+    "review": review.run,
 }
 
 

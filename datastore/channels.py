@@ -36,6 +36,7 @@ EPISODE_METADATA = "episode"  # written when the episode starts
 OUTCOME_METADATA = "episode_end"  # written when it ends (or by recovery: outcome "interrupted")
 SESSION_METADATA = "session"
 MODEL_ATTACHMENT = "robot_model.xml"  # the backend's MJCF; its assets as "assets/<name>"
+SCENE_ATTACHMENT = "scene_description.json"  # the rest of its DescriptionReply: task, robots' 17-dim mapping
 
 STAGES = tuple(STAGE_RULES)
 OUTCOMES = ("success", "failure", "aborted", "interrupted")

@@ -108,7 +108,7 @@ class Recorder:
         self,
         dataset: Path,
         session: dict[str, str] | None = None,
-        model: tuple[str, dict[str, bytes]] | None = None,
+        model: m.DescriptionReply | None = None,
         opener: Any = open,
     ) -> None:
         self.layout = DatasetLayout(Path(dataset))
@@ -331,10 +331,12 @@ class Recorder:
         try:
             file.metadata(ch.EPISODE_METADATA, meta.record(index, started_ns))
             if self.model is not None:
-                mjcf, assets = self.model
-                file.attachment(ch.MODEL_ATTACHMENT, "application/xml", mjcf.encode(), started_ns)
-                for name, data in assets.items():
+                model = self.model
+                file.attachment(ch.MODEL_ATTACHMENT, "application/xml", model.mjcf.encode(), started_ns)
+                for name, data in model.assets.items():
                     file.attachment(f"assets/{name}", "application/octet-stream", data, started_ns)
+                rest = msgspec.json.encode(msgspec.structs.replace(model, mjcf="", assets={}))
+                file.attachment(ch.SCENE_ATTACHMENT, "application/json", rest, started_ns)
             file.flush()
         except RecordingError:
             file.abandon()

@@ -19,6 +19,7 @@ from policies.node_config import PolicyNodeConfig
 from policies.train_config import TrainConfig
 from server.console.config import ConsoleConfig, DemoConfig
 from server.eval.config import EvalConfig, MetricsConfig
+from server.review.config import ReviewConfig
 from server.router import RouterConfig, run_router
 from server.sim.config import ExportSceneConfig, SimConfig
 
@@ -112,6 +113,17 @@ def run_export_dataset(config: ExportConfig) -> None:
     run_export(config)
 
 
+def run_review(config: ReviewConfig) -> None:
+    from server.review.app import ReviewApp
+
+    app = ReviewApp(config)
+    signal.signal(signal.SIGTERM, lambda *_: app.close())
+    try:
+        app.run()
+    except KeyboardInterrupt:
+        app.close()
+
+
 def run_export_scene(config: ExportSceneConfig) -> None:
     from server.sim.export import export_scene
 
@@ -129,6 +141,7 @@ COMMANDS: dict[str, tuple[type, Callable[[Any], object], str]] = {
     "train": (TrainConfig, run_train, "behaviour cloning for one robot from chosen stages of a dataset"),
     "policy": (PolicyNodeConfig, run_policy, "run a trained policy for one robot on the bus (the console deploys it)"),
     "eval": (EvalConfig, run_eval_rollouts, "N evaluation rollouts of both deployed policies, with phase checkpoints"),
+    "review": (ReviewConfig, run_review, "browse, replay and label recorded episodes in the browser"),
     "metrics": (MetricsConfig, run_metrics_table, "Success, Phase Sync and Yield/Wait per task x method (CSV too)"),
 }
 

@@ -139,6 +139,8 @@ def test_an_episode_has_every_channel_its_metadata_and_masks_aligned_with_comman
     with open(path, "rb") as stream:
         attachments = {a.name: a for a in make_reader(stream).iter_attachments()}
     assert b"<mujoco" in attachments[ch.MODEL_ATTACHMENT].data
+    scene = json.loads(attachments[ch.SCENE_ATTACHMENT].data)
+    assert [r["robot"] for r in scene["robots"]] == ["A", "B"] and len(scene["robots"][0]["state_joints"]) == 17
 
     # The training reader sees a stage 1 demonstration of A: supervised on every dim.
     reader = DatasetReader(Path(console.dataset), ReaderConfig(chunk=10, cameras=("top",)))

@@ -107,7 +107,7 @@ class ConsoleApp:
             return False
         self.scene = ConsoleScene(self.server, description)
         if self.recorder is not None:
-            self.recorder.model = (description.mjcf, dict(description.assets))
+            self.recorder.model = description
         self.node.episodes.task = description.task
         self.gizmos = HandGizmos(self.server, self.scene, self.core, description)
         self.status_md.content = f"Task **{description.task}** from backend `{description.backend}`."

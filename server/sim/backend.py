@@ -245,34 +245,7 @@ class SimBackend:
         )
 
     def description(self) -> m.DescriptionReply:
-        spec = self.world.spec
-        robots = [
-            m.RobotDescription(
-                robot=r,
-                actuators=list(rs.actuators),
-                state_joints=[
-                    *rs.base_joints,
-                    *rs.arm_joints[:6],
-                    rs.grippers[0].joint,
-                    *rs.arm_joints[6:],
-                    rs.grippers[1].joint,
-                ],
-                cameras=sorted(rs.cameras),
-                grip_sites=[g.site for g in rs.grippers],
-                gripper_qpos_open=[g.qpos_open for g in rs.grippers],
-                gripper_qpos_closed=[g.qpos_closed for g in rs.grippers],
-            )
-            for r, rs in spec.robots.items()
-        ]
-        return m.DescriptionReply(
-            header=m.Header(stamp_ns=self.now()[1], seq=0, robot=m.ENV_ID),
-            backend=self.name,
-            task=spec.task,
-            mjcf=self.world.xml,
-            assets=self._assets,
-            robots=robots,
-            control_hz=1.0 / self.world.control_dt,
-        )
+        return describe_world(self.world, self.name, self._assets, self.now()[1])
 
     # ------------------------------------------------------------------ the loop
     def tick(self) -> None:
@@ -436,4 +409,36 @@ def env_state_of(world: SimWorld, stamp_ns: int, seq: int) -> m.EnvState:
         cloth_vertices=cloth.ravel().tolist(),
         cloth_shape=[spec.cloth.rows, spec.cloth.cols] if spec.cloth else [],
         grasps=grasps,
+    )
+
+
+def describe_world(world: SimWorld, backend: str, assets: dict[str, bytes], stamp_ns: int) -> m.DescriptionReply:
+    """The scene as the description query answers it: MJCF, assets, each robot's 17-dim mapping."""
+    spec = world.spec
+    robots = [
+        m.RobotDescription(
+            robot=r,
+            actuators=list(rs.actuators),
+            state_joints=[
+                *rs.base_joints,
+                *rs.arm_joints[:6],
+                rs.grippers[0].joint,
+                *rs.arm_joints[6:],
+                rs.grippers[1].joint,
+            ],
+            cameras=sorted(rs.cameras),
+            grip_sites=[g.site for g in rs.grippers],
+            gripper_qpos_open=[g.qpos_open for g in rs.grippers],
+            gripper_qpos_closed=[g.qpos_closed for g in rs.grippers],
+        )
+        for r, rs in spec.robots.items()
+    ]
+    return m.DescriptionReply(
+        header=m.Header(stamp_ns=stamp_ns, seq=0, robot=m.ENV_ID),
+        backend=backend,
+        task=spec.task,
+        mjcf=world.xml,
+        assets=assets,
+        robots=robots,
+        control_hz=1.0 / world.control_dt,
     )

@@ -1,0 +1,1 @@
+"""`sai-console review`: browse, replay and label recorded episodes in the browser."""

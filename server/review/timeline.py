@@ -1,0 +1,135 @@
+"""One recorded episode, ready to scrub: what happened at any time, found by MCAP index seeks.
+
+The small per-tick streams used for plots (each robot's executed actions and masks) and the
+events are read once; states, environment and camera frames at the cursor are read on demand,
+from the chunk index (the recorder closes a chunk every 0.25 s), so a seek costs a chunk or
+two whatever the episode's length.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgspec
+import numpy as np
+from mcap.reader import SeekingReader, make_reader
+
+from datastore import channels as ch
+from datastore.catalog import EpisodeInfo, read_info
+from server.protocol import messages as m
+
+LOOKBACK_NS = 2_000_000_000  # the latest message of each stream is searched this far back
+
+
+@dataclass
+class PlotArrays:
+    """One robot's executed actions over the episode, with who drove each tick."""
+
+    log_ns: np.ndarray  # (T,)
+    action: np.ndarray  # (T, 17)
+    mask: np.ndarray  # (T, 17) bool: dims a person drove
+    override: np.ndarray  # (T,) bool: a safety override drove it
+
+
+@dataclass
+class Moment:
+    t_ns: int  # absolute log time
+    states: dict[str, m.RobotState]
+    env: m.EnvState | None
+    frames: dict[str, bytes]  # camera topic -> JPEG (received at or before t)
+
+
+def scene_description(reader: SeekingReader) -> m.DescriptionReply | None:
+    """The backend's scene as recorded (MJCF, assets, the robots' mapping), if it was."""
+    mjcf, scene, assets = None, None, {}
+    for attachment in reader.iter_attachments():
+        if attachment.name == ch.MODEL_ATTACHMENT:
+            mjcf = attachment.data.decode()
+        elif attachment.name == ch.SCENE_ATTACHMENT:
+            scene = msgspec.json.decode(attachment.data, type=m.DescriptionReply)
+        elif attachment.name.startswith("assets/"):
+            assets[attachment.name.removeprefix("assets/")] = attachment.data
+    if mjcf is None or scene is None:
+        return None
+    return msgspec.structs.replace(scene, mjcf=mjcf, assets=assets)
+
+
+class EpisodeTimeline:
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.info: EpisodeInfo = read_info(self.path)
+        self.start_ns, self.end_ns = self.info.start_ns, self.info.end_ns
+        self._stream = open(self.path, "rb")  # noqa: SIM115  (held for seeks; closed by close())
+        self._reader = make_reader(self._stream)
+        assert isinstance(self._reader, SeekingReader)
+        self._lock = threading.Lock()  # one seek at a time on the shared file handle
+        self.description = scene_description(self._reader)
+        robots = tuple(r for r in ("A", "B") if ch.EXECUTED.key(r) in self.info.channels)
+        self.events: list[m.Event] = []
+        self.robots = self._plot_arrays(robots)
+        self.cameras = sorted(t for t in self.info.channels if "/camera/" in t and not t.endswith("_partner_mask"))
+        self._decoders = {ch.STATE.key(r): msgspec.json.Decoder(m.RobotState) for r in robots}
+        self._env_decoder = msgspec.json.Decoder(m.EnvState)
+
+    def _plot_arrays(self, robots: tuple[str, ...]) -> dict[str, PlotArrays]:
+        """One pass over the small streams: executed actions, masks, events (typed decoders)."""
+        executed = {ch.EXECUTED.key(r): r for r in robots}
+        masks = {ch.MASK.key(r): r for r in robots}
+        rows: dict[str, list[tuple[int, m.ExecutedCommand]]] = {r: [] for r in robots}
+        by_seq: dict[str, dict[int, m.InterventionMask]] = {r: {} for r in robots}
+        decode_executed = msgspec.json.Decoder(m.ExecutedCommand)
+        decode_mask = msgspec.json.Decoder(m.InterventionMask)
+        decode_event = msgspec.json.Decoder(m.Event)
+        topics = [*executed, *masks, ch.EVENTS.key()]
+        for _, channel, message in self._reader.iter_messages(topics=topics, log_time_order=True):
+            topic = channel.topic
+            if topic in executed:
+                rows[executed[topic]].append((message.log_time, decode_executed.decode(message.data)))
+            elif topic in masks:
+                mask = decode_mask.decode(message.data)
+                by_seq[masks[topic]][mask.header.seq] = mask
+            else:
+                self.events.append(decode_event.decode(message.data))
+        out = {}
+        for robot in robots:
+            ticks = rows[robot]
+            tick_masks = [by_seq[robot].get(e.command_seq) for _, e in ticks]
+            out[robot] = PlotArrays(
+                log_ns=np.array([log_ns for log_ns, _ in ticks], dtype=np.int64),
+                action=np.array([e.action for _, e in ticks], dtype=np.float64).reshape(len(ticks), 17),
+                mask=np.array([k.mask if k else [False] * 17 for k in tick_masks], dtype=bool).reshape(len(ticks), 17),
+                override=np.array([bool(k) and not k.label for k in tick_masks], dtype=bool),
+            )
+        return out
+
+    @property
+    def duration_s(self) -> float:
+        return max(0, self.end_ns - self.start_ns) / 1e9
+
+    def seek(self, t_s: float) -> Moment:
+        """The episode at `t_s` seconds from its start: the latest state, environment state and
+        camera frame of each stream at or before it."""
+        t_ns = self.start_ns + int(max(0.0, min(t_s, self.duration_s)) * 1e9)
+        wanted = {*self._decoders, ch.ENV_STATE.key(), *self.cameras}
+        found: dict[str, bytes] = {}
+        with self._lock:
+            for _, channel, message in self._reader.iter_messages(
+                topics=list(wanted), starting_at=t_ns - LOOKBACK_NS, ending_at=t_ns, reverse=True
+            ):
+                if channel.topic not in found:
+                    found[channel.topic] = message.data
+                    if len(found) == len(wanted):
+                        break
+        states = {
+            topic.split("/")[2]: decoder.decode(found[topic])
+            for topic, decoder in self._decoders.items()
+            if topic in found
+        }
+        env = self._env_decoder.decode(found[ch.ENV_STATE.key()]) if ch.ENV_STATE.key() in found else None
+        frames = {topic: ch.decode_image(found[topic]).data for topic in self.cameras if topic in found}
+        return Moment(t_ns, states, env, frames)
+
+    def close(self) -> None:
+        self._stream.close()

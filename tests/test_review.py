@@ -1,0 +1,206 @@
+"""The review app on a recorded episode: seeks by the chunk index, the plot cursor, and a real
+browser scrubbing to a time and seeing that time's camera frame and plot."""
+
+from __future__ import annotations
+
+import base64
+import re
+import shutil
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from datastore import channels as ch
+from datastore.labels import load_labels
+from datastore.recorder import EpisodeMeta, Recorder
+from server.protocol import messages as m
+from server.review.app import ReviewApp
+from server.review.config import ReviewConfig
+from server.review.plot import CURSOR, PlotView, TimelinePlot
+from server.review.timeline import EpisodeTimeline
+from server.sim.backend import describe_world, env_state_of
+from server.sim.scenes import build_scene
+from server.sim.world import SimWorld
+from tests.support import free_port, wait_until
+from tests.test_browser import CHROMIUM, FLAGS
+from tests.test_reader import T0, TICK_NS
+
+TICKS = 150  # 3 s at 50 Hz
+FRAME_NS = 100_000_000  # the top camera at 10 Hz, each frame a flat grey coding its time
+
+
+def decode(data: bytes) -> np.ndarray:
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    assert image is not None
+    return image
+
+
+def shade(k: int) -> int:
+    return 10 + 8 * k
+
+
+@pytest.fixture(scope="module")
+def episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("review")
+    build = build_scene("painting")
+    world = SimWorld(build.xml, build.spec)
+    world.reset(0)
+    recorder = Recorder(root, model=describe_world(world, "sim", {}, T0))
+    try:
+        recorder.start_episode(EpisodeMeta(stage="stage3", task="painting", teleoperated="A"))
+        for i in range(TICKS):
+            stamp = T0 + i * TICK_NS
+            for robot in "AB":
+                position, velocity = world.robot_state(robot)
+                header = m.Header(stamp_ns=stamp, seq=i, robot=robot)
+                state = m.RobotState(
+                    header=header, position=position.tolist(), velocity=velocity.tolist(), holding=False
+                )
+                recorder.record(ch.STATE.key(robot), state, stamp)
+                action = position.copy()
+                action[:3] = 0.0  # base velocities
+                action[3] = 0.4 * np.sin(i / 20)  # the left waist sweeps: a curve to plot
+                executed = m.ExecutedCommand(header=header, action=action.tolist(), command_seq=i, holding=False)
+                recorder.record(ch.EXECUTED.key(robot), executed, stamp)
+                mask = [30 <= i < 60] * 17  # a correction during ticks 30..59
+                recorder.record(ch.MASK.key(robot), m.InterventionMask(header=header, mask=mask), stamp)
+            recorder.record(ch.ENV_STATE.key(), env_state_of(world, stamp, i), stamp)
+            if (i * TICK_NS) % FRAME_NS == 0:
+                k = i * TICK_NS // FRAME_NS
+                ok, jpeg = cv2.imencode(".jpg", np.full((60, 80, 3), shade(k), np.uint8))
+                assert ok
+                frame = m.CameraFrame(
+                    header=m.Header(stamp_ns=stamp, seq=k, robot="env"),
+                    camera="top",
+                    encoding="jpeg",
+                    width=80,
+                    height=60,
+                    data=jpeg.tobytes(),
+                )
+                recorder.record_frame(ch.CAMERA.key("env", "top"), frame, stamp)
+            time.sleep(0.0005)
+        event = m.Event(
+            header=m.Header(stamp_ns=T0 + 100 * TICK_NS, seq=0, robot="env"),
+            source="eval",
+            kind="phase_checkpoint",
+            detail={"name": "grasp"},
+        )
+        recorder.record_event(event, T0 + 100 * TICK_NS)
+        path = recorder.stop_episode("success").path
+    finally:
+        recorder.close()
+    return path
+
+
+def test_a_seek_returns_the_streams_at_that_time(episode: Path) -> None:
+    timeline = EpisodeTimeline(episode)
+    try:
+        assert timeline.description is not None and timeline.description.task == "painting"
+        assert set(timeline.robots) == {"A", "B"} and timeline.cameras == [ch.CAMERA.key("env", "top")]
+        moment = timeline.seek(1.23)
+        assert moment.states["A"].header.seq == round(1.23 / 0.02) or moment.states["A"].header.seq == 61
+        level = decode(moment.frames[timeline.cameras[0]]).mean()
+        assert abs(level - shade(12)) < 3, "the frame received at or before 1.23 s is frame 12"
+        assert moment.env is not None and moment.env.task == "painting"
+        assert [e.kind for e in timeline.events] == ["phase_checkpoint"]
+        plot = TimelinePlot(timeline, PlotView("A", "left_arm"))
+        image = plot.at(1.5)
+        columns = np.flatnonzero((image == CURSOR).all(axis=2).any(axis=0))
+        assert plot.x_of(1.5) in columns and len(columns) <= 3, "the cursor is drawn at 1.5 s"
+    finally:
+        timeline.close()
+
+
+@pytest.fixture
+def app(episode: Path) -> Iterator[ReviewApp]:
+    review = ReviewApp(ReviewConfig(dataset=episode.parent.parent, port=free_port()))
+    review.start()
+    try:
+        yield review
+    finally:
+        review.close()
+
+
+def page_images(page) -> dict[str, np.ndarray]:
+    """Every <img> in the control panel, decoded, by its alt/label order."""
+    sources = page.evaluate(
+        """async () => {
+            const out = [];
+            for (const img of document.querySelectorAll('img')) {
+                const canvas = document.createElement('canvas');
+                canvas.width = img.naturalWidth; canvas.height = img.naturalHeight;
+                if (!canvas.width) continue;
+                canvas.getContext('2d').drawImage(img, 0, 0);
+                out.push(canvas.toDataURL('image/png'));
+            }
+            return out;
+        }"""
+    )
+    images = {}
+    for i, url in enumerate(sources):
+        data = base64.b64decode(url.split(",", 1)[1])
+        image = decode(data)[:, :, ::-1]
+        images[f"{image.shape[1]}x{image.shape[0]}#{i}"] = image
+    return images
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian chromium is not installed")
+def test_scrubbing_in_the_browser_moves_the_frame_and_the_plot_to_the_chosen_time(app: ReviewApp) -> None:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.goto(app.url)
+            page.get_by_text("t = 0.00 s").wait_for(timeout=60_000)
+            row = page.locator("div.mantine-Flex-root", has=page.get_by_text("Time (s)", exact=True)).last
+            time_input = row.locator("input.mantine-NumberInput-input")  # the box beside the slider
+            time_input.fill("2.35")
+            time_input.press("Enter")
+            page.get_by_text(re.compile(r"t = 2\.3[456] s")).wait_for(timeout=30_000)
+            assert abs(float(app.time.value) - 2.35) < 0.021
+
+            def shown() -> tuple[float | None, int | None]:
+                camera, cursor = None, None
+                for name, image in page_images(page).items():
+                    if name.startswith("80x60"):
+                        camera = float(image.mean())
+                    elif (image == CURSOR).all(axis=2).any():
+                        cursor = int(np.flatnonzero((image == CURSOR).all(axis=2).any(axis=0)).mean())
+                return camera, cursor
+
+            assert app.plot is not None
+            expected_x = app.plot.x_of(2.35)
+
+            def moved() -> bool:
+                camera, cursor = shown()
+                return (
+                    camera is not None
+                    and abs(camera - shade(23)) < 4  # frame 23 (2.3 s) is the latest at 2.35 s
+                    and cursor is not None
+                    and abs(cursor - expected_x) <= 2
+                )
+
+            assert wait_until(moved, 20.0, 0.3), shown()
+        finally:
+            browser.close()
+
+
+def test_labels_saved_from_the_review_panel_live_beside_the_episode(app: ReviewApp, episode: Path) -> None:
+    panel = app.labels
+    assert [name for name, *_ in panel._checkpoints][:2] == ["grasp", "lift"]
+    app.time.value = 1.5
+    _, reached, synced, when = panel._checkpoints[0]
+    panel._at_cursor(when, reached)
+    synced.value = True
+    panel.outcome.value = "failure"
+    panel._save()
+    saved = load_labels(episode)
+    assert saved.outcome == "failure" and saved.checkpoints[0].time_s == pytest.approx(1.5)
+    assert saved.checkpoints[0].reached and saved.checkpoints[0].synced and not saved.checkpoints[1].reached
+    assert episode.exists() and "Saved" in panel.message.content
