@@ -307,7 +307,7 @@ def test_a_correction_mask_and_a_partner_pause_chosen_in_the_page(stack: Stack, 
         assert wait_until(lambda: not stack.operator.call("status").status.paused, 10.0, 0.1)
         ended = [e for e in events if e.kind == "pause_ended"]
         assert ended and ended[-1].detail["robot"] == "B" and ended[-1].detail["planned_s"] == "1.000"
-        assert abs(float(ended[-1].detail["actual_s"]) - 1.0) <= 0.02
+        assert round(abs(float(ended[-1].detail["actual_s"]) - 1.0), 3) <= 0.020  # one 20 ms tick, at ms resolution
         selected = [e for e in events if e.kind == "correction_selected"]
         assert selected[-1].detail == {"robot": "A", "dims": "0,1,2"}
     finally:

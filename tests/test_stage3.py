@@ -157,4 +157,4 @@ def test_a_one_second_partner_pause_holds_the_robot_for_fifty_ticks_and_is_recor
     assert 49 <= longest <= 51, f"held for {longest} commands (1.0 s is 50 at 50 Hz, +- one tick)"
     ended = [e for e in events if e["kind"] == "pause_ended"]
     assert len(ended) == 1 and ended[0]["detail"]["planned_s"] == "1.000"
-    assert abs(float(ended[0]["detail"]["actual_s"]) - 1.0) <= 0.02
+    assert round(abs(float(ended[0]["detail"]["actual_s"]) - 1.0), 3) <= 0.020  # one 20 ms tick, at ms resolution

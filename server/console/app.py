@@ -55,7 +55,7 @@ class ConsoleApp:
     def __init__(self, config: ConsoleConfig) -> None:
         self.config = config
         self.token = operator_token(config)
-        self.core = ConsoleCore(token=self.token)
+        self.core = ConsoleCore(token=self.token, control_hz=config.control_hz)
         for path in config.replay:
             self.core.add_replay(ReplayInput.load(path))
         self.recorder = (

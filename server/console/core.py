@@ -27,7 +27,7 @@ from server.protocol.layout import ACTION_DIM, BASE, ROBOT_IDS
 from server.protocol.messages import DeploymentVariation, PolicyDescription
 from server.teleop.inputs import BrowserInput, BusDeviceInput, ReplayInput, stop_action
 
-from .limits import CommandLimiter
+from .limits import CONTROL_HZ, CommandLimiter
 
 BROWSER = "browser"
 
@@ -96,8 +96,10 @@ class ConsoleCore:
         token: str | None = None,
         limiter: CommandLimiter | None = None,
         clock: Callable[[], float] = time.monotonic,
+        control_hz: float = CONTROL_HZ,
     ) -> None:
         self.robots = robots
+        self.tick_s = 1.0 / control_hz
         self.token = token
         self.limiter = limiter or CommandLimiter()
         self.clock = clock
@@ -483,7 +485,9 @@ class ConsoleCore:
             if self.estop:
                 return out
             for robot, pause in list(self.paused.items()):
-                if pause.until_s is not None and now >= pause.until_s:
+                # Ends on the tick nearest its planned end: a pause lasts its duration within half a
+                # control tick when ticks are on time, and within one when a tick is late.
+                if pause.until_s is not None and now >= pause.until_s - self.tick_s / 2:
                     self._end_pause(robot, now)
                 elif robot not in out and robot in self.last_command:
                     action = self.limiter.apply(stop_action(self.last_command[robot]), self.last_command[robot])
