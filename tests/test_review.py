@@ -20,7 +20,7 @@ from datastore.recorder import EpisodeMeta, Recorder
 from server.protocol import messages as m
 from server.review.app import ReviewApp
 from server.review.config import ReviewConfig
-from server.review.plot import CURSOR, PlotView, TimelinePlot
+from server.review.plot import CURSOR, LINE_COLORS, PlotView, TimelinePlot
 from server.review.timeline import EpisodeTimeline
 from server.sim.backend import describe_world, env_state_of
 from server.sim.scenes import build_scene
@@ -108,6 +108,10 @@ def test_a_seek_returns_the_streams_at_that_time(episode: Path) -> None:
         assert moment.env is not None and moment.env.task == "painting"
         assert [e.kind for e in timeline.events] == ["phase_checkpoint"]
         plot = TimelinePlot(timeline, PlotView("A", "left_arm"))
+        # The waist's line is drawn thick while it was corrected (ticks 30..59), thin elsewhere.
+        waist = np.all(plot.base == LINE_COLORS[0], axis=2)
+        thickness = {t: int(waist[:, plot.x_of(t)].sum()) for t in (0.3, 0.9, 1.5)}
+        assert thickness[0.9] >= 3 and thickness[0.3] <= 2 and thickness[1.5] <= 2, thickness
         image = plot.at(1.5)
         columns = np.flatnonzero((image == CURSOR).all(axis=2).any(axis=0))
         assert plot.x_of(1.5) in columns and len(columns) <= 3, "the cursor is drawn at 1.5 s"
@@ -189,6 +193,17 @@ def test_scrubbing_in_the_browser_moves_the_frame_and_the_plot_to_the_chosen_tim
             assert wait_until(moved, 20.0, 0.3), shown()
         finally:
             browser.close()
+
+
+def test_play_advances_the_cursor_until_paused(app: ReviewApp) -> None:
+    app._toggle_play()
+    assert wait_until(lambda: float(app.time.value) > 0.5, 10.0, 0.05), "playing moves the cursor"
+    app._toggle_play()
+    time.sleep(0.2)
+    stopped = float(app.time.value)
+    time.sleep(0.4)
+    assert float(app.time.value) == stopped, "paused: the cursor stays"
+    assert app.seeks > 10
 
 
 def test_labels_saved_from_the_review_panel_live_beside_the_episode(app: ReviewApp, episode: Path) -> None:

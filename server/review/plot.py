@@ -1,6 +1,6 @@
-"""The timeline plot: one robot's action dims over the episode, with intervention segments,
-safety overrides, partner pauses and events marked; the cursor drawn on a cached base image so
-scrubbing costs a copy and a line."""
+"""The timeline plot: one robot's action dims over the episode (thick where a person drove
+that dim), with intervention segments, safety overrides, partner pauses and events marked. The
+cursor is drawn on a cached base image, so scrubbing costs a copy and a line."""
 
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ OVERRIDE = (250, 200, 200)  # a safety override: not a label
 PAUSE = (215, 215, 215)  # a partner pause
 CHECKPOINT = (30, 90, 220)
 EVENT = (150, 150, 150)
+MASKED_WIDTH = 3
 CURSOR = (220, 0, 120)  # RGB; the test finds the cursor by this colour
 
 
@@ -72,10 +73,15 @@ class TimelinePlot:
             low, high = float(values.min()), float(values.max())
             span = max(high - low, 1e-6)
             xs = np.array([self.x_of(t) for t in times])
-            for i in range(len(dims)):
+            for i, dim in enumerate(dims):
                 ys = (HEIGHT - MARGIN - (values[:, i] - low) / span * (HEIGHT - 2 * MARGIN)).astype(np.int32)
                 points = np.stack([xs, ys], axis=1).reshape(-1, 1, 2)
-                cv2.polylines(image, [points], False, LINE_COLORS[i % len(LINE_COLORS)], 1, cv2.LINE_AA)
+                color = LINE_COLORS[i % len(LINE_COLORS)]
+                cv2.polylines(image, [points], False, color, 1, cv2.LINE_AA)
+                # The dim's own mask: drawn thick where a person drove this dim.
+                for begin, end in self._segments(arrays.mask[:, dim], times):
+                    inside = (times >= begin) & (times <= end)
+                    cv2.polylines(image, [points[inside]], False, color, MASKED_WIDTH, cv2.LINE_AA)
         for event in timeline.events:
             x = self.x_of((event.header.stamp_ns - start) / 1e9)
             color = CHECKPOINT if event.kind == "phase_checkpoint" else EVENT
