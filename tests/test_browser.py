@@ -16,6 +16,7 @@ import pytest
 from datastore import channels as ch
 from datastore.catalog import read_info
 from datastore.layout import DatasetLayout
+from policies.node import PolicyNode
 from server.console.app import ConsoleApp
 from server.console.config import ConsoleConfig
 from server.console.tab_lease import MISSES_TO_RELEASE, PERIOD_S, TIMEOUT_S
@@ -34,6 +35,7 @@ from tests.support import (
     stop_process,
     wait_until,
 )
+from tests.test_stage3 import SweepWaist
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 FLAGS = [
@@ -291,12 +293,16 @@ def test_a_frozen_tab_cannot_keep_its_robot_moving(stack: Stack, browser) -> Non
 def test_a_correction_mask_and_a_partner_pause_chosen_in_the_page(stack: Stack, browser) -> None:
     events: list[m.Event] = []
     stack.robots.bus.subscribe(t.EVENTS, lambda event, _key: events.append(event), key=t.EVENTS.wildcard())
+    node = PolicyNode(SweepWaist(), "A", stack.robots.bus, name="sweep-A")  # A's policy rollout
+    node.start()
     page = open_page(browser, stack.url)
     try:
+        assert wait_until(lambda: node.proposed > 0, 20.0)
+        assert stack.operator.call("run_policy", robot="A", source="sweep-A").ok
         page.get_by_role("button", name="stage3", exact=True).click()
         assert wait_until(lambda: stack.operator.call("status").status.stage == "stage3", 30.0, 0.2)
-        take_control_in(page, stack, "Hedy")  # stage 3 teleoperates (intervenes on) robot A
-        page.get_by_text("Hedy holds A (teleop), correcting all dims").wait_for(timeout=30_000)
+        take_control_in(page, stack, "Hedy")  # stage 3: the operator intervenes on robot A
+        page.get_by_text("Hedy holds A (intervening), correcting all dims").wait_for(timeout=30_000)
         for label in ("Left arm", "Left gripper", "Right arm", "Right gripper"):
             page.get_by_role("checkbox", name=label, exact=True).click()
         assert wait_until(lambda: stack.operator.call("status").status.correction == list(BASE), 30.0, 0.2)
@@ -312,6 +318,8 @@ def test_a_correction_mask_and_a_partner_pause_chosen_in_the_page(stack: Stack, 
         assert selected[-1].detail == {"robot": "A", "dims": "0,1,2"}
     finally:
         stack.operator.call("release")
+        stack.operator.call("stop_policy", robot="A")
+        node.close()
         page.close()
 
 

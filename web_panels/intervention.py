@@ -43,8 +43,14 @@ def session_line(core: ConsoleCore) -> str:
     if holder is None:
         held = "nobody holds a robot"
     else:
-        kind = "safety override" if holder.override else "intervening" if holder.robot in core.policies else "teleop"
-        held = f"**{holder.operator}** holds **{holder.robot}** ({kind}), correcting {describe_dims(_dims(core))}"
+        dims = describe_dims(_dims(core))
+        if holder.robot in core.policies:  # an intervention: the correction decides who drives what
+            kind = "safety override" if holder.override else "intervening"
+            held = f"**{holder.operator}** holds **{holder.robot}** ({kind}), correcting {dims}"
+        else:  # plain teleop: the person drives every dim; the correction waits for a policy
+            kind = "safety override" if holder.override else "teleop"
+            preset = "" if dims == "all dims" else f", will correct {dims} once a policy runs"
+            held = f"**{holder.operator}** holds **{holder.robot}** ({kind}, all dims{preset})"
     pauses = [
         f"**{robot} paused** ({'until resumed' if left < 0 else f'{left:.1f} s left'})"
         for robot, left in sorted(core.pause_left().items())

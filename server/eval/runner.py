@@ -130,6 +130,7 @@ class EvalRunner:
         tracker = CheckpointTracker(self.task)
         started = time.monotonic()
         done_at: float | None = None
+        interrupted = True  # until the rollout loop ends by itself
         try:
             while time.monotonic() - started < config.timeout_s:
                 env = self._next_env(ENV_WAIT_S)
@@ -141,9 +142,11 @@ class EvalRunner:
                     done_at = time.monotonic()
                 if done_at is not None and time.monotonic() - done_at >= config.settle_s:
                     break
+            interrupted = False
         finally:
             result.duration_s = time.monotonic() - started
-            result.outcome = "success" if tracker.done else "failure"
+            # An eval stopped by an error or Ctrl-C is no rollout of the policies: aborted.
+            result.outcome = "aborted" if interrupted else "success" if tracker.done else "failure"
             total = len(checkpoints(self.task))
             self._call(
                 "episode_stop", outcome=result.outcome, notes=f"{notes}: {len(result.reached)}/{total} checkpoints"
