@@ -219,3 +219,18 @@ def test_labels_saved_from_the_review_panel_live_beside_the_episode(app: ReviewA
     assert saved.outcome == "failure" and saved.checkpoints[0].time_s == pytest.approx(1.5)
     assert saved.checkpoints[0].reached and saved.checkpoints[0].synced and not saved.checkpoints[1].reached
     assert episode.exists() and "Saved" in panel.message.content
+
+
+def test_an_episode_that_breaks_after_listing_is_reported_not_fatal(episode: Path, tmp_path: Path) -> None:
+    dataset = tmp_path / "set"
+    (dataset / "episodes").mkdir(parents=True)
+    copy = dataset / "episodes" / episode.name
+    shutil.copy(episode, copy)
+    review = ReviewApp(ReviewConfig(dataset=dataset, port=free_port()))
+    try:
+        assert review.timeline is not None, "the listed episode opened"
+        copy.write_bytes(b"not an mcap file")
+        review._open_selected()
+        assert "Cannot open" in review.listing.content and review.timeline is None
+    finally:
+        review.close()

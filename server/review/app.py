@@ -14,7 +14,7 @@ import numpy as np
 import viser
 
 from datastore import channels as ch
-from datastore.catalog import EpisodeInfo, list_episodes
+from datastore.catalog import DatasetError, EpisodeInfo, list_episodes
 from datastore.labels import load_labels, merge
 from server.console.scene_view import ConsoleScene
 from server.eval.proposals import propose
@@ -110,7 +110,11 @@ class ReviewApp:
     def _open_selected(self) -> None:
         for info in self.infos:
             if episode_title(info) == self.episode.value:
-                self.open(info.path)
+                try:
+                    self.open(info.path)
+                except (DatasetError, ValueError, OSError) as error:  # a broken file: say so, keep running
+                    log.warning("cannot open %s: %s", info.path, error)
+                    self.listing.content = f"**Cannot open** `{info.path.name}`: {error}"
                 return
 
     def open(self, path: Path) -> None:
@@ -118,6 +122,7 @@ class ReviewApp:
             self._playing.clear()
             if self.timeline is not None:
                 self.timeline.close()
+                self.timeline = None  # nothing is shown from a closed file, even if the next one fails to open
             timeline = self.timeline = EpisodeTimeline(path)
             description = timeline.description
             if description is not None and description.mjcf != self._scene_mjcf:
