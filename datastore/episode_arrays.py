@@ -41,6 +41,10 @@ class FrameStream:
     encoding: list[str]
     stamp_ns: np.ndarray  # (N,) source stamps: a partner mask carries its image's stamp
 
+    def index_at(self, when_ns: np.ndarray) -> np.ndarray:
+        """For each time, the frame received last at or before it (the first frame before any)."""
+        return np.clip(np.searchsorted(self.log_ns, when_ns, side="right") - 1, 0, None)
+
 
 @dataclass
 class EpisodeArrays:

@@ -121,12 +121,6 @@ def _pandas_column(name: str, pandas_type: str, numpy_type: str) -> dict:
     return {"name": name, "field_name": name, "pandas_type": pandas_type, "numpy_type": numpy_type, "metadata": None}
 
 
-def _frames_at(stream: FrameStream, when_ns: np.ndarray) -> list[int]:
-    """For each time, the index of the last frame received at or before it (the first frame
-    before any arrived)."""
-    return np.clip(np.searchsorted(stream.log_ns, when_ns, side="right") - 1, 0, None).tolist()
-
-
 class LeRobotExporter:
     def __init__(self, config: ExportConfig) -> None:
         self.config = config
@@ -278,7 +272,7 @@ class LeRobotExporter:
 
     def _video(self, camera: str, stream: FrameStream, when_ns: np.ndarray, n: int) -> dict:
         key = video_key(camera)
-        indices = _frames_at(stream, when_ns)
+        indices = stream.index_at(when_ns).tolist()
         images = {}
         for i in sorted(set(indices)):
             image = cv2.imdecode(np.frombuffer(stream.data[i], np.uint8), cv2.IMREAD_COLOR)

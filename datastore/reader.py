@@ -169,7 +169,7 @@ class DatasetReader:
     def _images(track: _Track, topic: str, when: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """RGB frames received at or before each of `when`, and their source stamps."""
         stream = track.episode.frames[topic]
-        index = np.clip(np.searchsorted(stream.log_ns, when, side="right") - 1, 0, None)
+        index = stream.index_at(when)
         images = [
             _decode(stream.data[j], cv2.IMREAD_COLOR, f"episode {track.episode.info.index}: {topic}") for j in index
         ]

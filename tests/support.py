@@ -19,14 +19,12 @@ import numpy as np
 
 from policies.history import HistoryBuffer
 from policies.interface import Policy
-from server.console.operator_client import OperatorClient
+from server.console.operator_client import START_TIMEOUT_S, OperatorClient
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus, BusConfig, TypedPublisher
 from server.protocol.layout import ACTION_DIM
 from server.sim.world import SimWorld
-
-START_TIMEOUT_S = 60.0
 
 
 def free_port() -> int:

@@ -116,23 +116,30 @@ def slowest_motion(executed: list[tuple[int, np.ndarray]], start_ns: int, end_ns
     return min(motion(executed, lo, lo + window) for lo in starts)
 
 
-def propose_yields(recording: _Recording, start_ns: int) -> list[YieldLabel]:
+def pause_windows(events: list[m.Event]) -> list[tuple[str, int, int]]:
+    """(paused robot, start stamp, end stamp) of each partner pause the console recorded."""
     starts: dict[str, int] = {}
-    labels: list[YieldLabel] = []
-    for event in recording.events:
+    out = []
+    for event in events:
         robot = event.detail.get("robot", "")
         if event.kind == "pause_started":
             starts[robot] = event.header.stamp_ns
         elif event.kind == "pause_ended" and robot in starts:
-            begin, end = starts.pop(robot), event.header.stamp_ns
-            responder = "A" if robot == "B" else "B"
-            executed = recording.executed[responder]
-            before = motion(executed, begin - int(BEFORE_S * 1e9), begin)
-            slowest = slowest_motion(executed, begin, end + int(REACTION_S * 1e9))
-            correct = slowest < STILL or slowest <= YIELD_RATIO * before
-            labels.append(
-                YieldLabel(len(labels) + 1, responder, (begin - start_ns) / 1e9, (end - start_ns) / 1e9, correct, AUTO)
-            )
+            out.append((robot, starts.pop(robot), event.header.stamp_ns))
+    return out
+
+
+def propose_yields(recording: _Recording, start_ns: int) -> list[YieldLabel]:
+    labels: list[YieldLabel] = []
+    for robot, begin, end in pause_windows(recording.events):
+        responder = "A" if robot == "B" else "B"
+        executed = recording.executed[responder]
+        before = motion(executed, begin - int(BEFORE_S * 1e9), begin)
+        slowest = slowest_motion(executed, begin, end + int(REACTION_S * 1e9))
+        correct = slowest < STILL or slowest <= YIELD_RATIO * before
+        labels.append(
+            YieldLabel(len(labels) + 1, responder, (begin - start_ns) / 1e9, (end - start_ns) / 1e9, correct, AUTO)
+        )
     return labels
 
 

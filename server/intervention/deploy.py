@@ -40,13 +40,6 @@ class PolicyDeployer:
         with self._lock:
             return sorted(self._nodes)
 
-    def describe(self, policy: str) -> m.PolicyDescription:
-        request = m.DescriptionRequest(header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID))
-        try:
-            return self.bus.request(t.POLICY_DESCRIBE, request, m.PolicyDescription, timeout_s=1.0, policy=policy)
-        except BusError as error:
-            raise ControlError("policy_unreachable", f"policy node {policy!r} did not answer: {error}") from None
-
     def deploy(
         self, client: str, robot: str, policy: str, token: str = "", variation: m.DeploymentVariation | None = None
     ) -> m.PolicyDescription:

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from server.eval.proposals import pause_windows
 from server.protocol import messages as m
 from server.protocol.layout import GROUPS
 
@@ -59,8 +60,8 @@ class TimelinePlot:
         timeline = self.timeline
         arrays = timeline.robots.get(self.view.robot)
         start = timeline.start_ns
-        for kind, begin, end in self._pauses():
-            del kind
+        for _, begin_ns, end_ns in pause_windows(timeline.events):
+            begin, end = (begin_ns - start) / 1e9, (end_ns - start) / 1e9
             cv2.rectangle(image, (self.x_of(begin), 0), (self.x_of(end), HEIGHT - 1), PAUSE, -1)
         if arrays is not None and len(arrays.log_ns):
             times = (arrays.log_ns - start) / 1e9
@@ -87,18 +88,6 @@ class TimelinePlot:
             color = CHECKPOINT if event.kind == "phase_checkpoint" else EVENT
             cv2.line(image, (x, 0), (x, 12 if color == EVENT else HEIGHT - 1), color, 1)
         return image
-
-    def _pauses(self) -> list[tuple[str, float, float]]:
-        starts: dict[str, float] = {}
-        out = []
-        for event in self.timeline.events:
-            t = (event.header.stamp_ns - self.timeline.start_ns) / 1e9
-            robot = event.detail.get("robot", "")
-            if event.kind == "pause_started":
-                starts[robot] = t
-            elif event.kind == "pause_ended" and robot in starts:
-                out.append((robot, starts.pop(robot), t))
-        return out
 
     def at(self, t_s: float) -> np.ndarray:
         image = self.base.copy()
