@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from server.protocol import messages as m
+from server.protocol import topics as t
 from tests.support import (
     BackendProcess,
     ConsoleProcess,
@@ -99,6 +101,20 @@ def test_take_a_drive_it_from_the_bus_device_and_b_holds(rig: Rig) -> None:
     a1, b1 = measured(rig, "A"), measured(rig, "B")
     assert a1[0] - a0[0] > 0.1, "A drove forward (+x) on the device's commands"
     assert np.abs(state_delta(b1, b0)).max() < 1e-3 and rig.robots.rx.latest_state("B").holding  # type: ignore[union-attr]
+
+
+def test_a_client_may_take_control_right_after_declaring_its_token_and_not_without_one(rig: Rig) -> None:
+    for attempt in range(5):  # the console's liveliness watch may not have seen a new token yet
+        eager = OperatorClient(rig.robots.bus, f"eager-{attempt}")
+        reply = eager.call("take_control", robot="A", operator="Eve")
+        assert reply.ok, reply.error
+        assert eager.call("release").ok
+        eager.token.undeclare()
+    request = m.OperatorRequest(
+        header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID), client="tokenless", robot="A", operator="X"
+    )
+    refused = rig.robots.bus.request(t.OPERATOR_API["take_control"], request, m.OperatorReply, console="console")
+    assert not refused.ok and refused.error.startswith("no_liveliness"), refused.error
 
 
 def test_a_second_client_needs_force_to_take_over(rig: Rig) -> None:

@@ -20,6 +20,7 @@ from .core import ConsoleCore, ControlError
 from .episodes import EpisodeControl
 
 OPERATOR_PREFIX = t.liveliness_key(t.Role.OPERATOR, "")
+LIVELINESS_QUERY_S = 0.5
 
 
 class OperatorApi:
@@ -74,10 +75,19 @@ class OperatorApi:
         else:
             self.core.client_gone(client)
 
-    def _take_control(self, request: m.OperatorRequest) -> None:
+    def _known(self, client: str) -> bool:
+        """Whether the client's liveliness token is up. The watch can lag a client that calls
+        right after declaring its token, so a client not seen yet is asked for directly."""
         with self._lock:
-            alive = request.client in self._alive
-        if not alive:
+            if client in self._alive:
+                return True
+        if not client or not self.bus.alive(t.Role.OPERATOR, client, timeout_s=LIVELINESS_QUERY_S):
+            return False
+        self._on_alive(OPERATOR_PREFIX + client, True)
+        return True
+
+    def _take_control(self, request: m.OperatorRequest) -> None:
+        if not self._known(request.client):
             raise ControlError(
                 "no_liveliness",
                 f"declare the liveliness token {OPERATOR_PREFIX}{request.client} before taking control",
@@ -90,6 +100,7 @@ class OperatorApi:
         def serve(request: m.OperatorRequest) -> m.OperatorReply:
             error = ""
             try:
+                self._known(request.client)  # registers a client whose token the watch has not shown yet
                 handler(request)
             except ControlError as refused:
                 error = str(refused)
