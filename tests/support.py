@@ -259,11 +259,20 @@ class LockstepDriver:
         client.wait_ready(need_state=False)
         self.step()  # a lockstep backend publishes state only when it steps
 
-    def step(self, actions: dict[str, np.ndarray] | None = None, ticks: int = 1) -> m.Reply:
+    def step(
+        self,
+        actions: dict[str, np.ndarray] | None = None,
+        ticks: int = 1,
+        bunched: dict[str, list[np.ndarray]] | None = None,
+    ) -> m.Reply:
+        """One command per robot in `actions` (or several, in order, in `bunched`: commands that
+        arrived within one tick), then `ticks` ticks once the last of them has arrived."""
         after: dict[str, int] = {}
-        for robot, action in (actions or {}).items():
+        commands = {robot: [action] for robot, action in (actions or {}).items()} | (bunched or {})
+        for robot, sequence in commands.items():
             sim_ns = self.sim_time_ns()
-            after[robot] = self.client.command(robot, action, stamp_ns=sim_ns)
+            for action in sequence:
+                after[robot] = self.client.command(robot, action, stamp_ns=sim_ns)
         request = m.StepRequest(
             header=m.Header(stamp_ns=time.time_ns(), seq=self._seq, robot=m.ENV_ID), ticks=ticks, after_seq=after
         )

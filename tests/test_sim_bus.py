@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from server.protocol import topics as t
-from server.protocol.layout import LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
+from server.protocol.layout import LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER, max_step
 from server.sim.scenes import GRASP_ARM
 from tests.support import LockstepDriver, RobotClient, sim_process
 
@@ -112,6 +112,30 @@ def test_one_robot_alone_cannot_lift_the_board_level(lockstep: tuple[RobotClient
     pose = client.rx.env[-1].object_pose
     tilt = 2 * np.arccos(min(1.0, abs(pose[3])))
     assert tilt > 0.1
+
+
+def test_commands_bunched_into_one_tick_are_executed_one_step_limit_at_a_time(
+    lockstep: tuple[RobotClient, LockstepDriver],
+) -> None:
+    """Two commands, each one step further, arriving within one backend tick (the console's and
+    the backend's loops drift in phase): the robot still moves one step per tick, not two."""
+    client, driver = lockstep
+    waist = LEFT_ARM[0]
+    step = max_step()[waist]
+    start = client.hold_pose_action("A")
+    driver.step({"A": start})
+    ramp = [start.copy() for _ in range(4)]
+    for k, action in enumerate(ramp, start=1):
+        action[waist] += k * step
+    before = client.status().robots["A"].step_limited
+    driver.step(actions={"A": ramp[0]})
+    driver.step(bunched={"A": [ramp[1], ramp[2]]})  # one tick gets two commands
+    driver.step(actions={"A": ramp[3]})
+    driver.step(actions={"A": ramp[3]})
+    executed = [e.action[waist] for e in client.rx.executed["A"][-5:]]
+    np.testing.assert_allclose(np.diff(executed), [step, step, step, step], atol=1e-12)
+    assert abs(executed[-1] - ramp[3][waist]) < 1e-12, "and it catches up"
+    assert client.status().robots["A"].step_limited == before + 2  # the bunched tick and the next
 
 
 @pytest.mark.parametrize("lockstep", [("--task", "tablecloth")], indirect=True)

@@ -7,22 +7,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from server.protocol.layout import ACTION_DIM, ACTION_HIGH, ACTION_LOW, BASE, DIM_NAMES, GROUPS
-
-CONTROL_HZ = 50.0
+from server.protocol.layout import ACTION_DIM, ACTION_HIGH, ACTION_LOW, CONTROL_HZ, DIM_NAMES, max_step
 
 
 def default_max_step() -> np.ndarray:
-    """Largest change per 50 Hz tick: base 2.5 m/s^2 (5 rad/s^2 turning), arms 2.5 rad/s,
-    grippers fully open to closed in 0.2 s."""
-    step = np.empty(ACTION_DIM)
-    step[list(BASE[:2])] = 0.05
-    step[BASE[2]] = 0.1
-    for group in ("left_arm", "right_arm"):
-        step[list(GROUPS[group])] = 0.05
-    for group in ("left_gripper", "right_gripper"):
-        step[list(GROUPS[group])] = 0.1
-    return step
+    """Largest change per 50 Hz tick (the protocol's MAX_RATE over one tick)."""
+    return np.array(max_step(CONTROL_HZ))
 
 
 @dataclass

@@ -97,7 +97,9 @@ class EvalRunner:
                 progress.advance(bar)
         return results
 
-    def _reset(self, seed: int) -> None:
+    def _reset(self, seed: int) -> int:
+        """Reset the scene; returns the backend's clock at its reply, so that env states from
+        before the reset can be told apart on the backend's own clock (it may be another host)."""
         request = m.ResetRequest(
             header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID),
             seed=seed,
@@ -109,6 +111,7 @@ class EvalRunner:
             raise EvalError(f"reset: {error}") from None
         if not reply.ok:
             raise EvalError(f"reset: {reply.error}")
+        return reply.header.stamp_ns
 
     def _stop_policies(self) -> None:
         status = self._call("status").status
@@ -119,8 +122,7 @@ class EvalRunner:
         config = self.config
         seed = config.first_seed + i
         self._stop_policies()
-        self._reset(seed)
-        reset_ns = time.time_ns()
+        reset_ns = self._reset(seed)
         self._drain()
         for robot, policy in zip(ROBOTS, (config.policy_a, config.policy_b), strict=True):
             self._call("run_policy", robot=robot, source=policy)

@@ -79,3 +79,19 @@ STATE_NAMES: tuple[str, ...] = ("base_x", "base_y", "base_yaw", *DIM_NAMES[3:])
 TORQUE_NAMES: tuple[str, ...] = tuple(f"{side}_{joint}" for side in ("left", "right") for joint in ARM_JOINTS)
 
 assert len(DIMS) == ACTION_DIM
+
+CONTROL_HZ = 50.0  # the protocol's control rate: one command and one state per 20 ms tick
+
+# The fastest any dim's command may change, per second: base 2.5 m/s^2 (5 rad/s^2 turning),
+# arm joints 2.5 rad/s, grippers fully open to closed in 0.2 s. The console clamps what it
+# sends to this; a backend clamps what it executes to it as well (commands can bunch up).
+MAX_RATE: tuple[float, ...] = tuple(
+    {"base": 2.5, "left_arm": 2.5, "right_arm": 2.5, "left_gripper": 5.0, "right_gripper": 5.0}[d.group]
+    * (2.0 if d.name == "base_omega" else 1.0)
+    for d in DIMS
+)
+
+
+def max_step(control_hz: float = CONTROL_HZ) -> tuple[float, ...]:
+    """The largest change per control tick at `control_hz` (0.05 m/s, 0.1 rad/s, 0.05 rad, 0.1 at 50 Hz)."""
+    return tuple(rate / control_hz for rate in MAX_RATE)

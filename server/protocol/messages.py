@@ -193,6 +193,7 @@ class RobotHealth(_Base):
     watchdog_holds: int  # times the watchdog has made this robot hold
     commands_accepted: int
     last_command_age_ms: float  # -1 when no command has been received yet
+    step_limited: int = 0  # ticks on which a command was executed at the per-tick step limit, short of itself
 
 
 class BackendStatus(_Base):

@@ -23,7 +23,7 @@ from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus, TypedPublisher
 from server.protocol.codec import Rejected
-from server.protocol.layout import ACTION_HIGH, ACTION_LOW
+from server.protocol.layout import ACTION_DIM, ACTION_HIGH, ACTION_LOW, BASE, max_step
 
 from .cameras import CameraStream, CameraWorker, EncodedFrame, Snapshot
 from .command_gate import CommandGate
@@ -72,6 +72,8 @@ class _RobotIO:
     hold_action: np.ndarray | None = None
     holding: bool = True
     hold_reason: str = "startup"
+    last_executed: np.ndarray | None = None  # what the previous tick executed (hold or command)
+    step_limited: int = 0  # ticks on which a command was executed short of itself at the step limit
 
 
 class SimBackend:
@@ -85,6 +87,8 @@ class SimBackend:
         self._stop = threading.Event()
         self._assets = _load_assets(config.mjcf.parent) if config.mjcf else {}
         max_age = config.max_command_age_ms / 1e3 if config.max_command_age_ms > 0 and not config.lockstep else None
+        self._max_step = np.array(max_step(config.control_hz))
+        self._is_base = np.isin(np.arange(ACTION_DIM), BASE)
         self.robots: dict[str, _RobotIO] = {}
         for robot in self.world.robots:
             self.robots[robot] = _RobotIO(
@@ -228,6 +232,7 @@ class SimBackend:
                 hold_reason=io.hold_reason,
                 watchdog_holds=io.gate.watchdog_holds,
                 commands_accepted=io.gate.accepted,
+                step_limited=io.step_limited,
                 last_command_age_ms=-1.0 if age is None else age * 1e3,
             )
         return m.BackendStatus(
@@ -264,8 +269,9 @@ class SimBackend:
                 if io.holding:
                     self._event("hold_end", robot=robot)
                 io.holding, io.hold_reason, io.hold_action = False, "", None
-                action, seq = decision.action, decision.command_seq
+                action, seq = self._within_step_limit(io, decision.action), decision.command_seq
             self.world.apply(robot, action)
+            io.last_executed = action
             executed[robot] = (action, seq)
         for change in self.world.step():
             self._event("grasp" if change.grasped else "release", gripper=change.gripper, target=change.target)
@@ -276,6 +282,20 @@ class SimBackend:
             self.cameras.submit(Snapshot(self.world.tick, stamp_ns, self.world.data.qpos.copy(), tuple(due)))
             if self.lockstep:  # lockstep renders every due frame before the next tick: none drop
                 self.cameras.wait_idle()
+
+    def _within_step_limit(self, io: _RobotIO, action: np.ndarray) -> np.ndarray:
+        """Move at most one step limit from what the previous tick executed. The console's
+        commands are already within it, but two can arrive within one tick of ours when the two
+        loops' phases drift: executing the newer one would move two steps at once. Braking (a
+        base velocity towards zero) is not limited, nor is a hold: a stop stops now."""
+        if io.last_executed is None:
+            return action
+        previous = io.last_executed
+        braking = self._is_base & (np.abs(action) <= np.abs(previous)) & (action * previous >= 0)
+        if (braking | (np.abs(action - previous) <= self._max_step + 1e-9)).all():  # rounding is not a step
+            return action
+        io.step_limited += 1
+        return np.where(braking, action, np.clip(action, previous - self._max_step, previous + self._max_step))
 
     def _publish_tick_outputs(self, stamp_ns: int, executed: dict[str, tuple[np.ndarray, int]]) -> None:
         for robot, io in self.robots.items():

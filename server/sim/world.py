@@ -12,13 +12,12 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from server.protocol.layout import ACTION_DIM, ARM_DOF, BASE, LEFT_GRIPPER, RIGHT_GRIPPER
+from server.protocol.layout import ACTION_DIM, ARM_DOF, BASE, CONTROL_HZ, LEFT_GRIPPER, RIGHT_GRIPPER
 
 from .grasps import GraspChange, GraspManager
 from .partner import CompliantPartner
 from .scene_spec import RobotSpec, SceneSpec
 
-CONTROL_HZ = 50.0
 ARM_SLOTS = (*range(3, 3 + ARM_DOF), *range(10, 10 + ARM_DOF))  # action indices of arm joints
 GRIPPER_SLOTS = (LEFT_GRIPPER, RIGHT_GRIPPER)
 

@@ -5,7 +5,7 @@ check another backend, e.g. a real-robot bridge, start it and run:
 
     SAI_CONFORMANCE_CONNECT=tcp/HOST:PORT SAI_CONFORMANCE_BACKEND=NAME pytest tests/conformance
 
-The tests move the robots a little (0.2 m/s for 0.6 s, one joint by 0.15 rad): clear the area.
+The tests move the robots a little (0.2 m/s for 0.6 s, one joint by 0.3 rad): clear the area.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import pytest
 
 from server.protocol import messages as m
 from server.protocol import topics as t
-from server.protocol.layout import ACTION_DIM, LEFT_ARM
+from server.protocol.layout import ACTION_DIM, LEFT_ARM, max_step
 from tests.support import BackendProcess, RobotClient, sim_process, wait_until
 
 CONTROL_TICK_S = 0.02
@@ -135,6 +135,23 @@ def test_a_command_moves_an_arm_joint_to_its_target(client: RobotClient) -> None
     assert abs(reached - (start + 0.15)) < 0.03
     action[joint] = start
     stream_commands(client, "A", action, 0.8)
+
+
+def test_a_far_command_is_followed_at_most_one_step_limit_per_tick(client: RobotClient) -> None:
+    """Section 7's step limit: a joint told to jump 0.3 rad gets there one step per tick."""
+    wait_holding(client, "A")
+    joint = LEFT_ARM[0]
+    step = max_step(client.description().control_hz)[joint]
+    start = client.rx.latest_state("A").position[joint]  # type: ignore[union-attr]
+    action = client.hold_pose_action("A")
+    action[joint] = start + 0.3
+    since_ns = time.time_ns()
+    stream_commands(client, "A", action, 0.5)
+    executed = [e.action[joint] for e in list(client.rx.executed["A"]) if e.header.stamp_ns > since_ns]
+    assert np.abs(np.diff(executed)).max() <= step + 1e-9, "never more than one step per tick"
+    assert abs(executed[-1] - action[joint]) < 1e-9, "but it gets there"
+    action[joint] = start
+    stream_commands(client, "A", action, 0.5)
 
 
 def test_silence_makes_the_robot_hold_within_watchdog_plus_one_tick(client: RobotClient) -> None:
