@@ -14,6 +14,8 @@ from pathlib import Path
 
 import msgspec
 
+from server.protocol.layout import ROBOT_IDS
+
 from . import channels as ch
 
 HUMAN = "human"
@@ -30,13 +32,19 @@ class CheckpointLabel(msgspec.Struct, frozen=True):
     source: str = HUMAN
 
 
+PARTNER_PAUSE = "partner_pause"  # an opportunity made by a recorded partner pause
+REVIEWER = "reviewer"  # one a reviewer marked: the partner was delayed or out of phase by itself
+TRIGGERS = (PARTNER_PAUSE, REVIEWER)
+
+
 class YieldLabel(msgspec.Struct, frozen=True):
-    opportunity: int  # 1-based, in the order the episode's partner pauses happened
+    opportunity: int  # 1-based: the recorded partner pauses in order, then those a reviewer marked
     robot: str  # the robot expected to yield (its partner was delayed)
-    start_s: float
-    end_s: float
+    start_s: float  # since the episode start: when the partner's delay began
+    end_s: float  # and when it ended
     correct: bool  # it slowed, waited or yielded, and resumed only once the partner did
     source: str = HUMAN
+    trigger: str = PARTNER_PAUSE
 
 
 class EpisodeLabels(msgspec.Struct):
@@ -57,6 +65,18 @@ class EpisodeLabels(msgspec.Struct):
         for checkpoint in self.checkpoints:
             if checkpoint.synced and not checkpoint.reached:
                 raise ValueError(f"checkpoint {checkpoint.index} cannot be synchronized without being reached")
+        numbers = [y.opportunity for y in self.yields]
+        if len(set(numbers)) != len(numbers) or any(n < 1 for n in numbers):
+            raise ValueError("yield opportunities need distinct numbers from 1")
+        for y in self.yields:
+            if y.trigger not in TRIGGERS:
+                raise ValueError(
+                    f"yield {y.opportunity}: unknown trigger {y.trigger!r}; choose {' or '.join(TRIGGERS)}"
+                )
+            if y.robot not in ROBOT_IDS:
+                raise ValueError(f"yield {y.opportunity}: unknown robot {y.robot!r}")
+            if not 0.0 <= y.start_s <= y.end_s:
+                raise ValueError(f"yield {y.opportunity}: needs 0 <= start_s <= end_s, got {y.start_s}..{y.end_s}")
 
 
 def labels_path(episode: Path) -> Path:

@@ -4,6 +4,7 @@ browser scrubbing to a time and seeing that time's camera frame and plot."""
 from __future__ import annotations
 
 import base64
+import csv
 import re
 import shutil
 import time
@@ -15,8 +16,19 @@ import numpy as np
 import pytest
 
 from datastore import channels as ch
-from datastore.labels import load_labels
+from datastore.labels import (
+    AUTO,
+    HUMAN,
+    PARTNER_PAUSE,
+    REVIEWER,
+    EpisodeLabels,
+    YieldLabel,
+    labels_path,
+    load_labels,
+)
 from datastore.recorder import EpisodeMeta, Recorder
+from server.eval.config import MetricsConfig
+from server.eval.metrics_cli import run_metrics
 from server.protocol import messages as m
 from server.review.app import ReviewApp
 from server.review.config import ReviewConfig
@@ -221,12 +233,92 @@ def test_labels_saved_from_the_review_panel_live_beside_the_episode(app: ReviewA
     assert episode.exists() and "Saved" in panel.message.content
 
 
-def test_an_episode_that_breaks_after_listing_is_reported_not_fatal(episode: Path, tmp_path: Path) -> None:
-    dataset = tmp_path / "set"
-    (dataset / "episodes").mkdir(parents=True)
-    copy = dataset / "episodes" / episode.name
+def copied_dataset(episode: Path, root: Path) -> Path:
+    """A dataset of its own holding a copy of the episode (labels saved there touch nothing else)."""
+    (root / "episodes").mkdir(parents=True)
+    copy = root / "episodes" / episode.name
     shutil.copy(episode, copy)
-    review = ReviewApp(ReviewConfig(dataset=dataset, port=free_port()))
+    return copy
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian chromium is not installed")
+def test_a_reviewer_marks_a_yield_opportunity_in_the_browser_and_the_metrics_count_it(
+    episode: Path, tmp_path: Path
+) -> None:
+    from playwright.sync_api import sync_playwright
+
+    copy = copied_dataset(episode, tmp_path / "set")
+    review = ReviewApp(ReviewConfig(dataset=copy.parent.parent, port=free_port()))
+    review.start()
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+            try:
+                page = browser.new_page(viewport={"width": 1280, "height": 900})
+                page.goto(review.url)
+                page.get_by_text("t = 0.00 s").wait_for(timeout=60_000)
+                row = page.locator("div.mantine-Flex-root", has=page.get_by_text("Time (s)", exact=True)).last
+                time_input = row.locator("input.mantine-NumberInput-input")
+                time_input.fill("2.5")
+                time_input.press("Enter")
+                page.get_by_text("t = 2.50 s").wait_for(timeout=30_000)
+                page.get_by_text("Mark a yield opportunity", exact=True).click()  # open its folder
+                page.get_by_role("button", name="Mark at cursor").click()
+                box = page.get_by_role("checkbox", name="Yield 1 (marked): A at 2.5 s correct", exact=True)
+                box.click()
+                assert wait_until(lambda: bool(review.labels._yields) and review.labels._yields[0][1].value, 10.0)
+                page.get_by_role("button", name="Save labels").click()
+                assert wait_until(lambda: labels_path(copy).exists(), 10.0), "saved beside the episode"
+            finally:
+                browser.close()
+    finally:
+        review.close()
+    saved = load_labels(copy).yields
+    # From 2.5 s for the default 1.0 s, cut at the episode's end (its last tick is at 2.98 s).
+    assert saved == [YieldLabel(1, "A", 2.5, 2.98, True, HUMAN, REVIEWER)]
+    table = tmp_path / "table.csv"
+    run_metrics(MetricsConfig(dataset=copy.parent.parent, stages=("stage3",), csv=table))
+    with open(table) as stream:
+        (counts,) = list(csv.DictReader(stream))
+    assert (counts["opportunities"], counts["yielded"]) == ("1", "1"), "the mark is an opportunity, judged correct"
+
+
+def test_a_marked_opportunity_can_be_removed_and_a_recorded_pause_cannot(app: ReviewApp) -> None:
+    panel = app.labels
+    app.time.value = 1.0
+    panel.yielder.value = "B"
+    panel.delay_s.value = 0.5
+    first = panel.mark_opportunity()
+    second = panel.mark_opportunity()
+    assert first is not None and second is not None
+    assert (first.opportunity, second.opportunity) == (1, 2) and (first.start_s, first.end_s) == (1.0, 1.5)
+    assert first.robot == "B" and first.trigger == REVIEWER
+    panel.remove_opportunity(1)
+    assert [y.opportunity for y in panel.labels().yields] == [2]
+    assert app.timeline is not None
+    panel.show(app.timeline, EpisodeLabels(yields=[YieldLabel(1, "A", 0.5, 1.5, True, AUTO, PARTNER_PAUSE)]))
+    assert len(panel._yield_handles[1]) == 1, "a recorded pause has no remove button"
+    assert panel.labels().yields[0].trigger == PARTNER_PAUSE
+
+
+@pytest.mark.parametrize(
+    ("bad", "message"),
+    [
+        (YieldLabel(1, "A", 2.0, 1.0, True), "start_s <= end_s"),
+        (YieldLabel(1, "C", 1.0, 2.0, True), "unknown robot"),
+        (YieldLabel(1, "A", 1.0, 2.0, True, HUMAN, "hunch"), "unknown trigger"),
+    ],
+)
+def test_bad_yield_labels_are_refused_with_a_reason(bad: YieldLabel, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        EpisodeLabels(yields=[bad])
+    with pytest.raises(ValueError, match="distinct"):
+        EpisodeLabels(yields=[YieldLabel(1, "A", 1.0, 2.0, True), YieldLabel(1, "B", 1.0, 2.0, True)])
+
+
+def test_an_episode_that_breaks_after_listing_is_reported_not_fatal(episode: Path, tmp_path: Path) -> None:
+    copy = copied_dataset(episode, tmp_path / "set")
+    review = ReviewApp(ReviewConfig(dataset=copy.parent.parent, port=free_port()))
     try:
         assert review.timeline is not None, "the listed episode opened"
         copy.write_bytes(b"not an mcap file")
