@@ -4,12 +4,14 @@ browser scrubbing to a time and seeing that time's camera frame and plot."""
 from __future__ import annotations
 
 import base64
+import contextlib
 import csv
 import re
 import shutil
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -40,6 +42,9 @@ from server.sim.world import SimWorld
 from tests.support import free_port, wait_until
 from tests.test_browser import CHROMIUM, FLAGS
 from tests.test_reader import T0, TICK_NS
+
+if TYPE_CHECKING:
+    from playwright.sync_api import Page
 
 TICKS = 150  # 3 s at 50 Hz
 FRAME_NS = 100_000_000  # the top camera at 10 Hz, each frame a flat grey coding its time
@@ -131,14 +136,44 @@ def test_a_seek_returns_the_streams_at_that_time(episode: Path) -> None:
         timeline.close()
 
 
-@pytest.fixture
-def app(episode: Path) -> Iterator[ReviewApp]:
-    review = ReviewApp(ReviewConfig(dataset=episode.parent.parent, port=free_port()))
+@contextlib.contextmanager
+def running_review(dataset: Path) -> Iterator[ReviewApp]:
+    review = ReviewApp(ReviewConfig(dataset=dataset, port=free_port()))
     review.start()
     try:
         yield review
     finally:
         review.close()
+
+
+@pytest.fixture
+def app(episode: Path) -> Iterator[ReviewApp]:
+    with running_review(episode.parent.parent) as review:
+        yield review
+
+
+@contextlib.contextmanager
+def review_page(url: str) -> Iterator[Page]:
+    """A real browser on the review app, once the first episode is shown."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.goto(url)
+            page.get_by_text("t = 0.00 s").wait_for(timeout=60_000)
+            yield page
+        finally:
+            browser.close()
+
+
+def type_time(page: Page, seconds: str) -> None:
+    """Types a time into the box beside the time slider, as a reviewer does."""
+    row = page.locator("div.mantine-Flex-root", has=page.get_by_text("Time (s)", exact=True)).last
+    time_input = row.locator("input.mantine-NumberInput-input")
+    time_input.fill(seconds)
+    time_input.press("Enter")
 
 
 def page_images(page) -> dict[str, np.ndarray]:
@@ -166,45 +201,33 @@ def page_images(page) -> dict[str, np.ndarray]:
 
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian chromium is not installed")
 def test_scrubbing_in_the_browser_moves_the_frame_and_the_plot_to_the_chosen_time(app: ReviewApp) -> None:
-    from playwright.sync_api import sync_playwright
+    with review_page(app.url) as page:
+        type_time(page, "2.35")
+        page.get_by_text(re.compile(r"t = 2\.3[456] s")).wait_for(timeout=30_000)
+        assert abs(float(app.time.value) - 2.35) < 0.021
 
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.goto(app.url)
-            page.get_by_text("t = 0.00 s").wait_for(timeout=60_000)
-            row = page.locator("div.mantine-Flex-root", has=page.get_by_text("Time (s)", exact=True)).last
-            time_input = row.locator("input.mantine-NumberInput-input")  # the box beside the slider
-            time_input.fill("2.35")
-            time_input.press("Enter")
-            page.get_by_text(re.compile(r"t = 2\.3[456] s")).wait_for(timeout=30_000)
-            assert abs(float(app.time.value) - 2.35) < 0.021
+        def shown() -> tuple[float | None, int | None]:
+            camera, cursor = None, None
+            for name, image in page_images(page).items():
+                if name.startswith("80x60"):
+                    camera = float(image.mean())
+                elif (image == CURSOR).all(axis=2).any():
+                    cursor = int(np.flatnonzero((image == CURSOR).all(axis=2).any(axis=0)).mean())
+            return camera, cursor
 
-            def shown() -> tuple[float | None, int | None]:
-                camera, cursor = None, None
-                for name, image in page_images(page).items():
-                    if name.startswith("80x60"):
-                        camera = float(image.mean())
-                    elif (image == CURSOR).all(axis=2).any():
-                        cursor = int(np.flatnonzero((image == CURSOR).all(axis=2).any(axis=0)).mean())
-                return camera, cursor
+        assert app.plot is not None
+        expected_x = app.plot.x_of(2.35)
 
-            assert app.plot is not None
-            expected_x = app.plot.x_of(2.35)
+        def moved() -> bool:
+            camera, cursor = shown()
+            return (
+                camera is not None
+                and abs(camera - shade(23)) < 4  # frame 23 (2.3 s) is the latest at 2.35 s
+                and cursor is not None
+                and abs(cursor - expected_x) <= 2
+            )
 
-            def moved() -> bool:
-                camera, cursor = shown()
-                return (
-                    camera is not None
-                    and abs(camera - shade(23)) < 4  # frame 23 (2.3 s) is the latest at 2.35 s
-                    and cursor is not None
-                    and abs(cursor - expected_x) <= 2
-                )
-
-            assert wait_until(moved, 20.0, 0.3), shown()
-        finally:
-            browser.close()
+        assert wait_until(moved, 20.0, 0.3), shown()
 
 
 def test_play_advances_the_cursor_until_paused(app: ReviewApp) -> None:
@@ -245,34 +268,17 @@ def copied_dataset(episode: Path, root: Path) -> Path:
 def test_a_reviewer_marks_a_yield_opportunity_in_the_browser_and_the_metrics_count_it(
     episode: Path, tmp_path: Path
 ) -> None:
-    from playwright.sync_api import sync_playwright
-
     copy = copied_dataset(episode, tmp_path / "set")
-    review = ReviewApp(ReviewConfig(dataset=copy.parent.parent, port=free_port()))
-    review.start()
-    try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
-            try:
-                page = browser.new_page(viewport={"width": 1280, "height": 900})
-                page.goto(review.url)
-                page.get_by_text("t = 0.00 s").wait_for(timeout=60_000)
-                row = page.locator("div.mantine-Flex-root", has=page.get_by_text("Time (s)", exact=True)).last
-                time_input = row.locator("input.mantine-NumberInput-input")
-                time_input.fill("2.5")
-                time_input.press("Enter")
-                page.get_by_text("t = 2.50 s").wait_for(timeout=30_000)
-                page.get_by_text("Mark a yield opportunity", exact=True).click()  # open its folder
-                page.get_by_role("button", name="Mark at cursor").click()
-                box = page.get_by_role("checkbox", name="Yield 1 (marked): A at 2.5 s correct", exact=True)
-                box.click()
-                assert wait_until(lambda: bool(review.labels._yields) and review.labels._yields[0][1].value, 10.0)
-                page.get_by_role("button", name="Save labels").click()
-                assert wait_until(lambda: labels_path(copy).exists(), 10.0), "saved beside the episode"
-            finally:
-                browser.close()
-    finally:
-        review.close()
+    with running_review(copy.parent.parent) as review, review_page(review.url) as page:
+        type_time(page, "2.5")
+        page.get_by_text("t = 2.50 s").wait_for(timeout=30_000)
+        page.get_by_text("Mark a yield opportunity", exact=True).click()  # open its folder
+        page.get_by_role("button", name="Mark at cursor").click()
+        box = page.get_by_role("checkbox", name="Yield 1 (marked): A at 2.5 s correct", exact=True)
+        box.click()
+        assert wait_until(lambda: bool(review.labels._yields) and review.labels._yields[0][1].value, 10.0)
+        page.get_by_role("button", name="Save labels").click()
+        assert wait_until(lambda: labels_path(copy).exists(), 10.0), "saved beside the episode"
     saved = load_labels(copy).yields
     # From 2.5 s for the default 1.0 s, cut at the episode's end (its last tick is at 2.98 s).
     assert saved == [YieldLabel(1, "A", 2.5, 2.98, True, HUMAN, REVIEWER)]
