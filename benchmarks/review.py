@@ -2,7 +2,8 @@
 
 A synthetic 10 minute episode (both robots' state, executed actions and masks at 50 Hz, the
 environment state at 50 Hz, the top camera at 10 Hz, 320x240 JPEG) is written through the
-Recorder. Then random cursor times are looked up:
+Recorder. Opening it (plot arrays, events and the label proposals in one pass) is timed
+against the two passes it replaced. Then random cursor times are looked up:
 - index seek: EpisodeTimeline.seek (the MCAP chunk index, newest first from the cursor);
 - the review app's whole cursor update (seek, 3D pose, plot, camera image), no browser;
 - baseline in the same run: reading forward from the start of the file up to the cursor.
@@ -24,7 +25,9 @@ from mcap.reader import make_reader
 
 from benchmarks.latency import pct
 from datastore import channels as ch
+from datastore.catalog import read_info
 from datastore.recorder import EpisodeMeta, Recorder
+from server.eval.proposals import ProposalBuilder, propose
 from server.protocol import messages as m
 from server.review.app import ReviewApp
 from server.review.config import ReviewConfig
@@ -100,8 +103,18 @@ def run() -> None:
         path = write_episode(Path(tmp))
         print(f"  wrote {path.stat().st_size / 1e6:.0f} MB in {time.perf_counter() - started:.0f} s")
         started = time.perf_counter()
-        timeline = EpisodeTimeline(path)
-        print(f"  opening it (plot arrays, events, index): {time.perf_counter() - started:.2f} s")
+        info = read_info(path)
+        timeline = EpisodeTimeline(path, info, listeners=[ProposalBuilder(info)])
+        one_pass_s = time.perf_counter() - started
+        print(f"  opening it with its label proposals, one pass: {one_pass_s:.2f} s")
+        started = time.perf_counter()
+        EpisodeTimeline(path).close()
+        propose(path)
+        two_pass_s = time.perf_counter() - started
+        print(
+            f"  baseline, timeline then proposals (two passes): {two_pass_s:.2f} s "
+            f"(ratio {one_pass_s / two_pass_s:.2f})"
+        )
         rng = random.Random(1)
         times = [rng.uniform(0.0, timeline.duration_s) for _ in range(SEEKS)]
         seek_ms = []

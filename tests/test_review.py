@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from datastore import channels as ch
+from datastore.catalog import read_info
 from datastore.labels import (
     AUTO,
     HUMAN,
@@ -31,6 +32,7 @@ from datastore.labels import (
 from datastore.recorder import EpisodeMeta, Recorder
 from server.eval.config import MetricsConfig
 from server.eval.metrics_cli import run_metrics
+from server.eval.proposals import ProposalBuilder, propose
 from server.protocol import messages as m
 from server.review.app import ReviewApp
 from server.review.config import ReviewConfig
@@ -144,6 +146,19 @@ def running_review(dataset: Path) -> Iterator[ReviewApp]:
         yield review
     finally:
         review.close()
+
+
+def test_the_timeline_pass_feeds_the_label_proposals(episode: Path) -> None:
+    """The review app reads the file once: the proposals fed by the timeline's pass are the ones
+    a pass of their own gives."""
+    info = read_info(episode)
+    builder = ProposalBuilder(info)
+    timeline = EpisodeTimeline(episode, info, listeners=[builder])
+    try:
+        assert builder.labels() == propose(episode)
+        assert [c.name for c in builder.labels().checkpoints][:2] == ["grasp", "lift"]
+    finally:
+        timeline.close()
 
 
 @pytest.fixture

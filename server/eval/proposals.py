@@ -23,7 +23,7 @@ from datastore import channels as ch
 from datastore.catalog import EpisodeInfo, read_info
 from datastore.labels import AUTO, CheckpointLabel, EpisodeLabels, YieldLabel
 from server.protocol import messages as m
-from server.protocol.layout import ARM_DOF, BASE, LEFT_ARM, RIGHT_ARM
+from server.protocol.layout import ACTION_DIM, ARM_DOF, BASE, LEFT_ARM, RIGHT_ARM, ROBOT_IDS
 
 from .checkpoints import SYNC_TOLERANCE_S, CheckpointTracker, checkpoints
 
@@ -38,82 +38,70 @@ ARM_DIMS = [*LEFT_ARM, *RIGHT_ARM]
 assert len(ARM_DIMS) == 2 * ARM_DOF
 
 
-class _Recording:
-    def __init__(self, path: Path) -> None:
-        self.env: list[m.EnvState] = []
-        self.events: list[m.Event] = []
-        self.executed: dict[str, list[tuple[int, np.ndarray]]] = {"A": [], "B": []}
-        topics = [ch.ENV_STATE.key(), ch.EVENTS.key(), *(ch.EXECUTED.key(r) for r in self.executed)]
-        env_decoder = msgspec.json.Decoder(m.EnvState)
-        event_decoder = msgspec.json.Decoder(m.Event)
-        executed_decoder = msgspec.json.Decoder(m.ExecutedCommand)
-        with open(path, "rb") as stream:
-            for _, channel, message in make_reader(stream).iter_messages(topics=topics, log_time_order=True):
-                if channel.topic == ch.ENV_STATE.key():
-                    self.env.append(env_decoder.decode(message.data))
-                elif channel.topic == ch.EVENTS.key():
-                    self.events.append(event_decoder.decode(message.data))
-                else:
-                    executed = executed_decoder.decode(message.data)
-                    row = (executed.header.stamp_ns, np.array(executed.action))
-                    self.executed[executed.header.robot].append(row)
+class _CheckpointProposer:
+    """The task's checkpoints over env states fed in order, and when each side first and last
+    held the object (for the per-robot grasp / place sync)."""
 
+    def __init__(self, task: str) -> None:
+        self.task = task
+        self.tracker = CheckpointTracker(task)
+        self.prefix = OBJECT_PREFIX[task]
+        self.held: dict[str, tuple[int, int]] = {}  # side -> (first, last) stamp holding the object
 
-def _side_times(env: list[m.EnvState], prefix: str) -> dict[str, tuple[int, int]]:
-    """Side -> (first, last) stamp it held the object."""
-    out: dict[str, tuple[int, int]] = {}
-    for state in env:
+    def update(self, state: m.EnvState) -> None:
+        self.tracker.update(state)
         for grasp in state.grasps:
-            if grasp.target.startswith(prefix):
+            if grasp.target.startswith(self.prefix):
                 side = grasp.gripper.split("/")[0]
-                first, _ = out.get(side, (state.header.stamp_ns, 0))
-                out[side] = (first, state.header.stamp_ns)
-    return out
+                first, _ = self.held.get(side, (state.header.stamp_ns, 0))
+                self.held[side] = (first, state.header.stamp_ns)
+
+    def labels(self, start_ns: int) -> list[CheckpointLabel]:
+        tolerance_ns = SYNC_TOLERANCE_S[self.task] * 1e9
+        labels = []
+        for reached in self.tracker.reached:
+            synced = True
+            if reached.name in PER_ROBOT_CHECKPOINTS:
+                sides = list(self.held.values())
+                if len(sides) < 2:
+                    synced = False
+                else:
+                    which = 0 if reached.name == "grasp" else 1
+                    times = [side[which] for side in sides]
+                    synced = max(times) - min(times) <= tolerance_ns
+            time_s = (reached.stamp_ns - start_ns) / 1e9
+            labels.append(CheckpointLabel(reached.index, reached.name, True, synced, time_s, AUTO))
+        for checkpoint in checkpoints(self.task)[len(labels) :]:
+            index = len(labels) + 1
+            labels.append(CheckpointLabel(index, checkpoint.name, False, False, -1.0, AUTO))
+        return labels
 
 
-def propose_checkpoints(task: str, env: list[m.EnvState], start_ns: int) -> list[CheckpointLabel]:
-    tracker = CheckpointTracker(task)
-    for state in env:
-        tracker.update(state)
-    held = _side_times(env, OBJECT_PREFIX[task])
-    tolerance_ns = SYNC_TOLERANCE_S[task] * 1e9
-    labels = []
-    for reached in tracker.reached:
-        synced = True
-        if reached.name in PER_ROBOT_CHECKPOINTS:
-            sides = [held[side] for side in held]
-            if len(sides) < 2:
-                synced = False
-            else:
-                which = 0 if reached.name == "grasp" else 1
-                times = [s[which] for s in sides]
-                synced = max(times) - min(times) <= tolerance_ns
-        time_s = (reached.stamp_ns - start_ns) / 1e9
-        labels.append(CheckpointLabel(reached.index, reached.name, True, synced, time_s, AUTO))
-    for checkpoint in checkpoints(task)[len(labels) :]:
-        index = len(labels) + 1
-        labels.append(CheckpointLabel(index, checkpoint.name, False, False, -1.0, AUTO))
-    return labels
+class _Executed:
+    """A robot's executed actions by stamp, for motion over time windows."""
 
+    def __init__(self, rows: list[tuple[int, list[float]]]) -> None:
+        self.stamps = np.array([stamp for stamp, _ in rows], dtype=np.int64)
+        self.actions = np.array([action for _, action in rows], dtype=np.float64).reshape(len(rows), ACTION_DIM)
 
-def motion(executed: list[tuple[int, np.ndarray]], start_ns: int, end_ns: int) -> float:
-    """Mean arm joint speed norm plus base speed over the window, from executed actions."""
-    rows = [(stamp, action) for stamp, action in executed if start_ns <= stamp <= end_ns]
-    if len(rows) < 3:
-        return 0.0
-    stamps = np.array([stamp for stamp, _ in rows], dtype=np.float64) * 1e-9
-    actions = np.stack([action for _, action in rows])
-    dt = np.maximum(np.diff(stamps), 1e-3)
-    arm_speed = np.linalg.norm(np.diff(actions[:, ARM_DIMS], axis=0), axis=1) / dt
-    base_speed = np.linalg.norm(actions[1:, list(BASE)], axis=1)
-    return float(np.mean(arm_speed + base_speed))
+    def motion(self, start_ns: int, end_ns: int) -> float:
+        """Mean arm joint speed norm plus base speed over the window."""
+        lo = int(np.searchsorted(self.stamps, start_ns, side="left"))
+        hi = int(np.searchsorted(self.stamps, end_ns, side="right"))  # both ends included
+        if hi - lo < 3:
+            return 0.0
+        stamps = self.stamps[lo:hi].astype(np.float64) * 1e-9
+        actions = self.actions[lo:hi]
+        dt = np.maximum(np.diff(stamps), 1e-3)
+        arm_speed = np.linalg.norm(np.diff(actions[:, ARM_DIMS], axis=0), axis=1) / dt
+        base_speed = np.linalg.norm(actions[1:, list(BASE)], axis=1)
+        return float(np.mean(arm_speed + base_speed))
 
-
-def slowest_motion(executed: list[tuple[int, np.ndarray]], start_ns: int, end_ns: int) -> float:
-    """The least motion over any WINDOW_S window in [start, end] (50 ms steps)."""
-    window, step = int(WINDOW_S * 1e9), 50_000_000
-    starts = range(start_ns, max(start_ns + 1, end_ns - window + 1), step)
-    return min(motion(executed, lo, lo + window) for lo in starts)
+    def slowest_motion(self, start_ns: int, end_ns: int) -> float:
+        """The least motion over any WINDOW_S window in [start, end] (50 ms steps)."""
+        window, step = int(WINDOW_S * 1e9), 50_000_000
+        starts = range(start_ns, max(start_ns + 1, end_ns - window + 1), step)
+        return min(self.motion(lo, lo + window) for lo in starts)
 
 
 def pause_windows(events: list[m.Event]) -> list[tuple[str, int, int]]:
@@ -129,18 +117,59 @@ def pause_windows(events: list[m.Event]) -> list[tuple[str, int, int]]:
     return out
 
 
-def propose_yields(recording: _Recording, start_ns: int) -> list[YieldLabel]:
-    labels: list[YieldLabel] = []
-    for robot, begin, end in pause_windows(recording.events):
-        responder = "A" if robot == "B" else "B"
-        executed = recording.executed[responder]
-        before = motion(executed, begin - int(BEFORE_S * 1e9), begin)
-        slowest = slowest_motion(executed, begin, end + int(REACTION_S * 1e9))
-        correct = slowest < STILL or slowest <= YIELD_RATIO * before
-        labels.append(
-            YieldLabel(len(labels) + 1, responder, (begin - start_ns) / 1e9, (end - start_ns) / 1e9, correct, AUTO)
+class ProposalBuilder:
+    """Labels proposed from one pass over a recording: `feed` it every message on `topics` in
+    log-time order (the review app does so during the pass that builds its timeline), then
+    call `labels`. Env states are used as they come and not kept, so a long cloth episode does
+    not sit in memory."""
+
+    def __init__(self, info: EpisodeInfo) -> None:
+        self.info = info
+        self.topics: tuple[str, ...] = (ch.ENV_STATE.key(), ch.EVENTS.key(), *(ch.EXECUTED.key(r) for r in ROBOT_IDS))
+        self._checkpoints = _CheckpointProposer(info.task) if info.task in OBJECT_PREFIX else None
+        self._saw_env = False
+        self._events: list[m.Event] = []
+        self._executed: dict[str, list[tuple[int, list[float]]]] = {robot: [] for robot in ROBOT_IDS}
+        self._env_decoder = msgspec.json.Decoder(m.EnvState)
+        self._event_decoder = msgspec.json.Decoder(m.Event)
+        self._executed_decoder = msgspec.json.Decoder(m.ExecutedCommand)
+
+    def feed(self, topic: str, data: bytes) -> None:
+        if topic == ch.ENV_STATE.key():
+            self._saw_env = True
+            if self._checkpoints is not None:
+                self._checkpoints.update(self._env_decoder.decode(data))
+        elif topic == ch.EVENTS.key():
+            self._events.append(self._event_decoder.decode(data))
+        elif topic in self.topics:
+            executed = self._executed_decoder.decode(data)
+            self._executed[executed.header.robot].append((executed.header.stamp_ns, executed.action))
+
+    def labels(self) -> EpisodeLabels:
+        proposed_checkpoints: list[CheckpointLabel] = []
+        if self._saw_env and self._checkpoints is not None:
+            proposed_checkpoints = self._checkpoints.labels(self.info.start_ns)
+        complete = bool(proposed_checkpoints) and all(c.reached for c in proposed_checkpoints)
+        return EpisodeLabels(
+            outcome=("success" if complete else "failure") if proposed_checkpoints else "",
+            method=method_of(self.info),
+            checkpoints=proposed_checkpoints,
+            yields=self._yields(),
         )
-    return labels
+
+    def _yields(self) -> list[YieldLabel]:
+        executed = {robot: _Executed(rows) for robot, rows in self._executed.items()}
+        labels: list[YieldLabel] = []
+        start_ns = self.info.start_ns
+        for robot, begin, end in pause_windows(self._events):
+            responder = "A" if robot == "B" else "B"
+            before = executed[responder].motion(begin - int(BEFORE_S * 1e9), begin)
+            slowest = executed[responder].slowest_motion(begin, end + int(REACTION_S * 1e9))
+            correct = slowest < STILL or slowest <= YIELD_RATIO * before
+            labels.append(
+                YieldLabel(len(labels) + 1, responder, (begin - start_ns) / 1e9, (end - start_ns) / 1e9, correct, AUTO)
+            )
+        return labels
 
 
 def method_of(info: EpisodeInfo) -> str:
@@ -156,15 +185,8 @@ def method_of(info: EpisodeInfo) -> str:
 def propose(path: Path, info: EpisodeInfo | None = None) -> EpisodeLabels:
     """Labels proposed for one episode; checkpoints only where the task has them and the
     recording has environment state."""
-    info = info or read_info(path)
-    recording = _Recording(path)
-    proposed_checkpoints: list[CheckpointLabel] = []
-    if recording.env and info.task in OBJECT_PREFIX:
-        proposed_checkpoints = propose_checkpoints(info.task, recording.env, info.start_ns)
-    complete = bool(proposed_checkpoints) and all(c.reached for c in proposed_checkpoints)
-    return EpisodeLabels(
-        outcome=("success" if complete else "failure") if proposed_checkpoints else "",
-        method=method_of(info),
-        checkpoints=proposed_checkpoints,
-        yields=propose_yields(recording, info.start_ns),
-    )
+    builder = ProposalBuilder(info or read_info(path))
+    with open(path, "rb") as stream:
+        for _, channel, message in make_reader(stream).iter_messages(topics=list(builder.topics), log_time_order=True):
+            builder.feed(channel.topic, message.data)
+    return builder.labels()

@@ -14,10 +14,10 @@ import numpy as np
 import viser
 
 from datastore import channels as ch
-from datastore.catalog import DatasetError, EpisodeInfo, list_episodes
+from datastore.catalog import DatasetError, EpisodeInfo, list_episodes, read_info
 from datastore.labels import load_labels, merge
 from server.console.scene_view import ConsoleScene
-from server.eval.proposals import propose
+from server.eval.proposals import ProposalBuilder
 from server.protocol.layout import GROUP_NAMES
 
 from .config import ReviewConfig
@@ -123,7 +123,9 @@ class ReviewApp:
             if self.timeline is not None:
                 self.timeline.close()
                 self.timeline = None  # nothing is shown from a closed file, even if the next one fails to open
-            timeline = self.timeline = EpisodeTimeline(path)
+            info = read_info(path)
+            proposals = ProposalBuilder(info)  # fed by the timeline's own pass over the file
+            timeline = self.timeline = EpisodeTimeline(path, info, listeners=[proposals])
             description = timeline.description
             if description is not None and description.mjcf != self._scene_mjcf:
                 self.server.scene.reset()
@@ -131,8 +133,7 @@ class ReviewApp:
                 self._scene_mjcf = description.mjcf
             self.time.max = max(timeline.duration_s, 0.02)
             self.time.value = 0.0
-            proposed = propose(path, timeline.info)
-            self.labels.show(timeline, merge(proposed, load_labels(path)))
+            self.labels.show(timeline, merge(proposals.labels(), load_labels(path)))
             self._replot()
             self.show(0.0)
 

@@ -9,8 +9,10 @@ two whatever the episode's length.
 from __future__ import annotations
 
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import msgspec
 import numpy as np
@@ -56,10 +58,19 @@ def scene_description(reader: SeekingReader) -> m.DescriptionReply | None:
     return msgspec.structs.replace(scene, mjcf=mjcf, assets=assets)
 
 
+class StreamListener(Protocol):
+    """Something else that wants messages of some topics from the timeline's opening pass
+    (the label proposals), so the file is read once."""
+
+    topics: tuple[str, ...]
+
+    def feed(self, topic: str, data: bytes) -> None: ...
+
+
 class EpisodeTimeline:
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, info: EpisodeInfo | None = None, listeners: Sequence[StreamListener] = ()) -> None:
         self.path = Path(path)
-        self.info: EpisodeInfo = read_info(self.path)
+        self.info: EpisodeInfo = info or read_info(self.path)
         self.start_ns, self.end_ns = self.info.start_ns, self.info.end_ns
         self._stream = open(self.path, "rb")  # noqa: SIM115  (held for seeks; closed by close())
         self._reader = make_reader(self._stream)
@@ -68,13 +79,14 @@ class EpisodeTimeline:
         self.description = scene_description(self._reader)
         robots = tuple(r for r in ("A", "B") if ch.EXECUTED.key(r) in self.info.channels)
         self.events: list[m.Event] = []
-        self.robots = self._plot_arrays(robots)
+        self.robots = self._plot_arrays(robots, listeners)
         self.cameras = sorted(t for t in self.info.channels if "/camera/" in t and not t.endswith("_partner_mask"))
         self._decoders = {ch.STATE.key(r): msgspec.json.Decoder(m.RobotState) for r in robots}
         self._env_decoder = msgspec.json.Decoder(m.EnvState)
 
-    def _plot_arrays(self, robots: tuple[str, ...]) -> dict[str, PlotArrays]:
-        """One pass over the small streams: executed actions, masks, events (typed decoders)."""
+    def _plot_arrays(self, robots: tuple[str, ...], listeners: Sequence[StreamListener]) -> dict[str, PlotArrays]:
+        """One pass over the small streams: executed actions, masks, events (typed decoders), and
+        whatever the listeners want."""
         executed = {ch.EXECUTED.key(r): r for r in robots}
         masks = {ch.MASK.key(r): r for r in robots}
         rows: dict[str, list[tuple[int, m.ExecutedCommand]]] = {r: [] for r in robots}
@@ -82,15 +94,21 @@ class EpisodeTimeline:
         decode_executed = msgspec.json.Decoder(m.ExecutedCommand)
         decode_mask = msgspec.json.Decoder(m.InterventionMask)
         decode_event = msgspec.json.Decoder(m.Event)
-        topics = [*executed, *masks, ch.EVENTS.key()]
+        wanted: dict[str, list[StreamListener]] = {}
+        for listener in listeners:
+            for topic in listener.topics:
+                wanted.setdefault(topic, []).append(listener)
+        topics = sorted({*executed, *masks, ch.EVENTS.key(), *wanted})
         for _, channel, message in self._reader.iter_messages(topics=topics, log_time_order=True):
             topic = channel.topic
+            for listener in wanted.get(topic, ()):
+                listener.feed(topic, message.data)
             if topic in executed:
                 rows[executed[topic]].append((message.log_time, decode_executed.decode(message.data)))
             elif topic in masks:
                 mask = decode_mask.decode(message.data)
                 by_seq[masks[topic]][mask.header.seq] = mask
-            else:
+            elif topic == ch.EVENTS.key():
                 self.events.append(decode_event.decode(message.data))
         out = {}
         for robot in robots:
