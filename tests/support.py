@@ -4,6 +4,7 @@ that records what it hears. Nothing here is imported by production code."""
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import socket
@@ -96,6 +97,17 @@ def spawn_cli(argv: list[str], log_path: str, env: dict[str, str] | None = None)
         return subprocess.Popen(
             [sys.executable, "-m", "server.cli", *argv], stdout=log, stderr=subprocess.STDOUT, env=env
         )
+
+
+def recorded_events(episode: str | os.PathLike[str]) -> list[dict]:
+    """The events an episode file holds, as the JSON the recorder wrote, in file order."""
+    from mcap.reader import make_reader
+
+    from datastore import channels as ch
+
+    with open(episode, "rb") as stream:
+        messages = make_reader(stream).iter_messages(topics=[ch.EVENTS.key()])
+        return [json.loads(message.data) for _, _channel, message in messages]
 
 
 def read_log(log_path: str) -> str:

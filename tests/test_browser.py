@@ -17,9 +17,11 @@ from datastore import channels as ch
 from datastore.catalog import read_info
 from datastore.layout import DatasetLayout
 from policies.node import PolicyNode
+from policies.scripted import ScriptedPolicy
 from server.console.app import ConsoleApp
 from server.console.config import ConsoleConfig
 from server.console.tab_lease import MISSES_TO_RELEASE, PERIOD_S, TIMEOUT_S
+from server.eval.checkpoints import checkpoints
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import BusConfig
@@ -30,6 +32,7 @@ from tests.support import (
     RobotClient,
     first_executed_ns,
     free_port,
+    recorded_events,
     sim_process,
     spawn_cli,
     stop_process,
@@ -343,6 +346,57 @@ def test_an_episode_started_and_stopped_in_the_page_is_recorded(stack: Stack, br
     info = read_info(DatasetLayout(stack.app.config.dataset).episode_path(index))
     assert (info.stage, info.teleoperated, info.operator, info.outcome) == ("stage1", "A", "Grace", "success")
     assert info.channels[ch.STATE.key("A")] > 20
+
+
+def choose(page, label: str, option: str) -> None:
+    """Pick `option` in the dropdown labelled `label`, as a person does: open it, click the option."""
+    row = page.locator("div.mantine-Flex-root", has=page.get_by_text(label, exact=True)).last
+    row.locator("input").first.click()
+    page.get_by_role("option", name=option, exact=True).click()
+
+
+def fill_number(page, label: str, value: str) -> None:
+    row = page.locator("div.mantine-Flex-root", has=page.get_by_text(label, exact=True)).last
+    box = row.locator("input").first
+    box.fill(value)
+    box.press("Enter")
+
+
+def test_eval_rollouts_started_in_the_page_are_recorded_with_checkpoints_and_pauses(stack: Stack, browser) -> None:
+    nodes = [PolicyNode(ScriptedPolicy("painting", r), r, stack.robots.bus, name=f"pi-{r}-page") for r in "AB"]
+    for node in nodes:
+        node.start()
+    page = open_page(browser, stack.url)
+    try:
+        assert wait_until(lambda: all(node.proposed > 0 for node in nodes), 20.0)
+        page.get_by_text("Eval rollouts", exact=True).click()  # open its folder
+        assert wait_until(lambda: {"pi-A-page", "pi-B-page"} <= set(stack.app.eval_panel.policy_a.options), 10.0)
+        choose(page, "Policy on A", "pi-A-page")
+        choose(page, "Policy on B", "pi-B-page")
+        fill_number(page, "Rollouts", "1")
+        fill_number(page, "First seed", "5")
+        pauses = page.locator("div.mantine-Flex-root", has=page.get_by_text("Pauses", exact=True)).last
+        pauses.locator("input").first.fill("enter_path:B:0.5")
+        pauses.locator("input").first.press("Enter")
+        panel = stack.app.eval_panel
+        assert wait_until(lambda: (panel.policy_b.value, panel.pauses.value) == ("pi-B-page", "enter_path:B:0.5"), 10.0)
+        page.get_by_role("button", name="Run eval").click()
+        page.get_by_text("1/1 rollouts, 1 succeeded. Done.").wait_for(timeout=90_000)
+    finally:
+        stack.app.background_eval.stop()
+        for node in nodes:
+            node.close()
+        page.close()
+    (result,) = stack.app.background_eval.progress().done
+    assert (result.seed, result.outcome, len(result.reached)) == (5, "success", 5)
+    info = read_info(DatasetLayout(stack.app.config.dataset).episode_path(result.episode))
+    assert (info.stage, info.outcome, info.meta["seed"]) == ("eval", "success", "5")
+    assert set(info.policies) == {"A", "B"}
+    events = recorded_events(info.path)
+    marked = [e["detail"]["name"] for e in events if e["kind"] == "phase_checkpoint"]
+    assert marked == [c.name for c in checkpoints("painting")], "every checkpoint recorded, in order"
+    (paused,) = [e for e in events if e["kind"] == "pause_ended"]
+    assert paused["detail"]["robot"] == "B" and paused["detail"]["planned_s"] == "0.500"
 
 
 def test_the_demo_command_starts_everything_and_shows_both_robots(browser, tmp_path) -> None:

@@ -5,27 +5,25 @@ checkpoints, partner pauses and outcomes."""
 from __future__ import annotations
 
 import bisect
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
 
-from datastore import channels as ch
 from datastore.catalog import list_episodes
 from policies.interface import Observation
 from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
+from server.eval.background import BackgroundEval
 from server.eval.checkpoints import CheckpointTracker, Reached, checkpoints
 from server.eval.config import EvalConfig, PausePlan
 from server.eval.proposals import propose
-from server.eval.runner import EvalRunner
+from server.eval.runner import EvalError, EvalRunner
 from server.sim.backend import env_state_of
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from tests.support import PolicyStack, policy_stack, run_in_world, wait_until
+from tests.support import PolicyStack, policy_stack, recorded_events, run_in_world, wait_until
 
 TICK_S = 0.02
 # The scripted phase during which each checkpoint must first hold.
@@ -129,10 +127,7 @@ def test_the_eval_runner_records_rollouts_with_checkpoints_pauses_and_outcomes(t
     ]
     for info, result in zip(infos, results, strict=False):
         assert set(info.policies) == {"A", "B"}
-        events = []
-        with open(info.path, "rb") as stream:
-            for _, _channel, message in make_reader(stream).iter_messages(topics=[ch.EVENTS.key()]):
-                events.append(json.loads(message.data))
+        events = recorded_events(info.path)
         marked = [e["detail"]["name"] for e in events if e["kind"] == "phase_checkpoint"]
         assert marked == [r.name for r in result.reached], "every checkpoint is in the episode, in order"
         pauses = [e for e in events if e["kind"] == "pause_ended"]
@@ -152,3 +147,35 @@ def test_the_eval_runner_records_rollouts_with_checkpoints_pauses_and_outcomes(t
             assert [y.robot for y in proposed.yields] == ["A"] and proposed.yields[0].correct, "A waited for B"
     missed = propose(infos[-1].path, infos[-1])
     assert len(missed.yields) == 1 and not missed.yields[0].correct, "the ignoring A kept going"
+
+
+def test_a_background_eval_stopped_mid_rollout_records_it_as_aborted_and_leaves_the_bus_clean(
+    tmp_path: Path,
+) -> None:
+    """The Eval panel's runner: on a long-lived session (the console's), stopped by the user."""
+    with policy_stack(str(tmp_path)) as stack:
+        nodes = [PolicyNode(ScriptedPolicy("painting", r), r, stack.bus, name=f"pi-{r}-bg") for r in "AB"]
+        for node in nodes:
+            node.start()
+        try:
+            assert wait_until(lambda: all(node.proposed > 0 for node in nodes), 20.0)
+            declared = len(stack.bus._declared)
+            background = BackgroundEval(stack.bus)
+            background.start(EvalConfig(policy_a="pi-A-bg", policy_b="pi-B-bg", rollouts=3, client="bg"))
+            with pytest.raises(EvalError, match="already under way"):
+                background.start(EvalConfig(policy_a="pi-A-bg", policy_b="pi-B-bg", rollouts=1, client="bg2"))
+            assert wait_until(lambda: (c := background.progress().current) is not None and len(c.reached) >= 1, 30.0)
+            background.stop()
+            progress = background.progress()
+            assert not progress.running and [r.outcome for r in progress.done] == ["aborted"]
+            assert progress.summary().startswith("1/3 rollouts, 0 succeeded") and progress.summary().endswith(
+                "Stopped."
+            )
+            assert len(stack.bus._declared) == declared, "the runner undeclared its subscriber, publisher and token"
+            status = stack.operator.call("status").status
+            assert status.episode == 0 and not status.policies, "episode closed, policies stopped"
+        finally:
+            for node in nodes:
+                node.close()
+    (info,) = list_episodes(Path(stack.console.dataset))[0]
+    assert (info.stage, info.outcome) == ("eval", "aborted")

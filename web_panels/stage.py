@@ -4,6 +4,8 @@ the operator API."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import viser
 
 from server.console.config import VariationBounds
@@ -26,8 +28,10 @@ class StagePanel:
         episodes: EpisodeControl,
         deployer: PolicyDeployer,
         bounds: VariationBounds,
+        token_of: Callable[[str], str] = lambda _client: "",
     ) -> None:
         self.core = core
+        self.token_of = token_of  # the operator token the tab typed, for a console that needs one
         self.episodes = episodes
         self.deployer = deployer
         gui = server.gui
@@ -82,7 +86,8 @@ class StagePanel:
     def _deploy(self, client: str) -> None:
         if self.node.value == NO_NODE:
             raise ControlError("unknown_source", "no policy node is on the bus: start one (sai-console policy)")
-        self.deployer.deploy(client, self.robot.value, self.node.value, variation=self._variation())
+        token = self.token_of(client)
+        self.deployer.deploy(client, self.robot.value, self.node.value, token, variation=self._variation())
 
     def _stop(self, client: str) -> None:
         self.core.stop_policy(client, self.robot.value)

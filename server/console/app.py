@@ -11,11 +11,13 @@ import time
 import viser
 
 from datastore.recorder import Recorder
+from server.eval.background import BackgroundEval
 from server.teleop.inputs import ReplayInput
 from web_panels.cameras import CameraPanel
 from web_panels.control import ControlPanel
 from web_panels.episode import EpisodePanel
 from web_panels.estop import EStopPanel, browser_client_id
+from web_panels.eval import EvalPanel
 from web_panels.health import HealthPanel
 from web_panels.intervention import InterventionPanel
 from web_panels.stage import StagePanel
@@ -67,7 +69,13 @@ class ConsoleApp:
         self.status_md = self.server.gui.add_markdown("Waiting for the robot backend's scene description ...")
         self.estop_panel = EStopPanel(self.server, self.core)
         self.teleop_panel = TeleopPanel(self.server, self.core)
-        self.stage_panel = StagePanel(self.server, self.core, self.node.episodes, self.node.deployer, config.variation)
+        self.stage_panel = StagePanel(
+            self.server, self.core, self.node.episodes, self.node.deployer, config.variation, self._token_of
+        )
+        self.background_eval = BackgroundEval(self.node.bus)
+        self.eval_panel = EvalPanel(
+            self.server, self.background_eval, self.node.deployer, (config.name, config.backend), self._token_of
+        )
         self.intervention_panel = InterventionPanel(self.server, self.core)
         self.episode_panel = EpisodePanel(self.server, self.node.episodes)
         self.camera_panel = CameraPanel(self.server)
@@ -88,6 +96,11 @@ class ConsoleApp:
         client_id = browser_client_id(client)
         self.core.client_connected(client_id, "browser")
         self.control_panels[client_id] = ControlPanel(client, self.core, client_id, self.token is not None)
+
+    def _token_of(self, client_id: str) -> str:
+        """The operator token typed into that tab's Control panel ("" when none is needed)."""
+        panel = self.control_panels.get(client_id)
+        return panel.token.value if panel is not None else ""
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         client_id = browser_client_id(client)
@@ -138,6 +151,7 @@ class ConsoleApp:
         self.teleop_panel.refresh()
         self.episode_panel.refresh()
         self.stage_panel.refresh()
+        self.eval_panel.refresh()
         self.intervention_panel.refresh()
         for panel in list(self.control_panels.values()):
             panel.refresh()
@@ -165,6 +179,7 @@ class ConsoleApp:
 
     def close(self) -> None:
         self._stop.set()
+        self.background_eval.stop()
         self.tab_lease.stop()
         self.node.close()
         self.server.stop()

@@ -61,6 +61,14 @@ class OperatorClient:
                 raise TimeoutError(f"console {self.console!r} never had robots {', '.join(robots)} ready")
             time.sleep(0.1)
 
+    def close(self) -> None:
+        """Withdraw the liveliness token (the console releases whatever this client held) and
+        the teleop publishers; the bus itself stays open."""
+        for pub in self._teleop.values():
+            self.bus.undeclare(pub)
+        self._teleop.clear()
+        self.bus.undeclare(self.token)
+
     def teleop(self, device: str, robot: str, action: np.ndarray) -> None:
         pub = self._teleop.get(device)
         if pub is None:

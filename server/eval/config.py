@@ -63,6 +63,8 @@ class EvalConfig:
     backend: str = "sim"
     client: str = "eval"
     """This runner's operator-API client name (and the source of its events)."""
+    token: str = ""
+    """The console's operator token, when it needs one to deploy policies."""
     bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))
 
     def __post_init__(self) -> None:

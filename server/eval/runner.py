@@ -9,6 +9,7 @@ episode beside its own pause events; the review issue's metrics read them from t
 from __future__ import annotations
 
 import queue
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -43,6 +44,9 @@ class RolloutResult:
 
 
 class EvalRunner:
+    """One eval run on `bus` (its own session for the CLI, the console's for the Eval panel).
+    `results` grows as rollouts end; `cancel()` ends the current rollout as aborted."""
+
     def __init__(self, config: EvalConfig, bus: Bus, out: Console | None = None) -> None:
         self.config = config
         self.bus = bus
@@ -50,9 +54,21 @@ class EvalRunner:
         self.operator = OperatorClient(bus, config.client, config.console)
         self._env: queue.Queue[m.EnvState] = queue.Queue(maxsize=1000)
         self._events = bus.publisher(t.EVENTS, source=config.client)
-        bus.subscribe(t.ENV_STATE, self._on_env)
+        self._env_sub = bus.subscribe(t.ENV_STATE, self._on_env)
+        self._cancelled = threading.Event()
         self.task = ""
         self.pauses: list[PausePlan] = []
+        self.results: list[RolloutResult] = []
+        self.current: RolloutResult | None = None  # the rollout under way
+
+    def cancel(self) -> None:
+        self._cancelled.set()
+
+    def close(self) -> None:
+        """Undeclare what this runner put on the bus (a long-lived session outlives it)."""
+        self.bus.undeclare(self._env_sub)
+        self.bus.undeclare(self._events)
+        self.operator.close()
 
     def _on_env(self, env: m.EnvState, _key: str) -> None:
         try:
@@ -89,13 +105,14 @@ class EvalRunner:
 
     def run(self) -> list[RolloutResult]:
         self.prepare()
-        results: list[RolloutResult] = []
         with Progress(console=self.out, transient=True) as progress:
             bar = progress.add_task(f"eval {self.task}", total=self.config.rollouts)
             for i in range(self.config.rollouts):
-                results.append(self.rollout(i))
+                if self._cancelled.is_set():
+                    break
+                self.results.append(self.rollout(i))
                 progress.advance(bar)
-        return results
+        return self.results
 
     def _reset(self, seed: int) -> int:
         """Reset the scene; returns the backend's clock at its reply, so that env states from
@@ -125,16 +142,16 @@ class EvalRunner:
         reset_ns = self._reset(seed)
         self._drain()
         for robot, policy in zip(ROBOTS, (config.policy_a, config.policy_b), strict=True):
-            self._call("run_policy", robot=robot, source=policy)
+            self._call("run_policy", robot=robot, source=policy, token=config.token)
         notes = f"eval rollout {i + 1}/{config.rollouts}"
         episode = self._call("episode_start", stage="eval", seed=seed, notes=notes).status.episode
-        result = RolloutResult(i, seed, episode)
+        result = self.current = RolloutResult(i, seed, episode)
         tracker = CheckpointTracker(self.task)
         started = time.monotonic()
         done_at: float | None = None
         interrupted = True  # until the rollout loop ends by itself
         try:
-            while time.monotonic() - started < config.timeout_s:
+            while time.monotonic() - started < config.timeout_s and not self._cancelled.is_set():
                 env = self._next_env(ENV_WAIT_S)
                 if env.header.stamp_ns < reset_ns:
                     continue  # from before the reset
@@ -144,7 +161,7 @@ class EvalRunner:
                     done_at = time.monotonic()
                 if done_at is not None and time.monotonic() - done_at >= config.settle_s:
                     break
-            interrupted = False
+            interrupted = self._cancelled.is_set()
         finally:
             result.duration_s = time.monotonic() - started
             # An eval stopped by an error or Ctrl-C is no rollout of the policies: aborted.
@@ -154,6 +171,7 @@ class EvalRunner:
                 "episode_stop", outcome=result.outcome, notes=f"{notes}: {len(result.reached)}/{total} checkpoints"
             )
             self._stop_policies()
+            self.current = None
         self.out.print(
             f"rollout {i + 1}: seed {seed}, episode {episode}, "
             f"{len(result.reached)}/{total} checkpoints, {result.outcome}"
@@ -185,7 +203,10 @@ def run_eval(config: EvalConfig) -> None:
     bus = Bus(config.bus)
     try:
         runner = EvalRunner(config, bus)
-        results = runner.run()
+        try:
+            results = runner.run()
+        finally:
+            runner.close()
     except EvalError as error:
         raise SystemExit(f"sai-console eval: {error}") from None
     finally:

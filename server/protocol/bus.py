@@ -137,6 +137,15 @@ class Bus:
             except zenoh.ZError as error:  # a frozen peer can stall the close handshake
                 log.warning("zenoh session close: %s", error)
 
+    def undeclare(self, entity: Any) -> None:
+        """Undeclare one subscriber, queryable, token or publisher before the session closes
+        (a client that comes and goes on a long-lived session)."""
+        target = entity._publisher if isinstance(entity, TypedPublisher) else entity
+        with contextlib.suppress(ValueError):
+            self._declared.remove(target)
+        with contextlib.suppress(Exception):  # already gone with the session
+            target.undeclare()
+
     def publisher(self, topic: Topic[T], **parts: str) -> TypedPublisher[T]:
         pub = TypedPublisher(self.session, topic, topic.key(**parts))
         self._declared.append(pub._publisher)
