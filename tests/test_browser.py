@@ -399,6 +399,39 @@ def test_eval_rollouts_started_in_the_page_are_recorded_with_checkpoints_and_pau
     assert paused["detail"]["robot"] == "B" and paused["detail"]["planned_s"] == "0.500"
 
 
+def test_on_a_console_with_a_token_the_page_deploys_a_policy_with_the_token_typed_in_the_tab(
+    stack: Stack, browser, tmp_path: Path
+) -> None:
+    config = ConsoleConfig(
+        name="console-token",
+        token="sesame",
+        port=free_port(),
+        dataset=tmp_path / "dataset",
+        bus=BusConfig(connect=[stack.backend.endpoint]),
+    )
+    app = ConsoleApp(config)
+    app.start()
+    node = PolicyNode(SweepWaist(), "A", stack.robots.bus, name="sweep-token")
+    node.start()
+    page = open_page(browser, app.url)
+    try:
+        assert wait_until(lambda: "sweep-token" in app.stage_panel.node.options, 20.0)
+        choose(page, "Policy node", "sweep-token")
+        page.get_by_role("button", name="Run policy").click()
+        page.get_by_text("needs an operator token to deploy a policy").wait_for(timeout=30_000)
+        assert "A" not in app.core.policies
+        row = page.locator("div.mantine-Flex-root", has=page.get_by_text("Operator token", exact=True)).last
+        row.locator("input").first.fill("sesame")
+        row.locator("input").first.press("Enter")
+        assert wait_until(lambda: app.control_panels and next(iter(app.control_panels.values())).token.value, 10.0)
+        page.get_by_role("button", name="Run policy").click()
+        assert wait_until(lambda: "A" in app.core.policies, 20.0), "deployed with the tab's token"
+    finally:
+        page.close()
+        app.close()
+        node.close()
+
+
 def test_the_demo_command_starts_everything_and_shows_both_robots(browser, tmp_path) -> None:
     port, bus_port = free_port(), free_port()
     log_path = tmp_path / "demo.log"
