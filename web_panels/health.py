@@ -31,8 +31,10 @@ class HealthPanel:
                 lines.append(f"- Robot {robot}: **offline**")
                 continue
             mode = f"holding ({state.hold_reason})" if state.holding else "moving on commands"
-            holds = backend.robots[robot].watchdog_holds if backend and robot in backend.robots else 0
-            lines.append(f"- Robot {robot}: {mode}, watchdog holds {holds}")
+            health = backend.robots.get(robot) if backend else None
+            holds, slowed = (health.watchdog_holds, health.step_limited) if health else (0, 0)
+            # Ticks the backend slowed a command to its step limit: commands arriving bunched.
+            lines.append(f"- Robot {robot}: {mode}, watchdog holds {holds}, step-limited ticks {slowed}")
         if backend is not None:
             rejected = sum(sum(r.values()) for r in backend.rejected.values())
             lines.append(f"- Backend {backend.backend}: rtf {backend.real_time_factor:.2f}, rejected {rejected}")
