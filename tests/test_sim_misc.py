@@ -30,7 +30,12 @@ def test_without_a_gl_context_cameras_go_off_and_control_goes_on(tmp_path) -> No
 
 def test_status_line_shows_rates_holds_rejections_and_cameras() -> None:
     health = m.RobotHealth(
-        holding=True, hold_reason="watchdog", watchdog_holds=2, commands_accepted=10, last_command_age_ms=250.0
+        holding=True,
+        hold_reason="watchdog",
+        watchdog_holds=2,
+        commands_accepted=10,
+        last_command_age_ms=250.0,
+        step_limited=3,
     )
     status = m.BackendStatus(
         header=m.Header(stamp_ns=0, seq=0, robot="env"),
@@ -45,7 +50,7 @@ def test_status_line_shows_rates_holds_rejections_and_cameras() -> None:
         frames_dropped=1,
     )
     line = format_status(status)
-    for part in ("rtf 0.98", "A: hold(watchdog) cmds 10 holds 2", "rejected 4", "frames 7 dropped 1"):
+    for part in ("rtf 0.98", "A: hold(watchdog) cmds 10 holds 2 slowed 3", "rejected 4", "frames 7 dropped 1"):
         assert part in line, line
 
 

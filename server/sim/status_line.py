@@ -1,4 +1,4 @@
-"""A one-line text status of a backend: rates, rejected messages, watchdog holds."""
+"""A one-line text status of a backend: rates, rejected messages, watchdog holds, step-limited ticks."""
 
 from __future__ import annotations
 
@@ -14,7 +14,10 @@ def format_status(status: BackendStatus) -> str:
     robots = []
     for robot, health in sorted(status.robots.items()):
         mode = f"hold({health.hold_reason})" if health.holding else "active"
-        robots.append(f"{robot}: {mode} cmds {health.commands_accepted} holds {health.watchdog_holds}")
+        robots.append(
+            f"{robot}: {mode} cmds {health.commands_accepted} holds {health.watchdog_holds}"
+            f" slowed {health.step_limited}"
+        )
     rejected = sum(sum(reasons.values()) for reasons in status.rejected.values())
     return (
         f"{status.backend} {status.pacing} | t {status.sim_time_ns / 1e9:7.1f} s"
