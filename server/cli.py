@@ -52,31 +52,28 @@ def run_serve(config: ConsoleConfig) -> None:
 
 
 def run_demo(config: DemoConfig) -> None:
-    """The simulator in a child process and the console here; Ctrl-C stops both."""
+    """The simulator and (unless --no-policies) a scripted policy node per robot in child
+    processes, the console here; Ctrl-C stops them all."""
     import subprocess
 
     sim = config.sim_config()
-    args = [
-        sys.executable,
-        "-m",
-        "server.cli",
-        "sim",
-        "--task",
-        sim.task,
-        "--bus.listen",
-        *sim.bus.listen,
-        "--duration-s",
-        str(sim.duration_s),
-    ]
-    child = subprocess.Popen(args)
+    common = ["--duration-s", str(sim.duration_s)]
+    commands = [["sim", "--task", sim.task, "--bus.listen", *sim.bus.listen, *common]]
+    for name in config.policy_names():
+        robot = name.removeprefix("scripted-")
+        policy = ["policy", "--robot", robot, "--scripted", sim.task, "--name", name]
+        commands.append([*policy, "--bus.connect", config.endpoint, *common])
+    children = [subprocess.Popen([sys.executable, "-m", "server.cli", *command]) for command in commands]
     try:
         run_serve(config.console_config())
     finally:
-        child.terminate()
-        try:
-            child.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            child.kill()
+        for child in children:
+            child.terminate()
+        for child in children:
+            try:
+                child.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                child.kill()
 
 
 def run_train(config: TrainConfig) -> None:

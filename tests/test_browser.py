@@ -446,6 +446,13 @@ def test_the_demo_command_starts_everything_and_shows_both_robots(browser, tmp_p
             page.get_by_text("Task painting").wait_for(timeout=60_000)
             blue, orange = robot_pixels(settle(page, 5.0))
             assert blue > 300 and orange > 300, (blue, orange)
+            # Its scripted policy nodes are there to deploy: robot A's, from the Stage panel.
+            choose(page, "Policy node", "scripted-A")
+            page.get_by_role("button", name="Run policy").click()
+            page.get_by_text("Robot A: policy scripted-A").wait_for(timeout=30_000)
+            row = page.locator("div.mantine-Flex-root", has=page.get_by_text("Policy node", exact=True)).last
+            row.locator("input").first.click()
+            page.get_by_role("option", name="scripted-B", exact=True).wait_for(timeout=30_000)
         finally:
             page.close()
     finally:

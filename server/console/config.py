@@ -52,6 +52,12 @@ class DemoConfig:
     duration_s: float = 0.0
     dataset: Path = Path("data")
     """Where the console records the session log and episodes."""
+    policies: bool = True
+    """Also run the task's scripted policy on each robot (nodes scripted-A and scripted-B), to
+    deploy from the Stage and Eval panels; --no-policies for none."""
+
+    def policy_names(self) -> tuple[str, ...]:
+        return tuple(f"scripted-{robot}" for robot in ("A", "B")) if self.policies else ()
 
     def sim_config(self) -> SimConfig:
         sim = SimConfig(task=self.task, duration_s=self.duration_s)  # type: ignore[arg-type]
