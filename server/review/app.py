@@ -110,8 +110,13 @@ class ReviewApp:
     def _open_selected(self) -> None:
         for info in self.infos:
             if episode_title(info) == self.episode.value:
+                matching = self.listing.content
                 try:
+                    # One pass over the file before anything shows: seconds for a long episode.
+                    size_mb = info.path.stat().st_size / 1e6
+                    self.listing.content = f"Opening `{info.path.name}` ({size_mb:.0f} MB) ..."
                     self.open(info.path)
+                    self.listing.content = matching
                 except (DatasetError, ValueError, OSError) as error:  # a broken file: say so, keep running
                     log.warning("cannot open %s: %s", info.path, error)
                     self.listing.content = f"**Cannot open** `{info.path.name}`: {error}"
