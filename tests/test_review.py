@@ -287,8 +287,8 @@ def test_a_reviewer_marks_a_yield_opportunity_in_the_browser_and_the_metrics_cou
     with running_review(copy.parent.parent) as review, review_page(review.url) as page:
         type_time(page, "2.5")
         page.get_by_text("t = 2.50 s").wait_for(timeout=30_000)
-        page.get_by_text("Mark a yield opportunity", exact=True).click()  # open its folder
-        page.get_by_role("button", name="Mark at cursor").click()
+        page.get_by_role("button", name="Mark yield opportunity at cursor").click()
+        assert wait_until(lambda: len(review.labels._yields) == 1, 10.0), "the click reached the console"
         box = page.get_by_role("checkbox", name="Yield 1 (marked): A at 2.5 s correct", exact=True)
         box.click()
         assert wait_until(lambda: bool(review.labels._yields) and review.labels._yields[0][1].value, 10.0)

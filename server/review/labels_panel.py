@@ -37,10 +37,10 @@ class LabelsPanel:
             self.outcome = server.gui.add_dropdown("Outcome", options=[RECORDED, *ch.OUTCOMES], initial_value=RECORDED)
             self.notes = server.gui.add_text("Notes", initial_value="")
             self.labeller = server.gui.add_text("Labeller", initial_value="")
-            with server.gui.add_folder("Mark a yield opportunity", expand_by_default=False):
-                self.yielder = server.gui.add_dropdown("Expected to yield", options=ROBOT_IDS, initial_value="A")
-                self.delay_s = server.gui.add_number("Partner delayed (s)", initial_value=1.0, min=0.1, step=0.1)
-                self.mark = server.gui.add_button("Mark at cursor")
+            # A yield opportunity of the reviewer's own, at the cursor (the partner delayed by itself).
+            self.yielder = server.gui.add_dropdown("Expected to yield", options=ROBOT_IDS, initial_value="A")
+            self.delay_s = server.gui.add_number("Partner delayed (s)", initial_value=1.0, min=0.1, step=0.1)
+            self.mark = server.gui.add_button("Mark yield opportunity at cursor")
             self.save = server.gui.add_button("Save labels", color="green")
             self.message = server.gui.add_markdown("")
         self.save.on_click(lambda _event: self._save())
