@@ -4,6 +4,7 @@ check that reads every message back."""
 from __future__ import annotations
 
 import json
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -12,6 +13,10 @@ from mcap.reader import make_reader
 
 from . import channels as ch
 from .layout import DatasetLayout, episode_index
+
+# What reading a damaged MCAP file can raise: the mcap library lets struct.error through when a
+# cut lands inside a record's length or header.
+READ_ERRORS = (McapError, OSError, ValueError, struct.error, EOFError)
 
 
 class DatasetError(Exception):
@@ -53,7 +58,7 @@ def read_info(path: Path) -> EpisodeInfo:
             if summary is None:
                 raise DatasetError(f"{path}: no summary (not finished); run `sai-console data recover {path}`")
             records = {record.name: record.metadata for record in reader.iter_metadata()}
-    except (McapError, OSError, ValueError) as error:
+    except READ_ERRORS as error:
         raise DatasetError(f"{path}: unreadable MCAP file ({error}); try `sai-console data recover`") from None
     meta = records.get(ch.EPISODE_METADATA, {})
     end = records.get(ch.OUTCOME_METADATA, {})
@@ -127,7 +132,7 @@ def check_file(path: Path) -> list[str]:
                     except ValueError:
                         problems.append(f"{path}: message {message.sequence} on {channel.topic} is not JSON")
                         break
-    except (McapError, OSError, ValueError) as error:
+    except READ_ERRORS as error:
         problems.append(f"{path}: reading failed after {counted} messages: {error}")
     if counted != info.messages:
         problems.append(f"{path}: {counted} messages read, the summary says {info.messages}")

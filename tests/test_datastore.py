@@ -17,7 +17,7 @@ import pytest
 from mcap.reader import make_reader
 
 from datastore import channels as ch
-from datastore.catalog import check_file, read_info
+from datastore.catalog import DatasetError, check_file, read_info
 from datastore.layout import DatasetLayout
 from datastore.mcap_file import RecordingError
 from datastore.recorder import FLUSH_S, FRAME_QUEUE, EpisodeMeta, Recorder
@@ -202,6 +202,22 @@ def run_data(*args: str, tmp_path: Path) -> tuple[int, str]:
     log_path = str(tmp_path / f"data-{time.monotonic_ns()}.log")
     process = spawn_cli(["data", *args], log_path)
     return process.wait(timeout=60), read_log(log_path)
+
+
+def test_a_file_cut_anywhere_is_reported_as_a_problem_never_raised(tmp_path: Path) -> None:
+    """Cut at every byte: `read_info` says DatasetError and `check_file` lists a problem. (Cut
+    inside a record's length field, the mcap library raises struct.error: CI once hit it.)"""
+    recorder = Recorder(tmp_path / "set")
+    try:
+        episode = record_episode(recorder, states=20)
+    finally:
+        recorder.close()
+    data = episode.read_bytes()
+    for cut in range(len(data)):
+        episode.write_bytes(data[:cut])
+        assert check_file(episode), f"a file cut at byte {cut} of {len(data)} passed the check"
+        with pytest.raises(DatasetError):
+            read_info(episode)
 
 
 def test_data_ls_info_and_check_on_a_dataset(tmp_path: Path) -> None:
