@@ -305,6 +305,19 @@ def test_an_intervention_mixes_the_chosen_dims_and_hands_back_without_a_jump() -
     assert not back.human_dims.any() and back.action[0] == pytest.approx(0.04)
 
 
+def test_taking_control_with_a_correction_corrects_only_those_dims_from_the_first_tick() -> None:
+    core, _ = ready_core()
+    core.run_policy("bob", "A", "pi_a")
+    core.offer_policy_action("pi_a", "A", np.full(ACTION_DIM, 0.1))
+    core.tick()
+    with pytest.raises(ControlError) as refused:
+        core.take_control("alice", "A", "Alice", correction=[99])
+    assert refused.value.code == "invalid" and core.holder is None, "a bad correction takes nothing"
+    core.take_control("alice", "A", "Alice", correction=list(BASE))
+    first = core.tick_detailed()["A"]
+    assert first.human_dims.tolist() == [d in BASE for d in range(ACTION_DIM)], "never all dims, not even once"
+
+
 def test_a_partner_pause_holds_for_its_duration_and_is_reported() -> None:
     core, clock = ready_core()
     core.run_policy("bob", "B", "pi_b")

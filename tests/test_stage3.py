@@ -36,9 +36,9 @@ def test_an_intervention_on_the_base_only_is_executed_and_recorded_tick_for_tick
                 assert operator.call("run_policy", robot=robot, source=f"pi-{robot}").ok
             assert wait_until(lambda: operator.call("episode_start", stage="stage3").ok, 20.0, 0.2)
             time.sleep(1.0)
-            assert operator.call("take_control", robot="A", operator="Ada").ok
+            # Taking over with the correction at once: no tick corrects all dims in between.
+            assert operator.call("take_control", robot="A", operator="Ada", dims=BASE_DIMS).ok
             assert operator.call("select_source", source="bus:rig").ok
-            assert operator.call("set_correction", dims=BASE_DIMS).ok
             end = time.monotonic() + 1.5
             while time.monotonic() < end:  # the operator holds A's base still; the arms stay the policy's
                 state = robots.rx.latest_state("A")

@@ -164,11 +164,22 @@ class ConsoleCore:
 
     # ------------------------------------------------------------------ control lock
     def take_control(
-        self, client: str, robot: str, operator: str, token: str = "", force: bool = False, override: bool = False
+        self,
+        client: str,
+        robot: str,
+        operator: str,
+        token: str = "",
+        force: bool = False,
+        override: bool = False,
+        correction: list[int] | None = None,
     ) -> Holder:
+        """`correction`: the dims to correct from the first tick (default all), so that taking over
+        a policy rollout on the base only never drives the arms for a tick in between."""
         with self._lock:
             if not operator.strip():
                 raise ControlError("no_operator", "name yourself to take control")
+            if correction is not None:
+                self._check_dims(correction)
             self._check_request(client, robot, token, "take control")
             is_override = self.stage is not None and not self.stage.is_label(robot)
             if is_override and not override:
@@ -195,6 +206,10 @@ class ConsoleCore:
                 self.source = BROWSER  # each holder picks their own device; the browser is the default
             self.holder = Holder(client, operator.strip(), robot, self.clock(), is_override)
             self.correction = ALL_HUMAN_DIMS.copy()  # a new holder corrects everything until they choose
+            if correction is not None:
+                self.correction = np.zeros(ACTION_DIM, dtype=bool)
+                self.correction[correction] = True
+                self._emit("correction_selected", robot=robot, dims=",".join(map(str, sorted(set(correction)))))
             if robot in self.policies and robot in self.last_command:
                 # An intervention on a policy rollout: start from the command the robot runs now.
                 self.browser.reset_to(self.last_command[robot])
@@ -292,11 +307,15 @@ class ConsoleCore:
         """The dims the holder corrects; on a robot running a policy the others stay the policy's."""
         with self._lock:
             holder = self._require_holder(client)
-            if not dims or any(not 0 <= d < ACTION_DIM for d in dims):
-                raise ControlError("invalid", f"correction dims must be a non-empty subset of 0..{ACTION_DIM - 1}")
+            self._check_dims(dims)
             self.correction = np.zeros(ACTION_DIM, dtype=bool)
             self.correction[dims] = True
             self._emit("correction_selected", robot=holder.robot, dims=",".join(map(str, sorted(set(dims)))))
+
+    @staticmethod
+    def _check_dims(dims: list[int]) -> None:
+        if not dims or any(not 0 <= d < ACTION_DIM for d in dims):
+            raise ControlError("invalid", f"correction dims must be a non-empty subset of 0..{ACTION_DIM - 1}")
 
     # ------------------------------------------------------------------ partner pauses
     def pause(self, client: str, robot: str, duration_s: float | None = None) -> None:

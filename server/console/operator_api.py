@@ -93,7 +93,13 @@ class OperatorApi:
                 f"declare the liveliness token {OPERATOR_PREFIX}{request.client} before taking control",
             )
         self.core.take_control(
-            request.client, request.robot, request.operator, request.token, request.force, request.override
+            request.client,
+            request.robot,
+            request.operator,
+            request.token,
+            request.force,
+            request.override,
+            correction=request.dims or None,
         )
 
     def _wrap(self, handler: Callable[[m.OperatorRequest], object]) -> Callable[[m.OperatorRequest], m.OperatorReply]:
