@@ -24,31 +24,32 @@ from server.router import RouterConfig, run_router
 from server.sim.config import ExportSceneConfig, SimConfig
 
 
+def _run_until_stopped(run: Callable[[], None], stop: Callable[[], None], close: Callable[[], None]) -> None:
+    """Run a long-lived app: SIGTERM asks it to stop (it cleans up as `run` returns), Ctrl-C closes it."""
+    signal.signal(signal.SIGTERM, lambda *_: stop())
+    try:
+        run()
+    except KeyboardInterrupt:
+        close()
+
+
 def run_sim(config: SimConfig) -> None:
     from server.sim.backend import SimBackend
 
     backend = SimBackend(config)
-    signal.signal(signal.SIGTERM, lambda *_: backend.stop())
     endpoints = ", ".join(config.bus.listen + config.bus.connect) or "(zenoh config file)"
     print(
         f"sim: task {backend.world.spec.task}, robots {', '.join(backend.robots)}, {backend.pacing}, bus {endpoints}",
         flush=True,
     )
-    try:
-        backend.run()
-    except KeyboardInterrupt:
-        backend.close()
+    _run_until_stopped(backend.run, stop=backend.stop, close=backend.close)
 
 
 def run_serve(config: ConsoleConfig) -> None:
     from server.console.app import ConsoleApp
 
     app = ConsoleApp(config)
-    signal.signal(signal.SIGTERM, lambda *_: app.stop())
-    try:
-        app.run()
-    except KeyboardInterrupt:
-        app.close()
+    _run_until_stopped(app.run, stop=app.stop, close=app.close)
 
 
 def run_demo(config: DemoConfig) -> None:
@@ -114,11 +115,7 @@ def run_review(config: ReviewConfig) -> None:
     from server.review.app import ReviewApp
 
     app = ReviewApp(config)
-    signal.signal(signal.SIGTERM, lambda *_: app.close())
-    try:
-        app.run()
-    except KeyboardInterrupt:
-        app.close()
+    _run_until_stopped(app.run, stop=app.close, close=app.close)
 
 
 def run_export_scene(config: ExportSceneConfig) -> None:

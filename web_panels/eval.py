@@ -14,7 +14,7 @@ from server.eval.runner import EvalError
 from server.intervention.deploy import PolicyDeployer
 
 from .estop import browser_client_id
-from .stage import NO_NODE
+from .stage import NO_NODE, offer_nodes
 
 EVAL_CLIENT = "eval-panel"  # the runner's operator-API client name, the source of its events
 
@@ -74,10 +74,9 @@ class EvalPanel:
         self.refresh()
 
     def refresh(self) -> None:
-        nodes = self.deployer.nodes() or [NO_NODE]
+        nodes = self.deployer.nodes()
         for dropdown in (self.policy_a, self.policy_b):
-            if tuple(nodes) != tuple(dropdown.options):
-                dropdown.options = nodes
+            offer_nodes(dropdown, nodes)
         text = self.background.progress().summary()
         if self.progress.content != text:
             self.progress.content = text

@@ -20,6 +20,14 @@ from .estop import browser_client_id
 NO_NODE: str = "(no policy node on the bus)"
 
 
+def offer_nodes(dropdown: viser.GuiDropdownHandle[str], nodes: list[str]) -> None:
+    """The policy nodes on the bus as the dropdown's options (a placeholder when there are none),
+    sent to the page only when they changed (the panels refresh several times a second)."""
+    options = nodes or [NO_NODE]
+    if tuple(options) != tuple(dropdown.options):
+        dropdown.options = options
+
+
 class StagePanel:
     def __init__(
         self,
@@ -94,9 +102,7 @@ class StagePanel:
 
     def refresh(self) -> None:
         stage = self.core.stage
-        nodes = self.deployer.nodes() or [NO_NODE]
-        if tuple(nodes) != tuple(self.node.options):
-            self.node.options = nodes
+        offer_nodes(self.node, self.deployer.nodes())
         lines = [f"**{stage.describe()}**" if stage else "No stage chosen: free driving, no episodes."]
         deployments = self.core.deployments
         for robot in self.core.robots:
