@@ -39,7 +39,9 @@ MODEL_ATTACHMENT = "robot_model.xml"  # the backend's MJCF; its assets as "asset
 SCENE_ATTACHMENT = "scene_description.json"  # the rest of its DescriptionReply: task, robots' 17-dim mapping
 
 STAGES = tuple(STAGE_RULES)
-OUTCOMES = ("success", "failure", "aborted", "interrupted")
+STOP_OUTCOMES = ("success", "failure", "aborted")  # what an operator ends an episode with
+RECOVERED_OUTCOME = "interrupted"  # recovery's alone: the console died while the episode recorded
+OUTCOMES = (*STOP_OUTCOMES, RECOVERED_OUTCOME)
 
 
 @dataclass(frozen=True)

@@ -90,7 +90,7 @@ def recover_file(source: Path, target: Path) -> RecoverReport:
             writer.add_metadata(
                 ch.OUTCOME_METADATA,
                 {
-                    "outcome": "interrupted",
+                    "outcome": ch.RECOVERED_OUTCOME,
                     "notes": "recovered after the recording stopped without closing the file",
                     "recovered": "true",
                     "last_log_ns": str(last_log_ns),

@@ -91,12 +91,18 @@ def start_on_free_port(
     raise AssertionError("unreachable")
 
 
-def spawn_cli(argv: list[str], log_path: str, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+# Runs `sai-console` with Python's cyclic garbage collector off: whatever must happen in time
+# (a query's reply reaching its caller) must not wait for a collection.
+GC_DISABLED = "import gc, sys; gc.disable(); from server.cli import main; main(sys.argv[1:])"
+
+
+def spawn_cli(
+    argv: list[str], log_path: str, env: dict[str, str] | None = None, gc_disabled: bool = False
+) -> subprocess.Popen[bytes]:
     """`sai-console ARGV` as a child process, stdout and stderr into log_path."""
+    entry = ["-c", GC_DISABLED] if gc_disabled else ["-m", "server.cli"]
     with open(log_path, "wb") as log:
-        return subprocess.Popen(
-            [sys.executable, "-m", "server.cli", *argv], stdout=log, stderr=subprocess.STDOUT, env=env
-        )
+        return subprocess.Popen([sys.executable, *entry, *argv], stdout=log, stderr=subprocess.STDOUT, env=env)
 
 
 def recorded_events(episode: str | os.PathLike[str]) -> list[dict]:
@@ -354,6 +360,7 @@ def console_process(
     tmp_path: str = "/tmp",
     host: str = "127.0.0.1",
     dataset: str | None = None,
+    gc_disabled: bool = False,
 ) -> Iterator[ConsoleProcess]:
     """`sai-console serve` connected to `backend`, web UI on a free port, recording to `dataset`
     (a fresh directory under tmp_path by default); waits for its URL line."""
@@ -365,7 +372,7 @@ def console_process(
         log_path = os.path.join(tmp_path, f"console-{port}.log")
         argv = ["serve", "--bus.connect", backend.endpoint, "--port", str(port), "--host", host]
         argv += ["--backend", backend.name, "--dataset", str(chosen["dataset"]), *args]
-        return spawn_cli(argv, log_path), log_path
+        return spawn_cli(argv, log_path, gc_disabled=gc_disabled), log_path
 
     process, log_path = start_on_free_port(start, "console: open")
     port = chosen["port"]

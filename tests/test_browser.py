@@ -224,36 +224,76 @@ def project(app: ConsoleApp, point: np.ndarray) -> tuple[float, float]:
     return VIEWPORT["width"] / 2 + focal * p[0] / p[2], VIEWPORT["height"] / 2 + focal * p[1] / p[2]
 
 
+def left_arm_joints(stack: Stack) -> np.ndarray:
+    return np.array(stack.robots.rx.latest_state("A").position)[list(LEFT_ARM)]  # type: ignore[union-attr]
+
+
+def drag_left_gizmo_up(page, stack: Stack) -> np.ndarray:
+    """Grab robot A's left-hand gizmo by its z arrow and pull it upwards on screen, as a person
+    does; returns where the hand was. The caller holds robot A in this page."""
+    gizmos = stack.app.gizmos
+    assert gizmos is not None
+    assert wait_until(lambda: gizmos.handles["left"].visible, 10.0, 0.1)
+    time.sleep(2.0)  # the gizmo is drawn and the camera state has reached the server
+    hand = np.array(gizmos.handles["left"].position)
+    x0, y0 = project(stack.app, hand + np.array([0.0, 0.0, 0.18]))
+    page.mouse.move(x0, y0)
+    page.mouse.down()
+    for step in range(1, 16):
+        page.mouse.move(x0, y0 - 6 * step)
+        time.sleep(0.05)
+    page.mouse.up()
+    return hand
+
+
 def test_dragging_a_hand_gizmo_moves_the_simulated_arm(stack: Stack, browser) -> None:
     page = open_page(browser, stack.url)
     try:
         take_control_in(page, stack, "Ada")
-        gizmos = stack.app.gizmos
-        assert gizmos is not None
-        assert wait_until(lambda: gizmos.handles["left"].visible, 10.0, 0.1)
-        time.sleep(2.0)  # the gizmo is drawn and the camera state has reached the server
-        hand = np.array(gizmos.handles["left"].position)
-        start_joints = np.array(stack.robots.rx.latest_state("A").position)[list(LEFT_ARM)]  # type: ignore[union-attr]
-        # Grab the gizmo's z arrow a little above the hand and pull it upwards on screen.
-        x0, y0 = project(stack.app, hand + np.array([0.0, 0.0, 0.18]))
-        page.mouse.move(x0, y0)
-        page.mouse.down()
-        for step in range(1, 16):
-            page.mouse.move(x0, y0 - 6 * step)
-            time.sleep(0.05)
-        page.mouse.up()
+        start_joints = left_arm_joints(stack)
+        hand = drag_left_gizmo_up(page, stack)
 
         def arm_moved() -> bool:
-            joints = np.array(stack.robots.rx.latest_state("A").position)[list(LEFT_ARM)]  # type: ignore[union-attr]
-            return float(np.abs(joints - start_joints).max()) > 0.05
+            return float(np.abs(left_arm_joints(stack) - start_joints).max()) > 0.05
 
         assert wait_until(arm_moved, 20.0, 0.1), "the simulated left arm did not follow the gizmo"
+        gizmos = stack.app.gizmos
+        assert gizmos is not None
         site = stack.app.scene.site_pose(gizmos.chains[("A", "left")].site)[0]  # type: ignore[union-attr]
         assert site[2] > hand[2] + 0.02, "the hand went up, as the gizmo was pulled"
     finally:
         stack.operator.call(
             "release",
         )
+        page.close()
+
+
+def test_resetting_the_estop_in_the_page_restarts_nothing_the_tab_had_asked_for(stack: Stack, browser) -> None:
+    page = open_page(browser, stack.url)
+    try:
+        take_control_in(page, stack, "Edsger")
+        start_joints = left_arm_joints(stack)
+        drag_left_gizmo_up(page, stack)  # an arm target, still active when the stop comes
+        assert wait_until(lambda: float(np.abs(left_arm_joints(stack) - start_joints).max()) > 0.02, 20.0, 0.05)
+        page.get_by_role("button", name="Forward").click()  # a base nudge, active for 0.3 s
+        page.get_by_role("button", name="E-STOP (both robots)").click()
+        assert wait_until(lambda: stack.operator.call("status").status.estop, 10.0, 0.02)
+        assert wait_until(lambda: all(stack.robots.rx.latest_state(r).holding for r in "AB"), 2.0, 0.02)  # type: ignore[union-attr]
+        page.get_by_role("button", name="Reset e-stop").click()
+        assert wait_until(lambda: not stack.operator.call("status").status.estop, 10.0, 0.02)
+        reset_s = time.monotonic()
+        held_joints = left_arm_joints(stack)
+        base = np.array(stack.robots.rx.latest_state("A").position)[:2]  # type: ignore[union-attr]
+        time.sleep(1.0)
+        after = [state for at, state in list(stack.robots.rx.states["A"]) if at > reset_s]
+        assert len(after) > 30 and all(s.holding for s in after), "robot A moved again after the reset"
+        assert np.abs(left_arm_joints(stack) - held_joints).max() < 0.01
+        assert np.abs(np.array(after[-1].position)[:2] - base).max() < 2e-3
+        status = stack.operator.call("status").status
+        assert status.held_robot == "", "the tab must take control again to move"
+        page.get_by_text("Nobody holds control").wait_for(timeout=30_000)
+    finally:
+        stack.operator.call("reset_estop")
         page.close()
 
 

@@ -109,7 +109,7 @@ def test_a_client_may_take_control_right_after_declaring_its_token_and_not_witho
         reply = eager.call("take_control", robot="A", operator="Eve")
         assert reply.ok, reply.error
         assert eager.call("release").ok
-        eager.token.undeclare()
+        eager.close()
     request = m.OperatorRequest(
         header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID), client="tokenless", robot="A", operator="X"
     )
@@ -171,7 +171,15 @@ def test_estop_holds_both_and_stays_latched(rig: Rig) -> None:
     assert rig.robots.rx.latest_state("A").holding, "latched"  # type: ignore[union-attr]
     assert np.abs(measured(rig, "A")[:2] - a0[:2]).max() < 2e-3
     assert rig.alice.call("status").status.estop
-    assert rig.alice.call("reset_estop").ok
+    refused = rig.alice.call("take_control", robot="A", operator="Alice")
+    assert not refused.ok and refused.error.startswith("estopped:")
+    reset = rig.alice.call("reset_estop", operator="Alice")
+    assert reset.ok and reset.status.held_robot == "", "the stop ended Alice's control"
+    drive(rig.alice, "A", forward_action(rig, "A", 0.2), 1.0)  # still pushing after the reset
+    assert rig.robots.rx.latest_state("A").holding, "a reset alone restarts nothing"  # type: ignore[union-attr]
+    assert np.abs(measured(rig, "A")[:2] - a0[:2]).max() < 2e-3
+    assert rig.alice.call("take_control", robot="A", operator="Alice").ok  # a fresh, deliberate take
+    assert rig.alice.call("select_source", source="bus:rig").ok
     drive(rig.alice, "A", forward_action(rig, "A", 0.2), 0.5)
     assert not rig.robots.rx.latest_state("A").holding  # type: ignore[union-attr]
 

@@ -132,18 +132,43 @@ def test_commands_beyond_limits_are_clamped_and_counted() -> None:
     np.testing.assert_allclose(CommandLimiter().apply(nan, command)[4], command[4])
 
 
-def test_estop_holds_both_and_latches_until_reset() -> None:
-    core, _ = ready_core()
+def test_estop_holds_both_latches_and_a_reset_alone_restarts_nothing() -> None:
+    core, clock = ready_core()
     core.take_control("alice", "A", "Alice")
+    core.select_source("alice", "bus:rig")
+    moving = np.full(ACTION_DIM, 0.1)
+    moving[0] = 0.05
+    core.offer_device_command("rig", "A", moving)
     core.tick()
     core.estop_all("bob")
+    assert core.holder is None, "the holder loses control at the stop"
     out = core.tick()
     assert set(out) == {"A"} and out["A"][0] == 0.0  # B had no command yet: nothing to stop
+    with pytest.raises(ControlError) as refused:
+        core.take_control("alice", "A", "Alice")
+    assert refused.value.code == "estopped"
+    core.reset_estop("alice", operator="Alice")
     for _ in range(5):
-        assert core.tick() == {}
-    core.reset_estop("alice")
-    assert "A" in core.tick()
-    assert [e.kind for e in core.drain_events()][-2:] == ["estop", "estop_reset"]
+        clock.now += 0.02
+        core.offer_device_command("rig", "A", moving)  # the device never stopped publishing
+        assert core.tick() == {}, "a reset by itself restarts no motion"
+    kinds = [(e.kind, e.detail.get("reason", e.detail.get("operator", ""))) for e in core.drain_events()]
+    assert kinds[-3:] == [("estop", "operator"), ("control_released", "estop"), ("estop_reset", "Alice")]
+    core.take_control("alice", "A", "Alice")  # a fresh, deliberate take starts on the browser, still
+    assert core.tick()["A"][0] == 0.0
+
+
+def test_resetting_the_estop_needs_the_token_where_one_is_required() -> None:
+    core, _ = ready_core(token="s3cret")
+    core.estop_all("bob")
+    with pytest.raises(ControlError) as refused:
+        core.reset_estop("alice")
+    assert refused.value.code == "bad_token" and core.estop
+    with pytest.raises(ControlError) as refused:
+        core.reset_estop("stranger", token="s3cret")
+    assert refused.value.code == "unknown_client" and core.estop
+    core.reset_estop("alice", token="s3cret")
+    assert not core.estop
 
 
 def test_token_required_off_loopback() -> None:
@@ -258,9 +283,18 @@ def test_policies_yield_to_people_and_to_the_estop() -> None:
     core.estop_all("bob")
     stop = core.tick()
     assert stop["B"][list(BASE)].tolist() == [0.0, 0.0, 0.0]  # (and A's last command is stopped too)
-    assert core.tick() == {}, "latched: nothing runs until reset"
+    assert core.tick() == {}, "latched: nothing runs"
+    assert core.policies == {} and [e.detail["reason"] for e in core.drain_events() if e.kind == "policy_stopped"] == [
+        "estop"
+    ]
+    with pytest.raises(ControlError) as refused:
+        core.run_policy("bob", "B", "pi_b")
+    assert refused.value.code == "estopped"
     core.reset_estop("bob")
-    assert "B" in core.tick(), "the deployment resumes from the measured pose after a reset"
+    core.offer_policy_action("pi_b", "B", np.full(ACTION_DIM, 0.1))
+    assert core.tick() == {}, "a reset does not redeploy the policy"
+    core.run_policy("bob", "B", "pi_b")
+    assert "B" in core.tick(), "deployed again, from the measured pose"
     with pytest.raises(ControlError) as refused:
         core.stop_policy("bob", "A")
     assert refused.value.code == "no_policy"

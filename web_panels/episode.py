@@ -12,8 +12,6 @@ from server.console.episodes import EpisodeControl
 
 from .estop import browser_client_id
 
-END_OUTCOMES = tuple(o for o in ch.OUTCOMES if o != "interrupted")  # "interrupted" is for crashes
-
 
 class EpisodePanel:
     def __init__(self, server: viser.ViserServer, episodes: EpisodeControl) -> None:
@@ -21,7 +19,7 @@ class EpisodePanel:
         gui = server.gui
         with gui.add_folder("Episode", order=1.5):
             self.start = gui.add_button("Start episode", color="green")
-            self.outcome = gui.add_dropdown("Outcome", options=END_OUTCOMES, initial_value=END_OUTCOMES[0])
+            self.outcome = gui.add_dropdown("Outcome", options=ch.STOP_OUTCOMES, initial_value=ch.STOP_OUTCOMES[0])
             self.notes = gui.add_text("Notes", initial_value="")
             self.stop = gui.add_button("Stop episode")
             self.state = gui.add_markdown("No episode is recording.")

@@ -67,7 +67,7 @@ class ConsoleApp:
         self.server = viser.ViserServer(host=config.host, port=config.port, verbose=False)
         self.server.gui.configure_theme(control_width="large")
         self.status_md = self.server.gui.add_markdown("Waiting for the robot backend's scene description ...")
-        self.estop_panel = EStopPanel(self.server, self.core)
+        self.estop_panel = EStopPanel(self.server, self.core, self._credentials_of)
         self.teleop_panel = TeleopPanel(self.server, self.core)
         self.stage_panel = StagePanel(
             self.server, self.core, self.node.episodes, self.node.deployer, config.variation, self._token_of
@@ -101,6 +101,11 @@ class ConsoleApp:
         """The operator token typed into that tab's Control panel ("" when none is needed)."""
         panel = self.control_panels.get(client_id)
         return panel.token.value if panel is not None else ""
+
+    def _credentials_of(self, client_id: str) -> tuple[str, str]:
+        """The operator token and name typed into that tab's Control panel."""
+        panel = self.control_panels.get(client_id)
+        return (panel.token.value, panel.operator.value) if panel is not None else ("", "")
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         client_id = browser_client_id(client)

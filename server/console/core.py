@@ -7,8 +7,10 @@ states and inputs in, calls tick() at the control rate and publishes what it ret
 Rules: at most one holder at a time, of one robot; taking it from someone needs force=True;
 once a collection stage is chosen, taking a robot the stage does not teleoperate needs
 override=True and is a safety override (recorded, never a training label); a holder's control
-ends when its client goes; commands pass CommandLimiter; e-stop stops both robots and latches
-until reset_estop(). A robot nobody holds gets no commands (it holds).
+ends when its client goes; commands pass CommandLimiter; e-stop stops both robots, ends every
+holder's control and policy deployment, and latches until reset_estop(); a reset by itself
+restarts nothing (IEC 60204-1): motion needs a fresh take_control or run_policy. A robot nobody
+holds gets no commands (it holds).
 """
 
 from __future__ import annotations
@@ -181,6 +183,7 @@ class ConsoleCore:
             if correction is not None:
                 self._check_dims(correction)
             self._check_request(client, robot, token, "take control")
+            self._check_no_estop("take control")
             is_override = self.stage is not None and not self.stage.is_label(robot)
             if is_override and not override:
                 assert self.stage is not None
@@ -265,14 +268,24 @@ class ConsoleCore:
         robot on the bus whose state the console has."""
         if client not in self.clients:
             raise ControlError("unknown_client", f"client {client!r} is not connected")
-        if robot not in self.robots:
-            raise ControlError("unknown_robot", f"no robot {robot!r}; robots: {', '.join(self.robots)}")
-        if self.token is not None and not secrets.compare_digest(token.encode(), self.token.encode()):
-            raise ControlError("bad_token", f"this console needs an operator token to {what}")
+        self._check_robot(robot)
+        self._check_token(token, what)
         if robot not in self.online:
             raise ControlError("robot_offline", f"robot {robot} is not on the bus")
         if robot not in self.measured:
             raise ControlError("robot_offline", f"no state received from robot {robot} yet")
+
+    def _check_robot(self, robot: str) -> None:
+        if robot not in self.robots:
+            raise ControlError("unknown_robot", f"no robot {robot!r}; robots: {', '.join(self.robots)}")
+
+    def _check_token(self, token: str, what: str) -> None:
+        if self.token is not None and not secrets.compare_digest(token.encode(), self.token.encode()):
+            raise ControlError("bad_token", f"this console needs an operator token to {what}")
+
+    def _check_no_estop(self, what: str) -> None:
+        if self.estop:
+            raise ControlError("estopped", f"the emergency stop is engaged; reset it before you {what}")
 
     def _start_from_measured(self, robot: str, browser: bool = True) -> None:
         """Commands resume from the robot's measured pose with the base still: no jump."""
@@ -323,8 +336,7 @@ class ConsoleCore:
         with self._lock:
             if client not in self.clients:
                 raise ControlError("unknown_client", f"client {client!r} is not connected")
-            if robot not in self.robots:
-                raise ControlError("unknown_robot", f"no robot {robot!r}")
+            self._check_robot(robot)
             if duration_s is not None and not (np.isfinite(duration_s) and 0 < duration_s <= MAX_PAUSE_S):
                 raise ControlError("invalid", f"pause duration must be in (0, {MAX_PAUSE_S:g}] s")
             now = self.clock()
@@ -339,6 +351,7 @@ class ConsoleCore:
 
     def resume(self, client: str, robot: str) -> None:
         with self._lock:
+            self._check_robot(robot)
             if robot not in self.paused:
                 raise ControlError("not_paused", f"robot {robot} is not paused")
             self._end_pause(robot, self.clock())
@@ -384,6 +397,7 @@ class ConsoleCore:
             if not policy.strip():
                 raise ControlError("unknown_source", "name the policy node to run")
             self._check_request(client, robot, token, "deploy a policy")
+            self._check_no_estop("deploy a policy")
             if self.holder is not None and self.holder.robot == robot:
                 raise ControlError("held", f"robot {robot} is held by {self.holder.operator}")
 
@@ -401,6 +415,7 @@ class ConsoleCore:
 
     def stop_policy(self, client: str, robot: str) -> None:
         with self._lock:
+            self._check_robot(robot)
             if robot not in self.policies:
                 raise ControlError("no_policy", f"no policy runs on robot {robot}")
             self._end_policy(robot, "stopped")
@@ -422,25 +437,35 @@ class ConsoleCore:
 
     # ------------------------------------------------------------------ e-stop
     def estop_all(self, client: str, reason: str = "operator") -> None:
+        """Stop both robots now and latch. Whoever held control loses it and every deployed policy
+        is stopped, so that nothing is left that could move a robot once the stop is reset."""
         with self._lock:
             already = self.estop
             self.estop = True
-            for robot in self.robots:
-                self._stop_robot(robot)
             if not already:
                 self._emit("estop", client=client, reason=reason)
+            holder = self.holder
+            if holder is not None:
+                self.holder = None
+                self._emit("control_released", robot=holder.robot, operator=holder.operator, reason="estop")
+            for robot in list(self.policies):
+                self._end_policy(robot, "estop")
+            for device in self.devices.values():
+                device.forget()  # input from before the stop never counts after it
+            for robot in self.robots:
+                self._stop_robot(robot)
 
-    def reset_estop(self, client: str) -> None:
+    def reset_estop(self, client: str, token: str = "", operator: str = "") -> None:
+        """Unlatch the e-stop. The robots keep holding: nobody holds control and no policy is
+        deployed after a stop, so motion resumes only when someone takes control or deploys."""
         with self._lock:
+            if client not in self.clients:
+                raise ControlError("unknown_client", f"client {client!r} is not connected")
+            self._check_token(token, "reset the emergency stop")
             if not self.estop:
                 return
             self.estop = False
-            if self.holder is not None and self.holder.robot in self.measured:
-                self._start_from_measured(self.holder.robot)
-            for robot in self.policies:
-                if robot in self.measured:
-                    self._start_from_measured(robot, browser=False)
-            self._emit("estop_reset", client=client)
+            self._emit("estop_reset", client=client, operator=operator.strip())
 
     # ------------------------------------------------------------------ sources
     def select_source(self, client: str, source: str) -> None:

@@ -94,8 +94,8 @@ class EpisodeControl:
 
     def stop(self, outcome: str, notes: str = "") -> EpisodeResult:
         recorder = self._recorder()
-        if outcome not in ch.OUTCOMES:
-            raise ControlError("invalid", f"unknown outcome {outcome!r}; choose one of {', '.join(ch.OUTCOMES)}")
+        if outcome not in ch.STOP_OUTCOMES:
+            raise ControlError("invalid", f"outcome {outcome!r}; choose one of {', '.join(ch.STOP_OUTCOMES)}")
         with self._lock:
             try:
                 result = recorder.stop_episode(outcome, notes)

@@ -48,7 +48,7 @@ class OperatorApi:
             "take_control": self._take_control,
             "release": lambda r: self.core.release(r.client),
             "estop": lambda r: self.core.estop_all(r.client),
-            "reset_estop": lambda r: self.core.reset_estop(r.client),
+            "reset_estop": lambda r: self.core.reset_estop(r.client, r.token, r.operator),
             "select_source": lambda r: self.core.select_source(r.client, r.source),
             "set_stage": lambda r: self.episodes.set_stage(r.client, r.stage),
             "episode_start": lambda r: self.episodes.start(r.stage, r.seed, r.notes, r.client),

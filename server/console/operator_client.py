@@ -16,11 +16,13 @@ START_TIMEOUT_S = 60.0
 
 
 class OperatorClient:
-    def __init__(self, bus: Bus, client: str, console: str = "console") -> None:
+    def __init__(self, bus: Bus, client: str, console: str = "console", declare_alive: bool = True) -> None:
+        """`declare_alive=False`: no liveliness token, for a client that only reads status (the
+        console refuses it control: no_liveliness)."""
         self.bus = bus
         self.client = client
         self.console = console
-        self.token = bus.declare_alive(t.Role.OPERATOR, client)
+        self.token = bus.declare_alive(t.Role.OPERATOR, client) if declare_alive else None
         self._teleop: dict[str, TypedPublisher[m.TeleopCommand]] = {}
 
     def call(
@@ -67,7 +69,8 @@ class OperatorClient:
         for pub in self._teleop.values():
             self.bus.undeclare(pub)
         self._teleop.clear()
-        self.bus.undeclare(self.token)
+        if self.token is not None:
+            self.bus.undeclare(self.token)
 
     def teleop(self, device: str, robot: str, action: np.ndarray) -> None:
         pub = self._teleop.get(device)

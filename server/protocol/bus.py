@@ -192,24 +192,36 @@ class Bus:
         key_expr = query.key(**parts)
 
         def handle(zquery: zenoh.Query) -> None:
-            payload = zquery.payload.to_bytes() if zquery.payload is not None else b""
+            # A Zenoh query is finished (its final reply sent to the caller) only when the query
+            # object is dropped. Left to Python, a traceback or any reference cycle that reaches
+            # this frame keeps it alive until the cyclic GC runs, seconds later, and the caller
+            # times out although its reply was sent. Drop it explicitly, whatever happened.
             try:
-                request = decoder.decode(payload)
-            except Rejected as rejection:
-                self.stats.record(key_expr, rejection)
-                zquery.reply_err(str(rejection).encode())
-                return
-            try:
-                reply = handler(request)
-            except Exception as error:
-                log.exception("query handler for %s failed", key_expr)
-                zquery.reply_err(f"handler_error: {error}".encode())
-                return
-            zquery.reply(key_expr, encode(reply))
+                self._answer(zquery, key_expr, decoder, handler)
+            finally:
+                zquery.drop()
 
         queryable = self.session.declare_queryable(key_expr, handle)
         self._declared.append(queryable)
         return queryable
+
+    def _answer(
+        self, zquery: zenoh.Query, key_expr: str, decoder: Decoder[T], handler: Callable[[T], msgspec.Struct]
+    ) -> None:
+        payload = zquery.payload.to_bytes() if zquery.payload is not None else b""
+        try:
+            request = decoder.decode(payload)
+        except Rejected as rejection:
+            self.stats.record(key_expr, rejection)
+            zquery.reply_err(str(rejection).encode())
+            return
+        try:
+            reply = handler(request)
+        except Exception as error:
+            log.exception("query handler for %s failed", key_expr)
+            zquery.reply_err(f"handler_error: {error}".encode())
+            return
+        zquery.reply(key_expr, encode(reply))
 
     def request(self, query: Query[T], request: T, reply_type: type[R], timeout_s: float = 2.0, **parts: str) -> R:
         """Send one query and return its single reply; raises BusError on no/err reply."""

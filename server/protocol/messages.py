@@ -405,10 +405,10 @@ class OperatorRequest(_Base):
     duration_s: float = 0.0  # pause: how long; 0 holds until resume
 
     def __post_init__(self) -> None:
+        # `robot` is checked by the console, which answers an unknown one with its refusal code
+        # (unknown_robot) rather than a decode error.
         if not 0 < len(self.client) <= 128:
             raise ValueError("invalid: client must be 1..128 characters")
-        if self.robot and self.robot not in ROBOT_IDS:
-            raise ValueError(f"invalid: unknown robot id {self.robot!r}")
 
 
 class OperatorReply(_Base):

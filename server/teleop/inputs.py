@@ -31,6 +31,11 @@ class BusDeviceInput:
         self.action = np.asarray(action, dtype=float)
         self.received_s = now_s
 
+    def forget(self) -> None:
+        """Drop the latest command (an e-stop: nothing sent before it may count after it)."""
+        self.action = None
+        self.received_s = -1e9
+
     def fresh(self, now_s: float) -> bool:
         return self.action is not None and now_s - self.received_s <= self.timeout_s
 
