@@ -16,6 +16,7 @@ import pytest
 
 from server.protocol import messages as m
 from server.protocol import topics as t
+from server.protocol.bus import SHORT_LEASE_MS
 from tests.support import (
     BackendProcess,
     ConsoleProcess,
@@ -234,6 +235,29 @@ def test_killing_the_client_that_holds_control_stops_the_robot(rig: Rig, tmp_pat
         print(f"killed client: base stopped after {stopped * 1e3:.0f} ms, holding after {holding * 1e3:.0f} ms")
         assert stopped < 0.1 and holding < 0.35
         assert rig.alice.call("status").status.holder_client == ""
+    finally:
+        stop_process(proc)
+
+
+def test_a_frozen_client_that_holds_control_loses_it_within_its_short_lease(rig: Rig) -> None:
+    """The client (the project's own OperatorClient on a default BusConfig) freezes: its socket
+    stays open, so only its link lease tells. 600 ms, not Zenoh's default 10 s."""
+    action = forward_action(rig, "A", -0.15)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KILLABLE_CLIENT, rig.backend.endpoint, ",".join(map(str, action))],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == b"driving"
+        assert rig.alice.call("status").status.holder_operator == "Doomed"
+        frozen = time.monotonic()
+        proc.send_signal(signal.SIGSTOP)
+        assert wait_until(lambda: rig.alice.call("status").status.holder_client == "", 5.0, 0.01)
+        released_s = time.monotonic() - frozen
+        print(f"frozen client: control released {released_s * 1e3:.0f} ms after the freeze")
+        assert released_s < SHORT_LEASE_MS / 1000 + 0.4
     finally:
         stop_process(proc)
 

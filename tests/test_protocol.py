@@ -177,3 +177,20 @@ def test_protocol_doc_matches_the_code() -> None:
     for reason in codec.REASONS:
         assert f"| `{reason}` |" in doc, reason
     assert f"schema version {m.SCHEMA_VERSION}" in doc
+
+
+def test_the_documented_zenoh_config_loads_and_is_what_a_node_builds() -> None:
+    import json
+    import pathlib
+    import re
+
+    import zenoh
+
+    from server.protocol.bus import BusConfig
+
+    doc = (pathlib.Path(__file__).parents[1] / "docs" / "protocol.md").read_text()
+    (example,) = re.findall(r"```json5\n(.*?)```", doc, flags=re.S)
+    documented = zenoh.Config.from_json5(example)
+    built = BusConfig(connect=["tcp/127.0.0.1:7447"], shared_memory=True).to_zenoh()
+    for key in ("mode", "listen/endpoints", "connect/endpoints", "scouting", "transport/link/tx/lease"):
+        assert json.loads(documented.get_json(key)) == json.loads(built.get_json(key)), key

@@ -9,9 +9,6 @@ from typing import Literal
 
 from server.protocol.bus import DEFAULT_ENDPOINT, BusConfig
 
-# A frozen backend is noticed after ~0.75-1 x its lease (FACTS.md; 1000 ms measured 999 ms here).
-BACKEND_LEASE_MS = 600
-
 
 @dataclass
 class CameraConfig:
@@ -51,7 +48,7 @@ class SimConfig:
     """JSON mapping of your MJCF's actuators/joints to the 17 dims (docs/protocol.md)."""
     status_line: bool = True
     cameras: CameraConfig = field(default_factory=CameraConfig)
-    bus: BusConfig = field(default_factory=lambda: BusConfig(listen=[DEFAULT_ENDPOINT], lease_ms=BACKEND_LEASE_MS))
+    bus: BusConfig = field(default_factory=lambda: BusConfig(listen=[DEFAULT_ENDPOINT]))
 
 
 @dataclass
