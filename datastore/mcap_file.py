@@ -36,14 +36,18 @@ class McapFile:
         """`path` is the finished name; data goes to `path`.partial until finish()."""
         self.path = path
         self.partial = partial_path(path)
-        self._stream: IO[bytes] = opener(self.partial, "wb")
+        self._stream: IO[bytes] = self.guard(lambda: opener(self.partial, "wb"))
         self._writer = Writer(self._stream, chunk_size=CHUNK_SIZE, compression=CompressionType.LZ4)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
         self.messages = 0
         self.bytes_in = 0
-        self.guard(lambda: self._writer.start(profile=ch.PROFILE, library="sai-console"))
+        try:
+            self.guard(lambda: self._writer.start(profile=ch.PROFILE, library="sai-console"))
+        except RecordingError:
+            self.discard()
+            raise
 
     def guard(self, action: Any) -> Any:
         try:
@@ -111,6 +115,13 @@ class McapFile:
 
         self.guard(close)
         return self.path
+
+    def discard(self) -> None:
+        """Close and delete the .partial file: for a file that never held data worth keeping (an
+        episode whose start failed), so that a failed start leaves nothing behind."""
+        self.abandon()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.partial)
 
     def abandon(self) -> None:
         """Close after a failure, leaving the .partial file for `data recover`."""

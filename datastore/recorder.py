@@ -339,7 +339,7 @@ class Recorder:
                 file.attachment(ch.SCENE_ATTACHMENT, "application/json", rest, started_ns)
             file.flush()
         except RecordingError:
-            file.abandon()
+            file.discard()  # it holds no data: a failed start leaves nothing, and its number stays free
             raise
         self._next_index = index + 1
         self._episode = _Episode(index, file, started_ns)

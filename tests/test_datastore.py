@@ -198,6 +198,29 @@ def test_a_full_disk_ends_the_episode_clearly_and_keeps_earlier_ones(small_disk:
     assert DatasetLayout(root).episode_path(2).with_suffix(".mcap.partial").exists(), "left for recovery"
 
 
+def test_a_start_refused_by_a_full_disk_leaves_nothing_and_the_next_start_takes_its_number(tmp_path: Path) -> None:
+    room = [0]
+
+    def opener(path: Path, mode: str) -> Any:  # the disk is full for episodes (the session log has room)
+        return FillingDisk(path, mode, room) if "episodes" in path.parts else open(path, mode)
+
+    recorder = Recorder(tmp_path / "set", opener=opener)
+    try:
+        for attempt in range(3):
+            room[0] = 40 * attempt  # no room, then a few bytes: each start fails at a later write
+            with pytest.raises(RecordingError, match="disk full"):
+                recorder.start_episode(EpisodeMeta(stage="stage1", task="painting"))
+            assert list((tmp_path / "set" / "episodes").iterdir()) == [], "a failed start left debris"
+        room[0] = 10**9
+        assert recorder.start_episode(EpisodeMeta(stage="stage1", task="painting")) == 1
+        recorder.record(ch.STATE.key("A"), state(0))
+        done = recorder.stop_episode("success")
+    finally:
+        recorder.close()
+    assert done.index == 1 and check_file(done.path) == []
+    assert [p.name for p in (tmp_path / "set" / "episodes").iterdir()] == ["episode_000001.mcap"]
+
+
 def run_data(*args: str, tmp_path: Path) -> tuple[int, str]:
     log_path = str(tmp_path / f"data-{time.monotonic_ns()}.log")
     process = spawn_cli(["data", *args], log_path)
