@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from server.protocol.bus import DEFAULT_ENDPOINT, BusConfig
+from server.protocol.bus_config import DEFAULT_ENDPOINT, BusConfig
 from server.protocol.layout import ROBOT_IDS
 
 from .executors import DEFAULT_ALPHA

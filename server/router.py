@@ -8,7 +8,7 @@ import signal
 import threading
 from dataclasses import dataclass, field
 
-from server.protocol.bus import DEFAULT_ENDPOINT, Bus, BusConfig
+from server.protocol.bus_config import DEFAULT_ENDPOINT, BusConfig
 
 
 @dataclass
@@ -19,6 +19,8 @@ class RouterConfig:
 
 
 def run_router(config: RouterConfig) -> None:
+    from server.protocol.bus import Bus
+
     config.bus.mode = "router"
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

@@ -50,8 +50,11 @@ def sim_process(
     *args: str, name: str = "sim", tmp_path: str = "/tmp", endpoint: str | None = None, gl: str | None = None
 ) -> Iterator[BackendProcess]:
     """`sai-console sim ARGS` listening on `endpoint` (default: a free loopback port);
-    terminated (SIGTERM, then SIGKILL) on exit. With endpoint="" it listens nowhere."""
+    terminated (SIGTERM, then SIGKILL) on exit. With endpoint="" it listens nowhere. `gl`: the
+    MUJOCO_GL it sees (default egl; "" leaves it unset, as a user's shell does)."""
     env = dict(os.environ, MUJOCO_GL=gl or os.environ.get("MUJOCO_GL", "egl"))
+    if gl == "":
+        env.pop("MUJOCO_GL")
     chosen = endpoint
 
     def start(port: int) -> tuple[subprocess.Popen[bytes], str]:

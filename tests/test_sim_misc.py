@@ -59,3 +59,25 @@ def test_cli_lists_its_subcommands() -> None:
     assert result.returncode == 0
     for command in ("sim", "router", "export-scene"):
         assert command in result.stdout
+
+
+def test_importing_the_cli_loads_neither_mujoco_nor_zenoh() -> None:
+    """MuJoCo reads MUJOCO_GL when first imported, and `sai-console` sets it before a subcommand
+    runs: importing the CLI must not import MuJoCo first (nor Zenoh, which --help never needs)."""
+    heavy = "('mujoco', 'zenoh', 'torch', 'viser')"
+    probe = f"import sys, server.cli; print(sorted(m for m in {heavy} if m in sys.modules))"
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"
+
+
+def test_sim_started_as_a_user_starts_it_publishes_camera_frames(tmp_path) -> None:
+    with sim_process(gl="", tmp_path=str(tmp_path)) as backend:  # no MUJOCO_GL in its environment
+        client = RobotClient(backend)
+        try:
+            client.wait_ready()
+            assert wait_until(lambda: len(client.rx.frames) > 0, 20.0, 0.1), backend.log()[-2000:]
+            assert client.status().camera_error == ""
+            assert "DISPLAY" not in backend.log()
+        finally:
+            client.close()

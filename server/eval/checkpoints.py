@@ -11,7 +11,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import mujoco
 import numpy as np
 
 from server.protocol import messages as m
@@ -65,9 +64,10 @@ class _Scene:
         return float(np.hypot(*(np.array(self.env.object_pose[:2]) - self.rest.object_pose[:2])))
 
     def tilt(self) -> float:
-        rot = np.zeros(9)
-        mujoco.mju_quat2Mat(rot, np.asarray(self.env.object_pose[3:7], dtype=float))
-        return float(np.arccos(np.clip(rot[8], -1.0, 1.0)))
+        """Angle between the board's normal and the vertical: acos of the rotation matrix's zz
+        entry, 1 - 2 (x^2 + y^2) for the unit quaternion (w, x, y, z)."""
+        _w, x, y, _z = np.asarray(self.env.object_pose[3:7], dtype=float) / np.linalg.norm(self.env.object_pose[3:7])
+        return float(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0)))
 
     # Cloth.
     def cloth(self, env: m.EnvState) -> np.ndarray:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import tyro
 
-from server.protocol.bus import DEFAULT_ENDPOINT, BusConfig
+from server.protocol.bus_config import DEFAULT_ENDPOINT, BusConfig
 
 from .checkpoints import checkpoints
 

@@ -3,82 +3,24 @@
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Generic, TypeVar
 
 import msgspec
 import zenoh
 
+from .bus_config import DEFAULT_ENDPOINT, EPHEMERAL_LISTEN, SHORT_LEASE_MS, BusConfig
 from .codec import Decoder, Rejected, RejectionStats, encode
 from .messages import Header
 from .topics import Delivery, Query, Role, Topic, liveliness_key
 
+__all__ = ["DEFAULT_ENDPOINT", "EPHEMERAL_LISTEN", "SHORT_LEASE_MS", "Bus", "BusConfig", "BusError", "TypedPublisher"]
+
 T = TypeVar("T", bound=msgspec.Struct)
 R = TypeVar("R", bound=msgspec.Struct)
 log = logging.getLogger("sai.bus")
-
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-EPHEMERAL_LISTEN = "tcp/127.0.0.1:0"  # a free loopback port, advertised to peers by gossip
-
-
-# A node that goes silent without closing its links (frozen, SIGSTOP, cable cut) is noticed by
-# its peers when its link lease runs out: measured 588-622 ms for 600 ms here, against Zenoh's
-# default of 10 s. The lease that counts is the one of the side that goes silent, so every node
-# of the project sets it: a frozen backend's robots, a frozen operator client's control and a
-# frozen policy node's deployment are all let go within about this long.
-SHORT_LEASE_MS = 600
-
-
-@dataclass
-class BusConfig:
-    """Where a node joins the bus. With no config file: peer mode, scouting off, explicit
-    endpoints only, loopback by default. A Zenoh JSON5 config file replaces all of that
-    (for real networks, TLS, routers); `listen`/`connect` given here are then added to it."""
-
-    listen: list[str] = field(default_factory=list)
-    """Endpoints this node listens on (default: a free loopback port, for gossip)."""
-    connect: list[str] = field(default_factory=list)
-    """Endpoints this node connects to."""
-    config_file: Path | None = None
-    """A Zenoh JSON5 config file used instead of the built-in peer config (TLS, routers)."""
-    mode: str = "peer"
-    """Zenoh mode: peer, client or router."""
-    lease_ms: int = SHORT_LEASE_MS
-    """Lease of this node's links in ms (keep-alive every lease/4): when this node freezes its
-    peers notice after about this long (600 ms -> 0.59-0.62 s measured). 0: Zenoh's default (10 s)."""
-    shared_memory: bool = True
-    """Zenoh shared memory between processes of one host (large payloads such as camera frames)."""
-    gossip: bool = True
-    """Gossip scouting over existing links (multicast stays off): peers that met through a
-    common peer (a script and the console, both connected to the simulator) learn to reach each
-    other directly. It needs every peer to listen: a free loopback port when none is given."""
-
-    def to_zenoh(self) -> zenoh.Config:
-        if self.config_file is not None:
-            config = zenoh.Config.from_file(str(self.config_file))
-            if self.listen:
-                config.insert_json5("listen/endpoints", json.dumps(self.listen))
-            if self.connect:
-                config.insert_json5("connect/endpoints", json.dumps(self.connect))
-            return config
-        listen = self.listen
-        if not listen and self.mode == "peer" and self.gossip:
-            listen = [EPHEMERAL_LISTEN]
-        doc: dict[str, Any] = {
-            "mode": self.mode,
-            "listen": {"endpoints": listen},
-            "connect": {"endpoints": self.connect},
-            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": self.gossip}, "delay": 0},
-            "transport": {"shared_memory": {"enabled": self.shared_memory}},
-        }
-        if self.lease_ms > 0:
-            doc["transport"]["link"] = {"tx": {"lease": self.lease_ms, "keep_alive": 4}}
-        return zenoh.Config.from_json5(json.dumps(doc))
 
 
 def _qos(delivery: Delivery) -> dict[str, Any]:

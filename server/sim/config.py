@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from server.protocol.bus import DEFAULT_ENDPOINT, BusConfig
+from server.protocol.bus_config import DEFAULT_ENDPOINT, BusConfig
 
 
 @dataclass
