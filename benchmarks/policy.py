@@ -21,7 +21,7 @@ from policies.training import train
 from tests.support import RobotClient, client_bus, sim_process, wait_until
 from tests.test_reader import record_demo
 
-CAMERAS = {"top": (240, 320), "wrist_left": (120, 160), "wrist_right": (120, 160)}
+CAMERAS = {"top": (240, 320), "left_wrist": (120, 160), "right_wrist": (120, 160)}
 REPEATS = 7
 NODE_SECONDS = 5.0
 

@@ -28,11 +28,11 @@ from server.protocol import messages as m
 
 SECONDS = 20.0
 CAMERAS = [
-    ("A", "wrist_left"),
-    ("A", "wrist_right"),
+    ("A", "left_wrist"),
+    ("A", "right_wrist"),
     ("A", "top"),
-    ("B", "wrist_left"),
-    ("B", "wrist_right"),
+    ("B", "left_wrist"),
+    ("B", "right_wrist"),
     ("B", "top"),
 ]
 FPS = 30.0

@@ -24,8 +24,10 @@ class ExportConfig:
     """Only these stages (empty: all)."""
     outcomes: tuple[str, ...] = ()
     """Only these outcomes (empty: all)."""
-    cameras: tuple[str, ...] = ("top", "wrist_left", "wrist_right")
-    """Cameras to export as videos (those an episode lacks are left out)."""
+    cameras: tuple[str, ...] = ("top", "left_wrist", "right_wrist")
+    """Cameras to export as videos: the robot's own (the simulator's left_wrist, right_wrist) or
+    shared ones (top). A name no selected episode has is an error listing those they have;
+    `--cameras` with no names exports none."""
     fps: int = 50
     """Frames per second: the 50 Hz control rate, or a divisor of it (ticks are subsampled)."""
     robot_type: str = "sai_bimanual_mobile"

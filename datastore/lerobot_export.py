@@ -151,7 +151,26 @@ class LeRobotExporter:
         ]
         if not chosen:
             raise ValueError(f"{self.config.dataset}: no episode of robot {self.config.robot} matches the selection")
+        self._check_cameras(chosen)
         return chosen
+
+    def _check_cameras(self, chosen: list[EpisodeInfo]) -> None:
+        """Every camera asked for must exist (the robot's own or a shared one) in the selected
+        episodes: a misspelt name is an error, never a silently missing video."""
+        present = {
+            camera
+            for info in chosen
+            for owner in (self.config.robot, "env")
+            for topic in info.channels
+            if (camera := topic.removeprefix(ch.CAMERA.key(owner, ""))) != topic and "/" not in camera
+        }
+        missing = [camera for camera in self.config.cameras if camera not in present]
+        if missing:
+            have = ", ".join(sorted(present)) or "none"
+            raise ValueError(
+                f"camera {', '.join(missing)} is in no selected episode of robot {self.config.robot}"
+                f" (they have: {have}); pass --cameras with those to export, or --cameras alone for none"
+            )
 
     def cameras(self, episode: EpisodeArrays) -> dict[str, str]:
         """camera name -> topic, for the wanted cameras this episode has."""

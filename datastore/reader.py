@@ -56,7 +56,7 @@ class ReaderConfig:
     robots: tuple[str, ...] = ("A", "B")
     tasks: tuple[str, ...] = ()
     outcomes: tuple[str, ...] = ()
-    cameras: tuple[str, ...] = ()  # camera names ("top", "wrist_left", ...) to return images of
+    cameras: tuple[str, ...] = ()  # camera names ("top", "left_wrist", ...) to return images of
     supervised_only: bool = True  # skip samples whose loss mask is all zero
     partner_masks: bool = False  # also return each image's recorded partner mask (Stage 1 masking)
 

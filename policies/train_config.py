@@ -27,7 +27,7 @@ class TrainConfig:
     """Model size: cpu (default) or paper (d 512, 4/1 layers, 8 heads)."""
     chunk: int = 100
     cameras: tuple[str, ...] = ()
-    """Camera names to learn from (e.g. top wrist_left wrist_right); none: state only."""
+    """Camera names to learn from (e.g. top left_wrist right_wrist); none: state only."""
     partner_masking: bool = False
     """Stage 1 images: replace the recorded partner region (dilated) by RGB noise, blur or
     inpainting, chosen at random per image and step (SAI appendix B)."""

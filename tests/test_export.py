@@ -28,15 +28,15 @@ def shade(k: int) -> int:
     return 20 + 7 * k  # frame k of an episode is a flat grey of this level
 
 
-def record_camera(recorder: Recorder, frames: int) -> None:
+def record_camera(recorder: Recorder, frames: int, owner: str = "env", camera: str = "top") -> None:
     for k in range(frames):
         image = np.full((48, 64, 3), shade(k), np.uint8)
         ok, jpeg = cv2.imencode(".jpg", image)
         assert ok
         stamp = T0 + k * FRAME_NS
-        header = m.Header(stamp_ns=stamp, seq=k, robot="env")
-        frame = m.CameraFrame(header=header, camera="top", encoding="jpeg", width=64, height=48, data=jpeg.tobytes())
-        recorder.record_frame(ch.CAMERA.key("env", "top"), frame, stamp)
+        header = m.Header(stamp_ns=stamp, seq=k, robot=owner)
+        frame = m.CameraFrame(header=header, camera=camera, encoding="jpeg", width=64, height=48, data=jpeg.tobytes())
+        recorder.record_frame(ch.CAMERA.key(owner, camera), frame, stamp)
         time.sleep(0.002)  # within the recorder's frame queue
 
 
@@ -160,6 +160,30 @@ def test_export_refuses_what_it_cannot_do_cleanly(dataset: Path, tmp_path: Path)
     rc, log = export(dataset, tmp_path / "half", "--fps", "25", "--robot", "B")
     assert rc == 0, log
     assert json.loads((tmp_path / "half/meta/info.json").read_text())["total_frames"] == 15
+
+
+def test_the_default_export_has_the_simulators_wrist_cameras_and_a_wrong_name_is_an_error(tmp_path: Path) -> None:
+    root = tmp_path / "cams"
+    recorder = Recorder(root)
+    try:
+        recorder.start_episode(EpisodeMeta(stage="stage1", task="painting", teleoperated="A"))
+        record_robot(recorder, "A", TICKS, {i: [True] * 17 for i in range(TICKS)})
+        for owner, camera in (("env", "top"), ("A", "left_wrist"), ("A", "right_wrist"), ("B", "left_wrist")):
+            record_camera(recorder, 10, owner, camera)
+        recorder.stop_episode("success")
+    finally:
+        recorder.close()
+    log_path = str(tmp_path / "default.log")
+    rc = spawn_cli(["export", str(root), "--out", str(tmp_path / "all")], log_path).wait(timeout=120)
+    assert rc == 0, read_log(log_path)
+    features = json.loads((tmp_path / "all/meta/info.json").read_text())["features"]
+    videos = sorted(key for key in features if key.startswith("observation.images."))
+    assert videos == [f"observation.images.{c}" for c in ("left_wrist", "right_wrist", "top")]
+    for camera in ("left_wrist", "right_wrist", "top"):
+        assert list((tmp_path / "all/videos" / f"observation.images.{camera}").rglob("*.mp4"))
+    rc, log = export(root, tmp_path / "misspelt", "--cameras", "top", "wrist_left")
+    assert rc != 0 and "camera wrist_left is in no selected episode of robot A" in log
+    assert "they have: left_wrist, right_wrist, top" in log and not (tmp_path / "misspelt").exists()
 
 
 def test_lerobot_loads_the_export(dataset: Path, tmp_path: Path) -> None:
