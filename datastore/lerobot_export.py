@@ -223,7 +223,7 @@ class LeRobotExporter:
         n = len(ticks)
         task_text = TASK_TEXT.get(info.task, info.task)
         task_index = self.tasks.setdefault(task_text, len(self.tasks))
-        loss_mask = loss_mask_for(info, robot, arrays.mask, arrays.override)[ticks]
+        loss_mask = loss_mask_for(arrays.mask, arrays.override)[ticks]
         intervention = arrays.mask[ticks].any(axis=1) & ~arrays.override[ticks]
         columns = {
             "observation.state": arrays.position[ticks].astype(np.float32),

@@ -6,9 +6,10 @@ A sample at tick t of one robot:
   the previous action (the one applied at the tick before each), optionally camera images;
   with a validity flag for ticks before the episode start;
 - target: the K actions from t on (zero past the episode end);
-- loss mask (K x 17): all ones for a demonstration (the teleoperated robot of a stage 1 or
-  stage 2 episode), the recorded per-dim correction mask for a stage 3 intervention episode,
-  zero for a robot nobody drove, on ticks a safety override drove, and past the episode end;
+- loss mask (K x 17): the recorded intervention mask, one exactly where a person drove that dim
+  on that tick (every dim of the teleoperated robot in a demonstration, the corrected dims of a
+  stage 3 intervention), whatever the stage: zero where a policy or nobody drove, on ticks a
+  safety override drove, and past the episode end. A policy's own rollout is never a label;
 - weight: `intervention_weight` when a person corrected any dim at t, else 1.
 Episodes are chosen by stage, robot, task and outcome from their metadata (no full scan).
 """
@@ -25,7 +26,6 @@ from . import channels as ch
 from .catalog import EpisodeInfo, list_episodes
 from .episode_arrays import EpisodeArrays, RobotArrays, load_episode
 
-DEMONSTRATION_STAGES = ("stage1", "stage2")
 INTERVENTION_STAGE = "stage3"
 
 
@@ -80,15 +80,11 @@ def episode_matches(info: EpisodeInfo, config: ReaderConfig) -> bool:
     )
 
 
-def loss_mask_for(info: EpisodeInfo, robot: str, recorded: np.ndarray, override: np.ndarray) -> np.ndarray:
-    """Ticks a safety override drove are never labels, whatever the stage."""
-    if info.stage in DEMONSTRATION_STAGES and info.teleoperated == robot:
-        mask = np.ones_like(recorded, dtype=bool)
-    elif info.stage == INTERVENTION_STAGE:
-        mask = recorded.astype(bool)
-    else:
-        return np.zeros_like(recorded, dtype=bool)
-    return mask & ~override[:, None]
+def loss_mask_for(recorded: np.ndarray, override: np.ndarray) -> np.ndarray:
+    """Supervise exactly the dims a person drove (the recorded mask), never on ticks a safety
+    override drove. The stage is not consulted: an episode labelled stage1 whose robot a policy
+    drove has an all-false mask, so training on a policy's own rollout cannot happen by accident."""
+    return recorded.astype(bool) & ~override[:, None]
 
 
 def _decode(data: bytes, flags: int, what: str) -> np.ndarray:
@@ -109,7 +105,7 @@ class DatasetReader:
         for info in self.episodes:
             episode = load_episode(info.path, self.config.robots, images=bool(self.config.cameras))
             for robot, arrays in episode.robots.items():
-                track = _Track(episode, robot, arrays, loss_mask_for(info, robot, arrays.mask, arrays.override))
+                track = _Track(episode, robot, arrays, loss_mask_for(arrays.mask, arrays.override))
                 track.camera_topics = [self._camera_topic(episode, robot, name) for name in self.config.cameras]
                 number = len(self._tracks)
                 self._tracks.append(track)

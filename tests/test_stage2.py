@@ -142,3 +142,28 @@ def test_stage2_runs_a_varied_policy_on_a_while_the_operator_drives_b(tmp_path: 
     robots_sampled = {str(reader.sample(i)["robot"]) for i in range(len(reader))}
     assert robots_sampled == {"B"}, "stage 2 trains B only"
     assert reader.sample(0)["loss_mask"].all()
+
+
+def test_a_stage1_episode_a_policy_drove_yields_no_training_sample(tmp_path: Path) -> None:
+    """Nobody drove robot A, although the episode says stage1 with A teleoperated: its recorded
+    mask is all false, and the reader (and so training) supervises nothing of it."""
+    with policy_stack(str(tmp_path)) as stack:
+        node = PolicyNode(TurnWaist(), "A", stack.bus, name="turner-A")
+        try:
+            node.start()
+            assert wait_until(lambda: node.proposed > 0, 20.0)
+            assert stack.operator.call("set_stage", stage="stage1").ok
+            deploy(stack, m.DeploymentVariation())
+            index = stack.operator.call("episode_start").status.episode
+            assert index > 0
+            time.sleep(1.5)
+            assert stack.operator.call("episode_stop", outcome="success").ok
+        finally:
+            stack.operator.call("stop_policy", robot="A")
+            node.close()
+    path = DatasetLayout(Path(stack.console.dataset)).episode_path(index)
+    info = read_info(path)
+    assert (info.stage, info.teleoperated, info.operator) == ("stage1", "A", "")
+    assert info.channels[ch.COMMAND.key("A")] > 50, "the policy drove A throughout"
+    reader = DatasetReader(path.parents[1], ReaderConfig(chunk=10, history=5, history_frames=3))
+    assert len(reader) == 0, f"{len(reader)} samples supervised from a policy's own rollout"
