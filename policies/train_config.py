@@ -37,6 +37,11 @@ class TrainConfig:
     weight_decay: float = 1e-4
     intervention_weight: float = 5.0
     seed: int = 0
+    val_fraction: float = 0.1
+    """Episodes held out (chosen by seed) for a held-out loss: floor(episodes x fraction) of
+    them, so none below 10 episodes at 0.1; 0 holds out none."""
+    report_every: int = 0
+    """Steps between progress lines (running loss, held-out loss, time left); 0: 20 per run."""
     d_model: int | None = None
     """Transformer width; default: the preset's."""
     use_cvae: bool = True

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -31,8 +32,13 @@ CHECKPOINT_KIND = "sai-policy"
 @dataclass(frozen=True)
 class TrainResult:
     path: Path
-    losses: list[float]
-    samples: int
+    losses: list[float]  # the action loss of every step
+    samples: int  # training samples (held-out ones excluded)
+    history: list[dict[str, float]]  # per report: step, running loss, held-out loss (NaN without held-out episodes)
+    heldout_episodes: list[int]
+
+
+HELDOUT_SAMPLES = 512  # at most this many held-out samples are scored per report (fixed, seeded)
 
 
 def file_sha256(path: Path) -> str:
@@ -41,6 +47,56 @@ def file_sha256(path: Path) -> str:
         for block in iter(lambda: stream.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def heldout_episodes(episodes: list[int], fraction: float, seed: int) -> list[int]:
+    """floor(len x fraction) episode indices, chosen by seed (never all of them)."""
+    count = min(int(len(episodes) * fraction), len(episodes) - 1) if fraction > 0 else 0
+    if count <= 0:
+        return []
+    return sorted(int(i) for i in np.random.default_rng(seed).choice(episodes, size=count, replace=False))
+
+
+class ProgressReport:
+    """Progress of a training run: a live bar on a terminal, and plain lines (step, running loss,
+    held-out loss, time left) wherever output goes to a file or pipe, as a background run's does."""
+
+    def __init__(self, steps: int, every: int, enabled: bool) -> None:
+        self.steps = steps
+        self.every = every
+        self.enabled = enabled
+        self.started = time.monotonic()
+        self.bar = Progress(
+            TextColumn("training"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} loss {task.fields[loss]} held-out {task.fields[heldout]}"),
+            TimeRemainingColumn(),
+            disable=not (enabled and sys.stderr.isatty()),
+        )
+        self.task = self.bar.add_task("train", total=steps, loss="-", heldout="-")
+        self.lines = enabled and not sys.stderr.isatty()
+
+    def __enter__(self) -> ProgressReport:
+        self.bar.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.bar.__exit__(None, None, None)
+
+    def due(self, step: int) -> bool:
+        return step == 0 or (step + 1) % self.every == 0 or step == self.steps - 1
+
+    def report(self, step: int, loss: float, heldout: float) -> None:
+        held = "-" if np.isnan(heldout) else f"{heldout:.4f}"
+        self.bar.update(self.task, completed=step + 1, loss=f"{loss:.4f}", heldout=held)
+        if self.lines:
+            elapsed = time.monotonic() - self.started
+            left = elapsed / (step + 1) * (self.steps - step - 1)
+            print(
+                f"train: step {step + 1}/{self.steps} loss {loss:.4f} held-out {held}"
+                f" | {elapsed:.0f} s, ~{left:.0f} s left",
+                flush=True,
+            )
 
 
 def train(config: TrainConfig, progress: bool = True) -> TrainResult:
@@ -65,22 +121,28 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
             f"no supervised samples of robot {config.robot} in stages {', '.join(config.stages)} of {config.dataset}"
         )
     data = {key: torch.from_numpy(value) for key, value in reader.arrays(images=True).items() if key != "robot"}
+    with_samples = sorted({int(i) for i in data["episode"].unique()})
+    heldout = heldout_episodes(with_samples, config.val_fraction, config.seed)
+    is_heldout = torch.isin(data["episode"], torch.tensor(heldout, dtype=data["episode"].dtype))
+    train_index = torch.nonzero(~is_heldout).squeeze(1)
+    heldout_index = torch.nonzero(is_heldout).squeeze(1)
+    if len(heldout_index) > HELDOUT_SAMPLES:
+        scored = torch.randperm(len(heldout_index), generator=torch.Generator().manual_seed(config.seed))
+        heldout_index = heldout_index[scored[:HELDOUT_SAMPLES]]
     model = build_model(config.backbone, model_config)
-    model.fit_normalization(data)
+    model.fit_normalization({key: value[train_index] for key, value in data.items()})
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     generator = torch.Generator().manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     losses: list[float] = []
+    history: list[dict[str, float]] = []
     model.train()
-    columns = (
-        TextColumn("training"),
-        BarColumn(),
-        TextColumn("{task.completed}/{task.total} loss {task.fields[loss]}"),
-    )
-    with Progress(*columns, TimeRemainingColumn(), disable=not progress) as bar:
-        task = bar.add_task("train", total=config.steps, loss="-")
+    every = config.report_every or max(1, config.steps // 20)
+    with ProgressReport(config.steps, every, progress) as report:
         for step in range(config.steps):
-            pick = torch.randint(0, len(reader), (min(config.batch, len(reader)),), generator=generator)
+            pick = train_index[
+                torch.randint(0, len(train_index), (min(config.batch, len(train_index)),), generator=generator)
+            ]
             batch = {key: value[pick] for key, value in data.items()}
             if config.partner_masking:
                 batch = _masked(batch, config.cameras, rng)
@@ -89,10 +151,19 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
             total.backward()
             optimizer.step()
             losses.append(float(action_loss.detach()))
-            if step % 10 == 0 or step == config.steps - 1:
-                bar.update(task, completed=step + 1, loss=f"{np.mean(losses[-10:]):.4f}")
+            if report.due(step):
+                running = float(np.mean(losses[-every:]))
+                held = _heldout_loss(model, data, heldout_index, config.batch)
+                history.append({"step": step + 1, "loss": running, "heldout_loss": held})
+                report.report(step, running, held)
     manifest = [
-        {"index": info.index, "path": str(info.path), "stage": info.stage, "sha256": file_sha256(info.path)}
+        {
+            "index": info.index,
+            "path": str(info.path),
+            "stage": info.stage,
+            "sha256": file_sha256(info.path),
+            "split": "heldout" if info.index in heldout else "train",
+        }
         for info in reader.episodes
     ]
     config.out.parent.mkdir(parents=True, exist_ok=True)
@@ -105,12 +176,30 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
             "train": json.loads(json.dumps(asdict(config), default=str)),
             "robot": config.robot,
             "manifest": manifest,
+            "loss_history": history,
             "created_ns": time.time_ns(),
         },
         config.out,
     )
-    log.info("wrote %s (%d samples from %d episodes)", config.out, len(reader), len(manifest))
-    return TrainResult(config.out, losses, len(reader))
+    log.info("wrote %s (%d samples from %d episodes)", config.out, len(train_index), len(manifest))
+    return TrainResult(config.out, losses, len(train_index), history, heldout)
+
+
+@torch.no_grad()
+def _heldout_loss(model: Any, data: dict[str, torch.Tensor], index: torch.Tensor, batch: int) -> float:
+    """The masked action loss on held-out samples, as at inference (eval mode: no dropout, ACT's
+    latent at zero); NaN when no episode is held out."""
+    if len(index) == 0:
+        return float("nan")
+    model.eval()
+    total = weight = 0.0
+    for start in range(0, len(index), batch):
+        chunk = index[start : start + batch]
+        _, action_loss = model.loss({key: value[chunk] for key, value in data.items()})
+        total += float(action_loss) * len(chunk)
+        weight += len(chunk)
+    model.train()
+    return total / weight
 
 
 def _masked(

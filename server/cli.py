@@ -81,9 +81,9 @@ def run_train(config: TrainConfig) -> None:
     from policies.training import train
 
     result = train(config)
-    print(
-        f"train: {result.samples} samples, final loss {sum(result.losses[-20:]) / max(len(result.losses[-20:]), 1):.4f}"
-    )
+    last = result.history[-1]
+    held = "none held out" if not result.heldout_episodes else f"held-out {last['heldout_loss']:.4f}"
+    print(f"train: {result.samples} samples, final loss {last['loss']:.4f}, {held}", flush=True)
     print(f"train: wrote {result.path}")
 
 

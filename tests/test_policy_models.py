@@ -3,6 +3,7 @@ recipe, and each overfitting a tiny recorded dataset; `sai-console train`."""
 
 from __future__ import annotations
 
+import re
 import time
 from pathlib import Path
 
@@ -100,9 +101,20 @@ def test_sai_console_train_writes_a_checkpoint_and_refuses_an_empty_selection(
     out = tmp_path / "cli.pt"
     log_path = str(tmp_path / "train.log")
     args = ["train", "--dataset", str(tiny_dataset), "--out", str(out), "--chunk", "10", "--steps", "20"]
-    assert spawn_cli(args, log_path).wait(timeout=300) == 0, read_log(log_path)
-    assert "train: wrote" in read_log(log_path) and out.is_file()
-    assert load_model(out)[1]["train"]["steps"] == 20
+    assert spawn_cli([*args, "--val-fraction", "0.5"], log_path).wait(timeout=300) == 0, read_log(log_path)
+    log = read_log(log_path)
+    assert "train: wrote" in log and out.is_file()
+    # Progress in a log file, as a background run writes it: 20 steps, a line every step.
+    lines = re.findall(r"train: step (\d+)/20 loss ([\d.]+) held-out ([\d.]+) \| \d+ s, ~\d+ s left", log)
+    assert [int(step) for step, _, _ in lines] == [*range(1, 21)], log
+    record = load_model(out)[1]
+    assert record["train"]["steps"] == 20
+    splits = sorted(entry["split"] for entry in record["manifest"])
+    assert splits == ["heldout", "train"], "one of the two episodes held out"
+    history = record["loss_history"]
+    assert [h["step"] for h in history] == [*range(1, 21)]
+    assert [f"{h['heldout_loss']:.4f}" for h in history] == [held for _, _, held in lines]
+    assert f"final loss {history[-1]['loss']:.4f}, held-out {history[-1]['heldout_loss']:.4f}" in log
     refused = spawn_cli([*args, "--stages", "stage3"], log_path)
     assert refused.wait(timeout=300) != 0
     assert "no supervised samples of robot A in stages stage3" in read_log(log_path)
