@@ -30,18 +30,19 @@ from datastore.labels import (
     load_labels,
 )
 from datastore.recorder import EpisodeMeta, Recorder
+from policies.scripted import ScriptedPolicy
 from server.eval.config import MetricsConfig
 from server.eval.metrics_cli import run_metrics
 from server.eval.proposals import ProposalBuilder, propose
 from server.protocol import messages as m
-from server.review.app import ReviewApp
+from server.review.app import ReviewApp, slider_end
 from server.review.config import ReviewConfig
 from server.review.plot import CURSOR, LINE_COLORS, PlotView, TimelinePlot
 from server.review.timeline import EpisodeTimeline
 from server.sim.backend import describe_world, env_state_of
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from tests.support import free_port, wait_until
+from tests.support import free_port, run_in_world, wait_until
 from tests.test_browser import CHROMIUM, FLAGS
 from tests.test_reader import T0, TICK_NS
 
@@ -113,6 +114,64 @@ def episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
     finally:
         recorder.close()
     return path
+
+
+@pytest.fixture(scope="module")
+def stage1_episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A successful Stage-1 painting demonstration in the simulator: scripted A with the compliant
+    helper holding the other side (it never lets go). As in a console recording, each tick's
+    environment state comes first and robot A's state a few milliseconds later."""
+    root = tmp_path_factory.mktemp("stage1")
+    build = build_scene("painting", partner=True)
+    world = SimWorld(build.xml, build.spec)
+    world.reset(0)
+    recorder = Recorder(root, model=describe_world(world, "sim", {}, T0))
+    try:
+        recorder.start_episode(EpisodeMeta(stage="stage1", task="painting", teleoperated="A", operator="Ada"))
+        for tick in run_in_world(world, {"A": ScriptedPolicy("painting", "A")}, 14.0):
+            stamp = T0 + tick * TICK_NS
+            recorder.record(ch.ENV_STATE.key(), env_state_of(world, stamp, tick), stamp)
+            position, velocity = world.robot_state("A")
+            header = m.Header(stamp_ns=stamp + STATE_LAG_NS, seq=tick, robot="A")
+            state = m.RobotState(header=header, position=position.tolist(), velocity=velocity.tolist(), holding=False)
+            recorder.record(ch.STATE.key("A"), state, stamp + STATE_LAG_NS)
+            action = np.clip(position, -1.9, 1.9)
+            action[:3] = 0.0  # base velocities
+            executed = m.ExecutedCommand(header=header, action=action.tolist(), command_seq=tick, holding=False)
+            recorder.record(ch.EXECUTED.key("A"), executed, stamp + STATE_LAG_NS)
+            recorder.record(ch.MASK.key("A"), m.InterventionMask(header=header, mask=[True] * 17), stamp + STATE_LAG_NS)
+            if tick % 100 == 0:
+                time.sleep(0.01)  # within the recorder's queues
+        path = recorder.stop_episode("success").path
+    finally:
+        recorder.close()
+    return path
+
+
+STATE_LAG_NS = 7_000_000
+
+
+def test_a_successful_stage1_demonstration_is_proposed_as_one(stage1_episode: Path) -> None:
+    """The helper holds its side to the end: 'place' asks only that no robot still holds."""
+    labels = propose(stage1_episode)
+    assert [(c.name, c.reached, c.synced) for c in labels.checkpoints] == [
+        (name, True, True) for name in ("grasp", "lift", "enter_path", "transport", "place")
+    ]
+    assert labels.outcome == "success"
+
+
+def test_the_review_opens_with_every_robot_posed_and_a_slider_that_ends_on_a_step(stage1_episode: Path) -> None:
+    with running_review(stage1_episode.parent.parent) as review:
+        timeline = review.timeline
+        assert timeline is not None
+        first = timeline.seek(0.0)
+        assert "A" in first.states, "robot A has no pose at the start (it was drawn at the world origin)"
+        assert first.states["A"].header.seq == 0 and first.env is not None
+        assert review.scene is not None
+        end = review.time.max
+        assert timeline.duration_s <= end < timeline.duration_s + 0.02
+        assert round(end, 2) == end, f"the slider ends at {end}"
+    assert slider_end(11.484786) == 11.5 and slider_end(3.0) == 3.0 and slider_end(0.0) == 0.02
 
 
 def test_a_seek_returns_the_streams_at_that_time(episode: Path) -> None:

@@ -26,6 +26,9 @@ CLOTH_SPREAD = 0.9  # the cloth's extent, as a fraction of its extent at rest (b
 CLOTH_DOWN_M = 0.02
 # Largest gap between the two robots' grasps (or releases) of a synchronized checkpoint.
 SYNC_TOLERANCE_S = {"painting": 1.0, "tablecloth": 1.0}
+# The Stage-1 compliant helper's side in EnvState.grasps ("partner/left"): it holds its side from
+# reset to the end, as a person helping would, so "placed" asks only that no robot still holds.
+PARTNER = "partner"
 
 
 @dataclass(frozen=True)
@@ -52,9 +55,13 @@ class _Scene:
         """Sides (robot ids, or "partner") with a gripper on a target starting with `prefix`."""
         return {g.gripper.split("/")[0] for g in self.env.grasps if g.target.startswith(prefix)}
 
+    def robots_holding(self, prefix: str) -> set[str]:
+        """Robots (not the Stage-1 helper, which holds its side throughout) gripping the object."""
+        return self.holders(prefix) - {PARTNER}
+
     def both_hold(self, prefix: str) -> bool:
         sides = self.holders(prefix)
-        return "A" in sides and ("B" in sides or "partner" in sides)
+        return "A" in sides and ("B" in sides or PARTNER in sides)
 
     # Board.
     def rise(self) -> float:
@@ -103,7 +110,7 @@ TASK_CHECKPOINTS: dict[str, tuple[tuple[Checkpoint, Condition], ...]] = {
         (
             Checkpoint("place", "they lower and place the painting at the target without premature release"),
             lambda s: (
-                not s.holders("board")
+                not s.robots_holding("board")
                 and abs(s.rise()) < SET_DOWN_M
                 and s.travel() > TRANSPORTED_M
                 and s.tilt() < LEVEL_RAD
@@ -118,7 +125,7 @@ TASK_CHECKPOINTS: dict[str, tuple[tuple[Checkpoint, Condition], ...]] = {
         ),
         (
             Checkpoint("place", "they complete the placement without premature release or disturbance"),
-            lambda s: not s.holders("cloth") and s.cloth_rise() < CLOTH_DOWN_M and s.spread() > CLOTH_SPREAD,
+            lambda s: not s.robots_holding("cloth") and s.cloth_rise() < CLOTH_DOWN_M and s.spread() > CLOTH_SPREAD,
         ),
     ),
 }

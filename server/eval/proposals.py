@@ -25,7 +25,7 @@ from datastore.labels import AUTO, CheckpointLabel, EpisodeLabels, YieldLabel
 from server.protocol import messages as m
 from server.protocol.layout import ACTION_DIM, ARM_DOF, BASE, LEFT_ARM, RIGHT_ARM, ROBOT_IDS
 
-from .checkpoints import SYNC_TOLERANCE_S, CheckpointTracker, checkpoints
+from .checkpoints import PARTNER, SYNC_TOLERANCE_S, CheckpointTracker, checkpoints
 
 OBJECT_PREFIX = {"painting": "board", "tablecloth": "cloth"}
 PER_ROBOT_CHECKPOINTS = ("grasp", "place")  # judged by each robot's own grasp / release time
@@ -62,12 +62,16 @@ class _CheckpointProposer:
         for reached in self.tracker.reached:
             synced = True
             if reached.name in PER_ROBOT_CHECKPOINTS:
-                sides = list(self.held.values())
-                if len(sides) < 2:
+                # The Stage-1 helper holds its side from reset to the end and follows the robot:
+                # it is in step by construction, so only the robots' own times are compared.
+                robots = [held for side, held in self.held.items() if side != PARTNER]
+                if len(robots) == 1 and PARTNER in self.held:
+                    synced = True
+                elif len(robots) < 2:
                     synced = False
                 else:
                     which = 0 if reached.name == "grasp" else 1
-                    times = [side[which] for side in sides]
+                    times = [side[which] for side in robots]
                     synced = max(times) - min(times) <= tolerance_ns
             time_s = (reached.stamp_ns - start_ns) / 1e9
             labels.append(CheckpointLabel(reached.index, reached.name, True, synced, time_s, AUTO))

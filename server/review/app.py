@@ -5,6 +5,7 @@ and label it."""
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from pathlib import Path
@@ -29,6 +30,13 @@ log = logging.getLogger("sai.review")
 ANY = "all"
 NONE: str = "(none)"
 PLAY_HZ = 20.0
+SLIDER_STEP_S = 0.02
+
+
+def slider_end(duration_s: float) -> float:
+    """The time slider's end: the duration rounded up to the slider's step, so that its label
+    reads like every other position (11.50, not 11.484786) and the last tick can be reached."""
+    return round(max(1, math.ceil(round(duration_s / SLIDER_STEP_S, 6))) * SLIDER_STEP_S, 2)
 
 
 def episode_title(info: EpisodeInfo) -> str:
@@ -62,7 +70,7 @@ class ReviewApp:
             self.episode = gui.add_dropdown("Episode", options=[str(NONE)], initial_value=str(NONE))
             self.listing = gui.add_markdown("")
         with gui.add_folder("Playback", order=1):
-            self.time = gui.add_slider("Time (s)", min=0.0, max=1.0, step=0.02, initial_value=0.0)
+            self.time = gui.add_slider("Time (s)", min=0.0, max=1.0, step=SLIDER_STEP_S, initial_value=0.0)
             self.play = gui.add_button("Play / pause")
             self.clock = gui.add_markdown("No episode open.")
             self.plot_robot = gui.add_dropdown("Plot robot", options=["A", "B"], initial_value="A")
@@ -136,7 +144,7 @@ class ReviewApp:
                 self.server.scene.reset()
                 self.scene = ConsoleScene(self.server, description)
                 self._scene_mjcf = description.mjcf
-            self.time.max = max(timeline.duration_s, 0.02)
+            self.time.max = slider_end(timeline.duration_s)
             self.time.value = 0.0
             self.labels.show(timeline, merge(proposals.labels(), load_labels(path)))
             self._replot()

@@ -128,7 +128,9 @@ class EpisodeTimeline:
 
     def seek(self, t_s: float) -> Moment:
         """The episode at `t_s` seconds from its start: the latest state, environment state and
-        camera frame of each stream at or before it."""
+        camera frame of each stream at or before it. A stream whose first message comes after
+        `t_s` (each stream starts a tick or so after the episode's first message) shows that
+        first message, so the opening view never shows a robot that has no pose yet."""
         t_ns = self.start_ns + int(max(0.0, min(t_s, self.duration_s)) * 1e9)
         wanted = {*self._decoders, ch.ENV_STATE.key(), *self.cameras}
         found: dict[str, bytes] = {}
@@ -140,6 +142,15 @@ class EpisodeTimeline:
                     found[channel.topic] = message.data
                     if len(found) == len(wanted):
                         break
+            not_started = wanted - found.keys()
+            if not_started and t_ns - self.start_ns < LOOKBACK_NS:
+                for _, channel, message in self._reader.iter_messages(
+                    topics=list(not_started), starting_at=t_ns, ending_before=t_ns + LOOKBACK_NS, log_time_order=True
+                ):
+                    if channel.topic not in found:
+                        found[channel.topic] = message.data
+                        if len(found) == len(wanted):
+                            break
         states = {
             topic.split("/")[2]: decoder.decode(found[topic])
             for topic, decoder in self._decoders.items()
