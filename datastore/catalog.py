@@ -13,6 +13,8 @@ from mcap.reader import make_reader
 
 from . import channels as ch
 from .layout import DatasetLayout, episode_index
+from .offline import METADATA_KEY as OFFLINE_KEY
+from .offline import OfflineSpan, parse_spans
 
 # What reading a damaged MCAP file can raise: the mcap library lets struct.error through when a
 # cut lands inside a record's length or header.
@@ -44,6 +46,22 @@ class EpisodeInfo:
     @property
     def policies(self) -> dict[str, dict[str, str]]:
         return json.loads(self.meta.get("policies", "{}"))
+
+    @property
+    def offline(self) -> list[OfflineSpan]:
+        """When robots were off the bus (the end record's spans; none before this was recorded)."""
+        return parse_spans(self.end.get(OFFLINE_KEY, ""))
+
+    def offline_text(self) -> str:
+        """The spans for people: 'A 3.1 s at 12.0 s', 'B from 40.2 s to the end', or '-'."""
+        parts = []
+        for span in self.offline:
+            at = (span.start_ns - self.start_ns) / 1e9
+            if span.end_ns < 0:
+                parts.append(f"{span.robot} from {at:.1f} s to the end")
+            else:
+                parts.append(f"{span.robot} {(span.end_ns - span.start_ns) / 1e9:.1f} s at {at:.1f} s")
+        return ", ".join(parts) or "-"
 
 
 def read_info(path: Path) -> EpisodeInfo:

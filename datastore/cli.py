@@ -99,7 +99,7 @@ def _ls(console: Console, command: DataLs) -> None:
     infos, problems = list_episodes(command.dataset)
     infos = [i for i in infos if not command.stage or i.stage == command.stage]
     table = Table(title=f"{command.dataset}: {len(infos)} episodes")
-    for column in ("#", "stage", "task", "teleop", "operator", "outcome", "duration", "size", "started"):
+    for column in ("#", "stage", "task", "teleop", "operator", "outcome", "duration", "offline", "size", "started"):
         table.add_column(column)
     for info in infos:
         table.add_row(
@@ -110,6 +110,7 @@ def _ls(console: Console, command: DataLs) -> None:
             info.operator or "-",
             info.outcome or "?",
             f"{info.duration_s:.1f} s",
+            info.offline_text(),
             _size(info.size_bytes),
             _when(info.start_ns),
         )
@@ -125,6 +126,7 @@ def _info(console: Console, info: EpisodeInfo) -> None:
     console.print("  ended:" if info.end else "  [yellow]no end record: the episode never ended[/yellow]")
     for key, value in info.end.items():
         console.print(f"    {key:16} {value}")
+    console.print(f"  {'robots offline':18} {info.offline_text()}")
     console.print(f"  {'messages':18} {info.messages} from {_when(info.start_ns)} to {_when(info.end_ns)}")
     for topic, count in sorted(info.channels.items()):
         console.print(f"    {topic:40} {count}")

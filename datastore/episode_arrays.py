@@ -5,6 +5,8 @@ the robot, carrying the action it applied (zeros on the base while holding). The
 mask of a tick is the one the console recorded with the command that tick applied (matched by
 the command's seq, not by time), so masks align with actions exactly. State and torques are
 the latest ones stamped at or before the tick; camera frames the latest received at or before it.
+Each tick also knows the first tick of its stretch: the ticks between two offline gaps of the
+robot (offline.py), which no sample may cross.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from server.protocol.layout import ACTION_DIM, TORQUE_DIM
 
 from . import channels as ch
 from .catalog import EpisodeInfo, read_info
+from .offline import OfflineTracker, segment_starts
 
 
 @dataclass
@@ -32,6 +35,7 @@ class RobotArrays:
     mask: np.ndarray  # (T, 17) bool: dims a person drove on that tick
     override: np.ndarray  # (T,) bool: a safety override drove it (never a training label)
     log_ns: np.ndarray  # (T,) when the console received each tick
+    stretch_start: np.ndarray  # (T,) first tick of the tick's stretch: ticks between offline gaps (offline.py)
 
 
 @dataclass
@@ -71,9 +75,13 @@ def load_episode(path: Path, robots: tuple[str, ...] = ("A", "B"), images: bool 
     rows: dict[str, list[tuple[int, int, dict]]] = {}
     frames: dict[str, tuple[list[int], list[bytes], list[str], list[int]]] = {}
     wanted = {channel.key(robot) for robot in robots for channel in (ch.STATE, ch.TORQUES, ch.EXECUTED, ch.MASK)}
+    offline = OfflineTracker()
     with open(path, "rb") as stream:
         for _schema, channel, message in make_reader(stream).iter_messages(log_time_order=True):
-            if channel.topic in wanted:
+            if channel.topic == ch.EVENTS.key():
+                event = json.loads(message.data)
+                offline.feed(event["kind"], event["detail"].get("robot", ""), message.log_time)
+            elif channel.topic in wanted:
                 rows.setdefault(channel.topic, []).append(
                     (message.log_time, message.publish_time, json.loads(message.data))
                 )
@@ -107,6 +115,11 @@ def load_episode(path: Path, robots: tuple[str, ...] = ("A", "B"), images: bool 
             mask=np.array([mask["mask"] for mask in tick_masks], dtype=bool),
             override=np.array([not mask.get("label", True) for mask in tick_masks], dtype=bool),
             log_ns=np.array([row[0] for row in executed], dtype=np.int64),
+            stretch_start=segment_starts(
+                stamps,
+                np.maximum.accumulate(np.array([row[0] for row in executed], dtype=np.int64)),
+                [span for span in offline.spans() if span.robot == robot],
+            ),
         )
     streams = {
         topic: FrameStream(np.array(times, dtype=np.int64), data, encoding, np.array(stamps, dtype=np.int64))

@@ -193,7 +193,8 @@ class LeRobotExporter:
             with Progress(disable=not progress, transient=True) as bar:
                 task = bar.add_task("export", total=len(infos))
                 first_cameras: list[str] | None = None
-                for index, info in enumerate(infos):
+                index = 0
+                for info in infos:
                     episode = load_episode(info.path, (self.config.robot,), images=True)
                     cameras = self.cameras(episode)
                     if first_cameras is None:
@@ -203,7 +204,13 @@ class LeRobotExporter:
                             f"episode {info.index} has cameras {sorted(cameras)}, the first had {first_cameras}:"
                             " export episodes recorded with the same cameras together"
                         )
-                    self._episode(index, episode, cameras)
+                    # Each stretch between the robot's offline gaps becomes a LeRobot episode of its
+                    # own, so that no delta_timestamps chunk spans a gap.
+                    starts = episode.robots[self.config.robot].stretch_start
+                    for part, first in enumerate(np.unique(starts)):
+                        stretch = np.flatnonzero(starts == first)
+                        self._episode(index, episode, cameras, stretch, part)
+                        index += 1
                     bar.advance(task)
             self._flush_data()
             for video in self.videos.values():
@@ -216,10 +223,13 @@ class LeRobotExporter:
             raise
         return self.out
 
-    def _episode(self, index: int, episode: EpisodeArrays, cameras: dict[str, str]) -> None:
+    def _episode(
+        self, index: int, episode: EpisodeArrays, cameras: dict[str, str], stretch: np.ndarray, part: int
+    ) -> None:
+        """One LeRobot episode from `stretch`: the ticks of one stretch of a recorded episode."""
         robot, info = self.config.robot, episode.info
         arrays = episode.robots[robot]
-        ticks = np.arange(0, len(arrays.stamp_ns), self.step)
+        ticks = stretch[:: self.step]
         n = len(ticks)
         task_text = TASK_TEXT.get(info.task, info.task)
         task_index = self.tasks.setdefault(task_text, len(self.tasks))
@@ -271,6 +281,7 @@ class LeRobotExporter:
             "meta/episodes/chunk_index": 0,
             "meta/episodes/file_index": 0,
             "sai/source_episode": info.path.name,
+            "sai/stretch": part,
             "sai/stage": info.stage,
             "sai/outcome": info.outcome,
         }

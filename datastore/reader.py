@@ -11,6 +11,8 @@ A sample at tick t of one robot:
   stage 3 intervention), whatever the stage: zero where a policy or nobody drove, on ticks a
   safety override drove, and past the episode end. A policy's own rollout is never a label;
 - weight: `intervention_weight` when a person corrected any dim at t, else 1.
+Neither the history nor the chunk crosses an offline gap of the robot (datastore/offline.py):
+each stretch of ticks between gaps is treated like an episode of its own.
 Episodes are chosen by stage, robot, task and outcome from their metadata (no full scan).
 """
 
@@ -25,6 +27,7 @@ import numpy as np
 from . import channels as ch
 from .catalog import EpisodeInfo, list_episodes
 from .episode_arrays import EpisodeArrays, RobotArrays, load_episode
+from .offline import segment_ends
 
 INTERVENTION_STAGE = "stage3"
 
@@ -69,6 +72,7 @@ class _Track:
     robot: str
     arrays: RobotArrays
     loss_mask: np.ndarray  # (T, 17)
+    stretch_end: np.ndarray  # (T,) one past the last tick of each tick's stretch
     camera_topics: list[str] = field(default_factory=list)
 
 
@@ -105,12 +109,13 @@ class DatasetReader:
         for info in self.episodes:
             episode = load_episode(info.path, self.config.robots, images=bool(self.config.cameras))
             for robot, arrays in episode.robots.items():
-                track = _Track(episode, robot, arrays, loss_mask_for(arrays.mask, arrays.override))
+                ends = segment_ends(arrays.stretch_start)
+                track = _Track(episode, robot, arrays, loss_mask_for(arrays.mask, arrays.override), ends)
                 track.camera_topics = [self._camera_topic(episode, robot, name) for name in self.config.cameras]
                 number = len(self._tracks)
                 self._tracks.append(track)
                 for tick in range(len(arrays.stamp_ns)):
-                    if not self.config.supervised_only or track.loss_mask[tick:].any():
+                    if not self.config.supervised_only or track.loss_mask[tick : ends[tick]].any():
                         self._index.append((number, tick))
 
     @staticmethod
@@ -128,13 +133,16 @@ class DatasetReader:
         number, t = self._index[i]
         track = self._tracks[number]
         arrays = track.arrays
-        steps = len(arrays.stamp_ns)
+        # The tick's stretch (ticks between two offline gaps of the robot) is the sample's whole
+        # world: history before it is invalid and the chunk past it unsupervised, as at the
+        # episode's own start and end, so no sample crosses a gap.
+        first, steps = int(arrays.stretch_start[t]), int(track.stretch_end[t])
         k = self.config.chunk
         past = t - self.offsets[::-1]  # oldest first
-        valid = past >= 0
-        at = np.clip(past, 0, None)
+        valid = past >= first
+        at = np.clip(past, first, None)
         previous = past - 1
-        prev_actions = np.where((previous >= 0)[:, None], arrays.action[np.clip(previous, 0, None)], 0.0)
+        prev_actions = np.where((previous >= first)[:, None], arrays.action[np.clip(previous, first, None)], 0.0)
         future = np.arange(t, t + k)
         inside = future < steps
         target = np.where(inside[:, None], arrays.action[np.clip(future, None, steps - 1)], 0.0)

@@ -29,6 +29,7 @@ from server.protocol import messages as m
 from . import channels as ch
 from .layout import DatasetLayout
 from .mcap_file import McapFile, RecordingError
+from .offline import METADATA_KEY, OfflineTracker
 from .recover import RecoverReport, RecoveryError, recover_partial
 
 log = logging.getLogger("sai.recorder")
@@ -101,6 +102,7 @@ class _Episode:
     started_ns: int
     dropped: dict[str, list[int]] = field(default_factory=dict)  # topic -> [count, first_ns, last_ns]
     frames_dropped: int = 0
+    offline: OfflineTracker = field(default_factory=OfflineTracker)  # robots off the bus, for the end record
 
 
 class Recorder:
@@ -292,6 +294,8 @@ class Recorder:
         try:
             self._report_drops(episode, topic)
             episode.file.write(topic, message, log_ns)
+            if isinstance(message, m.Event):
+                episode.offline.feed(message.kind, message.detail.get("robot", ""), log_ns)
             transforms = ch.transforms_of(message)
             if transforms is not None:
                 stamp = message.header.stamp_ns  # type: ignore[attr-defined]  states and env states have one
@@ -366,6 +370,7 @@ class Recorder:
                     "ended_ns": str(ended_ns),
                     "duration_s": f"{duration_s:.3f}",
                     "frames_dropped": str(episode.frames_dropped),
+                    METADATA_KEY: episode.offline.record(),
                 },
             )
             path = episode.file.finish()

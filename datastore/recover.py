@@ -8,6 +8,7 @@ the outcome "interrupted". The rebuilt file takes the finished name; the .partia
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,7 @@ from mcap.writer import CompressionType, Writer
 
 from . import channels as ch
 from .layout import PARTIAL, finished_path
+from .offline import METADATA_KEY, OfflineTracker
 
 
 class RecoveryError(Exception):
@@ -44,6 +46,8 @@ def recover_file(source: Path, target: Path) -> RecoverReport:
     schemas: dict[int, int] = {}
     channels: dict[int, int] = {}
     metadata_names: set[str] = set()
+    events: dict[int, bool] = {}  # channel id -> whether it is the events channel
+    offline = OfflineTracker()
     messages = 0
     last_log_ns = 0
     stopped_by = ""
@@ -61,6 +65,7 @@ def recover_file(source: Path, target: Path) -> RecoverReport:
                     if record.id not in schemas:
                         schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
                 elif isinstance(record, Channel):
+                    events[record.id] = record.topic == ch.EVENTS.key()
                     if record.id not in channels:
                         schema = schemas.get(record.schema_id, 0)
                         channels[record.id] = writer.register_channel(
@@ -77,6 +82,9 @@ def recover_file(source: Path, target: Path) -> RecoverReport:
                         )
                         messages += 1
                         last_log_ns = max(last_log_ns, record.log_time)
+                        if events.get(record.channel_id):
+                            event = json.loads(record.data)
+                            offline.feed(event["kind"], event["detail"].get("robot", ""), record.log_time)
                 elif isinstance(record, Metadata):
                     writer.add_metadata(record.name, record.metadata)
                     metadata_names.add(record.name)
@@ -94,6 +102,7 @@ def recover_file(source: Path, target: Path) -> RecoverReport:
                     "notes": "recovered after the recording stopped without closing the file",
                     "recovered": "true",
                     "last_log_ns": str(last_log_ns),
+                    METADATA_KEY: offline.record(),
                 },
             )
         writer.finish()

@@ -28,6 +28,7 @@ def ready_core(token: str | None = None) -> tuple[ConsoleCore, Clock]:
         core.update_state(robot, np.full(ACTION_DIM, 0.1))
     for client in ("alice", "bob"):
         core.client_connected(client, "api")
+    assert [e.kind for e in core.drain_events()] == ["robot_online", "robot_online"]
     return core, clock
 
 

@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 
 from datastore import channels as ch
 from datastore.catalog import check_file, list_episodes, read_info
+from datastore.episode_arrays import load_episode
 from datastore.layout import DatasetLayout
 from datastore.reader import DatasetReader, ReaderConfig
 from tests.support import (
@@ -213,3 +214,67 @@ def test_sigkill_mid_episode_loses_at_most_half_a_second_and_the_next_start_reco
     assert [(i.index, i.outcome) for i in infos] == [(1, "interrupted"), (2, "interrupted"), (3, "aborted")]
     assert problems == []
     assert all(not p.name.endswith(".partial") for p in layout.sessions.iterdir()), "session logs recovered too"
+
+
+def test_a_robot_off_the_bus_mid_episode_is_marked_and_no_sample_crosses_the_gap(tmp_path: Path) -> None:
+    """The simulator frozen for 3 s (SIGSTOP: noticed at its 600 ms lease), then killed: the
+    console keeps recording, marks each robot's offline and online moments, `data ls` / `info`
+    show them, and the training reader builds no sample whose history or chunk spans a gap."""
+    dataset = tmp_path / "dataset"
+    with sim_process("--cameras.no-enabled", tmp_path=str(tmp_path)) as backend:
+        robots = RobotClient(backend)
+        try:
+            robots.wait_ready()
+            with console_process(backend, tmp_path=str(tmp_path), dataset=str(dataset)):
+                operator = OperatorClient(robots.bus, "ada")
+                operator.wait_console()
+                take_a(operator)
+                index = start_episode(operator)
+                drive_for(operator, robots, 1.0)
+                assert backend.process is not None
+                backend.process.send_signal(signal.SIGSTOP)
+                online = lambda: set(operator.call("status").status.robots_online)  # noqa: E731
+                assert wait_until(lambda: not online(), 5.0, 0.05), "a frozen backend's robots go offline"
+                time.sleep(3.0 - 0.6)
+                backend.process.send_signal(signal.SIGCONT)
+                assert wait_until(lambda: online() == {"A", "B"}, 10.0, 0.05)
+                assert operator.call("status").status.episode == index, "the episode kept recording"
+                take_a(operator)  # going offline ended the control: take it again
+                drive_for(operator, robots, 1.0)
+                backend.process.kill()
+                assert wait_until(lambda: not online(), 5.0, 0.05), "a killed backend's robots go offline"
+                time.sleep(0.5)
+                assert operator.call("status").status.episode == index
+                assert operator.call("episode_stop", outcome="aborted").ok
+        finally:
+            robots.close()
+    info = read_info(DatasetLayout(dataset).episode_path(index))
+    spans = [(s.robot, s.end_ns < 0, (s.end_ns - s.start_ns) / 1e9) for s in info.offline]
+    frozen = [d for robot, still, d in spans if robot == "A" and not still]
+    assert len(frozen) == 1 and 2.0 < frozen[0] < 3.5, spans
+    assert sorted(robot for robot, still, _ in spans if still) == ["A", "B"], "killed: offline to the end"
+    rc_log = str(tmp_path / "ls.log")
+    assert spawn_cli(["data", "ls", str(dataset)], rc_log).wait(timeout=60) == 0
+    assert "from" in read_log(rc_log) and "to the end" in read_log(rc_log), read_log(rc_log)
+
+    config = ReaderConfig(chunk=50, history=30, history_frames=8, robots=("A",))
+    reader = DatasetReader(dataset, config)
+    arrays = load_episode(info.path, ("A",)).robots["A"]
+    stamps = arrays.stamp_ns
+    assert np.diff(stamps).max() > 2e9, "the recording has the frozen gap"
+    offsets = reader.offsets
+    assert len(reader) > 50
+    for i in range(len(reader)):
+        sample = reader.sample(i)
+        t = int(sample["tick"])
+        past = (t - offsets[::-1])[sample["history_valid"]]
+        future = np.arange(t, t + config.chunk)[sample["loss_mask"].any(axis=1)]
+        used = np.concatenate([past, future])
+        span_s = (stamps[used.max()] - stamps[used.min()]) / 1e9
+        assert span_s < (used.max() - used.min() + 1) * 0.02 + 0.25, f"sample at tick {t} spans a gap"
+    # The export makes each stretch a LeRobot episode of its own: no delta_timestamps chunk spans a gap.
+    out = tmp_path / "lerobot"
+    export_log = str(tmp_path / "export.log")
+    assert spawn_cli(["export", str(dataset), "--out", str(out), "--cameras"], export_log).wait(timeout=120) == 0
+    exported = json.loads((out / "meta/info.json").read_text())
+    assert exported["total_episodes"] == len(np.unique(arrays.stretch_start)) == 2, read_log(export_log)

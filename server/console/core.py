@@ -144,10 +144,16 @@ class ConsoleCore:
 
     # ------------------------------------------------------------------ robots
     def robot_online(self, robot: str, online: bool) -> None:
+        """A robot's liveliness token came or went: raised as robot_online / robot_offline (the
+        recorder keeps the spans; the reader never lets a sample cross one)."""
         with self._lock:
             if online:
-                self.online.add(robot)
+                if robot not in self.online:
+                    self.online.add(robot)
+                    self._emit("robot_online", robot=robot)
                 return
+            if robot in self.online:
+                self._emit("robot_offline", robot=robot)
             self.online.discard(robot)
             self.measured.pop(robot, None)
             if self.holder is not None and self.holder.robot == robot:
