@@ -1,4 +1,5 @@
-"""Run the benchmarks: `python -m benchmarks [sim] [latency] [console] [recording] [policy] [review]` (default: all)."""
+"""Run the benchmarks: `python -m benchmarks [sim] [latency] [console] [recording] [policy] [review]
+[crash]` (default: all)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from benchmarks import console, latency, policy, recording, review, sim_speed
+from benchmarks import console, crash, latency, policy, recording, review, sim_speed
 
 SUITES = {
     "sim": sim_speed.run,
@@ -16,6 +17,7 @@ SUITES = {
     "recording": recording.run,
     "policy": policy.run,
     "review": review.run,
+    "crash": crash.run,
 }
 
 

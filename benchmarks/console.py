@@ -71,7 +71,7 @@ def run() -> dict[str, float]:
                     page.add_init_script(DRAW_COUNTERS)
                     page.goto(console.url)
                     page.get_by_role("button", name="Release control").wait_for(timeout=60_000)
-                    time.sleep(8.0)  # past SwiftShader's slow start (FACTS.md)
+                    time.sleep(8.0)  # past SwiftShader's slow start (~6 fps for 3-10 s after load)
                     size = f"{viewport['width']}x{viewport['height']}"
                     results[size] = _measure(robots, operator, page, backend.process.pid, console.process.pid)
                     page.close()

@@ -41,7 +41,7 @@ JITTER_SECONDS = 8.0
 
 
 def test_jpegs(count: int = 16) -> list[bytes]:
-    """640x480 frames with the detail of a real scene (~50 kB at quality 80, FACTS.md), each
+    """640x480 frames with the detail of a real scene (~50 kB at quality 80), each
     different (identical frames would let the chunk compressor cheat)."""
     return [test_jpeg(seed) for seed in range(count)]
 

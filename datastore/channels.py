@@ -3,7 +3,7 @@
 Bus messages (server.protocol.messages) are stored as JSON with a JSON Schema generated from the
 same msgspec Struct, so Foxglove shows every field and the training reader decodes with the same
 types. Where a Foxglove well-known schema fits, it is used (protobuf; Foxglove cannot decode
-msgpack, FACTS.md): camera frames are foxglove.CompressedImage, and robot bases and the board
+msgpack): camera frames are foxglove.CompressedImage, and robot bases and the board
 are foxglove.FrameTransforms on /tf, derived from the states, so Foxglove's 3D panel moves them.
 """
 

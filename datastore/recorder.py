@@ -3,8 +3,10 @@
 Callers (the console's control loop and bus callbacks) only append to in-memory queues and
 never wait on the disk. Control, command, mask, event and state messages are never dropped;
 camera frames are dropped when more than FRAME_QUEUE are waiting, counted, and recorded as a
-"frames_dropped" event in the episode. Files are flushed every FLUSH_S so a killed process
-loses at most that much (FACTS.md: an unflushed control-only chunk can lose everything).
+"frames_dropped" event in the episode. Files are flushed every FLUSH_S (a flush also closes
+the MCAP chunk; an unflushed control-only chunk would lose everything), so a killed process
+loses about that much: the documented bound is CRASH_LOSS_BOUND_S, kept with margin for the
+writer's scheduling and a console tick (`python -m benchmarks crash` measures it over 20 kills).
 A disk error ends the episode with a clear message; its .partial file stays for recovery.
 """
 
@@ -34,7 +36,8 @@ from .recover import RecoverReport, RecoveryError, recover_partial
 
 log = logging.getLogger("sai.recorder")
 
-FLUSH_S = 0.25
+FLUSH_S = 0.1
+CRASH_LOSS_BOUND_S = 0.25  # what README and docs/datastore.md promise a SIGKILL loses at most
 LOCK_FILE = ".lock"
 FRAME_QUEUE = 64  # camera frames waiting for the disk before new ones are dropped
 CONTROL_QUEUE_LIMIT = 200_000  # ~10 minutes of control messages: past this the disk cannot keep up

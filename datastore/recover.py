@@ -1,7 +1,7 @@
 """Rebuild an MCAP file that was never finished (a crash, a kill, a full disk).
 
 Every complete record survives a SIGKILL with valid CRCs; the open chunk and the summary are
-missing (FACTS.md). The mcap Python package has no recover function, so this streams the
+missing (measured with mcap 1.6). The mcap Python package has no recover function, so this streams the
 records that read back cleanly into a new, finished file. An episode that had not ended gets
 the outcome "interrupted". The rebuilt file takes the finished name; the .partial goes.
 """

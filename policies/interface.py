@@ -27,7 +27,7 @@ class Observation:
 
 
 class Policy(Protocol):
-    """Every backbone. `predict` may be slow (image models: 15-265 ms on these CPUs, FACTS.md):
+    """Every backbone. `predict` may be slow (image models: 15-265 ms on 2 CPU cores):
     callers run it off the control loop (async_runner.AsyncPolicyRunner)."""
 
     chunk: int  # K

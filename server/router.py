@@ -1,5 +1,5 @@
 """`sai-console router`: a Zenoh router session in Python, for multi-machine setups
-(zenohd is on neither PyPI nor Debian; FACTS.md)."""
+(zenohd is on neither PyPI nor Debian)."""
 
 from __future__ import annotations
 

@@ -194,3 +194,44 @@ def test_the_documented_zenoh_config_loads_and_is_what_a_node_builds() -> None:
     built = BusConfig(connect=["tcp/127.0.0.1:7447"], shared_memory=True).to_zenoh()
     for key in ("mode", "listen/endpoints", "connect/endpoints", "scouting", "transport/link/tx/lease"):
         assert json.loads(documented.get_json(key)) == json.loads(built.get_json(key)), key
+
+
+def _doc() -> str:
+    import pathlib
+
+    return (pathlib.Path(__file__).parents[1] / "docs" / "protocol.md").read_text()
+
+
+def test_every_field_of_every_message_is_in_its_documented_paragraph() -> None:
+    """A strict client written from the doc rejects unknown fields: the doc must list them all."""
+    import inspect
+    import re
+
+    import msgspec
+
+    doc = _doc()
+    for name, cls in inspect.getmembers(m, inspect.isclass):
+        if not (issubclass(cls, msgspec.Struct) and cls.__module__ == m.__name__ and not name.startswith("_")):
+            continue
+        found = re.search(rf"\*\*{name}\*\*(.*?)(\n\n|$)", doc, flags=re.S)
+        text = found.group(1) if found else doc  # Header, Grasp, RobotHealth: in a table or a parent's text
+        for field_name in cls.__struct_fields__:
+            if field_name == "header":
+                continue
+            assert re.search(rf"`{field_name}\b", text), f"{name}.{field_name} is not documented"
+
+
+def test_every_refusal_code_the_console_raises_is_documented() -> None:
+    import pathlib
+    import re
+
+    root = pathlib.Path(__file__).parents[1]
+    codes = {
+        code
+        for path in [*(root / "server").rglob("*.py"), *(root / "web_panels").rglob("*.py")]
+        for code in re.findall(r'ControlError\(\s*"([a-z_]+)"', path.read_text())
+    }
+    assert len(codes) > 15
+    section = _doc().split("### Operator API", 1)[1]
+    for code in sorted(codes):
+        assert f"`{code}`" in section, f"refusal code {code} is not in protocol.md section 9"

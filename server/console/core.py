@@ -222,7 +222,8 @@ class ConsoleCore:
             if robot in self.policies and robot in self.last_command:
                 # An intervention on a policy rollout: start from the command the robot runs now.
                 self.browser.reset_to(self.last_command[robot])
-                self._emit("intervention_started", robot=robot, operator=operator.strip(), dims="all")
+                dims = ",".join(str(d) for d in np.flatnonzero(self.correction))
+                self._emit("intervention_started", robot=robot, operator=operator.strip(), dims=dims)
             else:
                 self._start_from_measured(robot)
             self._pending_stop.discard(robot)

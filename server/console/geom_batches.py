@@ -4,8 +4,8 @@ A software-WebGL browser (no GPU: SwiftShader) pays per mesh and per pixel for e
 draws. One node per body, even batched per unique body geometry, is ~35 meshes for two robots
 and a table; drawing every primitive geom as an instance of one unit box, sphere or cylinder
 (scaled per instance, coloured per instance) is three, plus one per distinct mesh asset. A
-pose update is then one position and one orientation array per batch (FACTS.md: per-node
-updates do not reach 25 Hz there).
+pose update is then one position and one orientation array per batch (measured: per-node
+updates of 40 nodes cost 12-15 ms a cycle and reached the browser at 1-5 Hz).
 
 Planes become thin line grids (an infinite-grid shader over most of the view halves such a
 browser's frame rate). Textures are not drawn: each geom keeps its material or geom colour.

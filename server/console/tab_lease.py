@@ -1,7 +1,7 @@
 """Frozen-tab detection: the tab that holds control must answer an app-level round trip.
 
-A frozen tab keeps its websocket open for tens of seconds (FACTS.md), so disconnects alone
-cannot end its lease. Twice a second the console asks the holding tab for a localStorage item;
+A frozen tab keeps its websocket open for tens of seconds (~47 s measured with viser 1.1), so
+disconnects alone cannot end its lease. Twice a second the console asks the holding tab for a localStorage item;
 that reply needs the tab's JavaScript to run. MISSES_TO_RELEASE unanswered requests in a row
 release its control (a miss is retried at once): a frozen tab loses its robot within about
 PERIOD_S + MISSES_TO_RELEASE * TIMEOUT_S, about 4 s (measured 3.8 s).

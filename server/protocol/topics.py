@@ -16,7 +16,7 @@ T = TypeVar("T", bound=msgspec.Struct)
 
 class Delivery(enum.Enum):
     # Commands, events and everything recorded: reliable, and a full queue blocks the sender
-    # rather than dropping (FACTS.md: the default DROP lost ~25% under load).
+    # rather than dropping (measured here: the default DROP lost ~25% of 200 B messages under load).
     RELIABLE = "reliable"
     # Previews (camera frames): reliable transport, but a congested link drops the frame.
     PREVIEW = "preview"

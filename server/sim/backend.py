@@ -222,7 +222,8 @@ class SimBackend:
         self._event("reset", seed=str(seed), perturbation=f"{perturbation:g}")
         self._publish_tick_outputs(self.now()[1], executed={})
 
-    def status(self) -> m.BackendStatus:
+    def status(self, seq: int = 0) -> m.BackendStatus:
+        """`seq`: the published status's next number; a query's reply carries 0 (protocol section 2)."""
         now_s, now_ns = self.now()
         robots = {}
         for robot, io in self.robots.items():
@@ -236,7 +237,7 @@ class SimBackend:
                 last_command_age_ms=-1.0 if age is None else age * 1e3,
             )
         return m.BackendStatus(
-            header=m.Header(stamp_ns=now_ns, seq=self.status_pub.seq.next(), robot=m.ENV_ID),
+            header=m.Header(stamp_ns=now_ns, seq=seq, robot=m.ENV_ID),
             backend=self.name,
             pacing=self.pacing,
             tick=self.world.tick,
@@ -401,7 +402,7 @@ class SimBackend:
                     self._rtf = (self.world.data.time - window[1]) / max(now - window[0], 1e-9)
                     window = (now, self.world.data.time)
                     next_status = now + 1.0
-                    status = self.status()
+                    status = self.status(self.status_pub.seq.next())
                     self.status_pub.put(status)
                     self.status_line.show(status)
         finally:

@@ -24,7 +24,7 @@ HOME_SHOULDER_LIFT = -0.12
 BOARD_SIZE = (0.90, 0.60, 0.024)  # length along x (between robots), width, thickness
 BOARD_GRIP_INSET = 0.05  # grasp points this far inside the board's short edges
 BOARD_MASS = 2.0
-CLOTH_COUNT = (12, 8)  # vertices along x (between robots) and y; FACTS.md: keep it coarse
+CLOTH_COUNT = (12, 8)  # vertices along x (between robots) and y; coarse: two robots + 15x15 ran at 0.48x real time
 CLOTH_SPACING_X = 0.075
 
 
