@@ -237,3 +237,19 @@ def test_env_state_when_present_is_valid(client: RobotClient) -> None:
     env = client.rx.env[-1]
     assert env.header.robot == m.ENV_ID
     assert env.object_pose or env.cloth_vertices
+
+
+def test_published_status_is_numbered_plus_one_per_message_while_queries_are_answered(client: RobotClient) -> None:
+    """seq is per key (section 2): status replies must not take numbers from the 1 Hz stream."""
+    published: list[int] = []
+    sub = client.bus.subscribe(
+        t.STATUS, lambda status, _key: published.append(status.header.seq), backend=client.backend.name
+    )
+    try:
+        deadline = time.monotonic() + 3.5
+        while time.monotonic() < deadline:
+            assert client.status().header.seq == 0, "a query's reply carries seq 0"
+            time.sleep(0.1)
+    finally:
+        client.bus.undeclare(sub)
+    assert len(published) >= 3 and all(b == a + 1 for a, b in itertools.pairwise(published)), published
