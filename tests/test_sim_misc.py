@@ -81,3 +81,29 @@ def test_sim_started_as_a_user_starts_it_publishes_camera_frames(tmp_path) -> No
             assert "DISPLAY" not in backend.log()
         finally:
             client.close()
+
+
+def test_cameras_are_warm_before_start_returns_so_the_control_loop_never_waits_on_them() -> None:
+    """The first render (GL and MuJoCo render contexts, shaders) took 113 ms of the backend's
+    loop once its robots were live; start() now pays it before the backend joins the bus."""
+    from server.sim.cameras import CameraStream, CameraWorker
+    from server.sim.scenes import build_scene
+    from server.sim.world import SimWorld
+
+    build = build_scene("painting")
+    world = SimWorld(build.xml, build.spec)
+    streams = tuple(
+        CameraStream(owner, name, cam, w, h, 5)
+        for owner, name, cam, w, h in [("env", "top", build.spec.shared_cameras["top"], 320, 240)]
+        + [("A", name, cam, 160, 120) for name, cam in build.spec.robots["A"].cameras.items()]
+    )
+    frames = []
+    worker = CameraWorker(world.model, frames.append)
+    started = time.perf_counter()
+    worker.start(streams)
+    print(f"camera warm-up: {(time.perf_counter() - started) * 1e3:.0f} ms before start() returned")
+    try:
+        assert worker.error is None and worker.warmed == len(streams) == 3
+        assert frames == [], "the warm-up publishes nothing"
+    finally:
+        worker.stop()

@@ -151,7 +151,7 @@ class SimBackend:
         self.bus.serve(t.STEP, self._on_step, backend=self.name)
         self.bus.serve(t.STATUS_QUERY, lambda _req: self.status(), backend=self.name)
         self.bus.serve(t.DESCRIPTION, lambda _req: self.description(), backend=self.name)
-        self.cameras.start()
+        self.cameras.start(self.streams)  # warm before any robot is on the bus
         self.bus.declare_alive(t.Role.BACKEND, self.name)
         for robot in self.robots:
             self.bus.declare_alive(t.Role.ROBOT, robot)

@@ -3,6 +3,12 @@
 The physics thread hands over a snapshot (qpos + time) through a one-slot mailbox and never
 waits: if the renderer is still busy with the previous snapshot, the older one is dropped and
 counted (camera frames are previews; DESIGN.md principle 4).
+
+Making a GL context and MuJoCo's render context, and the first render of each camera (shader
+compilation), hold the interpreter for 100+ ms here, and far longer on a machine whose disk
+cache is cold: done on the first frame, that stalled the control loop of a backend whose robots
+were already on the bus (a conformance test saw 35 of 50 states in a second). `start()` does it
+all before it returns, so the backend declares its robots only once rendering is warm.
 """
 
 from __future__ import annotations
@@ -71,9 +77,17 @@ class CameraWorker:
         self.failed = 0
         self.error: str | None = None  # set when rendering cannot work at all (no GL context)
         self._thread = threading.Thread(target=self._run, name="camera-render", daemon=True)
+        self._ready = threading.Event()
+        self._warm_up: tuple[CameraStream, ...] = ()
+        self.warmed = 0  # streams rendered once by start(), before the control loop
 
-    def start(self) -> None:
+    def start(self, streams: tuple[CameraStream, ...] = (), timeout_s: float = 60.0) -> None:
+        """Start the render thread and wait until it has a renderer for every stream's size and
+        has rendered each stream once (or has failed: `error` then says why)."""
+        self._warm_up = streams
         self._thread.start()
+        if streams and not self._ready.wait(timeout_s):
+            log.warning("camera warm-up still running after %.0f s; the control loop starts anyway", timeout_s)
 
     def submit(self, snapshot: Snapshot) -> None:
         """Never blocks. A snapshot not yet picked up is replaced (and counted as dropped)."""
@@ -102,6 +116,10 @@ class CameraWorker:
         data = mujoco.MjData(self._model)
         renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         try:
+            ok = self._prepare(renderers, data)
+            self._ready.set()
+            if not ok:
+                return
             while True:
                 with self._cond:
                     self._busy = False
@@ -120,14 +138,8 @@ class CameraWorker:
                     mujoco.mj_flex(self._model, data)
                 for stream in snapshot.streams:
                     size = (stream.width, stream.height)
-                    if size not in renderers:
-                        try:
-                            renderers[size] = mujoco.Renderer(self._model, stream.height, stream.width)
-                        except Exception as error:  # no usable GL: cameras are off, control goes on
-                            self._fail(
-                                f"offscreen rendering unavailable (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {error}"
-                            )
-                            return
+                    if size not in renderers and not self._add_renderer(renderers, size):
+                        return
                     try:
                         self._render(renderers[size], data, stream, snapshot.stamp_ns)
                     except Exception:
@@ -136,6 +148,37 @@ class CameraWorker:
         finally:
             for renderer in renderers.values():
                 renderer.close()
+
+    def _add_renderer(self, renderers: dict[tuple[int, int], mujoco.Renderer], size: tuple[int, int]) -> bool:
+        try:
+            renderers[size] = mujoco.Renderer(self._model, size[1], size[0])
+            return True
+        except Exception as error:  # no usable GL: cameras are off, control goes on
+            self._fail(f"offscreen rendering unavailable (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {error}")
+            return False
+
+    def _prepare(self, renderers: dict[tuple[int, int], mujoco.Renderer], data: mujoco.MjData) -> bool:
+        """Renderers for every stream's size and one render of each stream (nothing published)."""
+        if not self._warm_up:
+            return True
+        mujoco.mj_forward(self._model, data)
+        for stream in self._warm_up:
+            size = (stream.width, stream.height)
+            if size not in renderers and not self._add_renderer(renderers, size):
+                return False
+            renderer = renderers[size]
+            try:
+                renderer.update_scene(data, camera=stream.mjcf_camera)
+                renderer.render()
+                if stream.partner_mask and self._partner_geoms.size:
+                    renderer.enable_segmentation_rendering()
+                    renderer.update_scene(data, camera=stream.mjcf_camera)
+                    renderer.render()
+                    renderer.disable_segmentation_rendering()
+                self.warmed += 1
+            except Exception:
+                log.exception("warming up %s/%s failed", stream.owner, stream.name)
+        return True
 
     def _fail(self, reason: str) -> None:
         log.error("cameras disabled: %s", reason)
