@@ -395,11 +395,20 @@ def choose(page, label: str, option: str) -> None:
     page.get_by_role("option", name=option, exact=True).click()
 
 
-def fill_number(page, label: str, value: str) -> None:
+def fill_number(page, label: str, value: str, handle=None) -> None:
+    """Type `value` into the number input labelled `label` and press Enter. With the server's
+    `handle`, wait until the console has the value: typed while the page re-renders the panel
+    for the previous input's echo, a number can be lost (seen for "First seed" right after
+    "Rollouts"), and a person would then type it again; so does this, once."""
     row = page.locator("div.mantine-Flex-root", has=page.get_by_text(label, exact=True)).last
-    box = row.locator("input").first
-    box.fill(value)
-    box.press("Enter")
+    for attempt in range(2):
+        box = row.locator("input").first
+        box.fill(value)
+        box.press("Enter")
+        if handle is None or wait_until(lambda: str(handle.value) in (value, f"{value}.0"), 5.0, 0.05):
+            return
+        print(f"{label}: {value} did not reach the console (attempt {attempt + 1}); typing it again")
+    raise AssertionError(f"{label}: the console never received {value}")
 
 
 def test_eval_rollouts_started_in_the_page_are_recorded_with_checkpoints_and_pauses(stack: Stack, browser) -> None:
@@ -413,12 +422,12 @@ def test_eval_rollouts_started_in_the_page_are_recorded_with_checkpoints_and_pau
         assert wait_until(lambda: {"pi-A-page", "pi-B-page"} <= set(stack.app.eval_panel.policy_a.options), 10.0)
         choose(page, "Policy on A", "pi-A-page")
         choose(page, "Policy on B", "pi-B-page")
-        fill_number(page, "Rollouts", "1")
-        fill_number(page, "First seed", "5")
+        panel = stack.app.eval_panel
+        fill_number(page, "Rollouts", "1", panel.rollouts)
+        fill_number(page, "First seed", "5", panel.first_seed)
         pauses = page.locator("div.mantine-Flex-root", has=page.get_by_text("Pauses", exact=True)).last
         pauses.locator("input").first.fill("enter_path:B:0.5")
         pauses.locator("input").first.press("Enter")
-        panel = stack.app.eval_panel
         assert wait_until(lambda: (panel.policy_b.value, panel.pauses.value) == ("pi-B-page", "enter_path:B:0.5"), 10.0)
         page.get_by_role("button", name="Run eval").click()
         page.get_by_text("1/1 rollouts, 1 succeeded. Done.").wait_for(timeout=90_000)

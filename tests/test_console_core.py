@@ -351,6 +351,8 @@ def test_taking_control_with_a_correction_corrects_only_those_dims_from_the_firs
     core.take_control("alice", "A", "Alice", correction=list(BASE))
     first = core.tick_detailed()["A"]
     assert first.human_dims.tolist() == [d in BASE for d in range(ACTION_DIM)], "never all dims, not even once"
+    (started,) = [e for e in core.drain_events() if e.kind == "intervention_started"]
+    assert started.detail["dims"] == "0,1,2", "the event names the dims corrected"
 
 
 def test_a_partner_pause_holds_for_its_duration_and_is_reported() -> None:

@@ -107,3 +107,25 @@ def test_cameras_are_warm_before_start_returns_so_the_control_loop_never_waits_o
         assert frames == [], "the warm-up publishes nothing"
     finally:
         worker.stop()
+
+
+def test_bus_option_help_is_each_options_own_and_cites_nothing_outside_the_project() -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "server.cli", "serve", "--help"], capture_output=True, text=True, timeout=60
+    )
+    assert result.returncode == 0
+    text = " ".join(result.stdout.replace("│", " ").split())
+    assert "--bus.lease-ms INT Lease of this node's links in ms" in text and "(default: 600)" in text
+    assert "--bus.no-shared-memory Zenoh shared memory between processes" in text
+
+
+def test_no_source_or_doc_cites_a_file_the_project_does_not_have() -> None:
+    """Comments and help texts once cited a FACTS.md that lives outside the repository."""
+    import pathlib
+
+    root = pathlib.Path(__file__).parents[1]
+    outside = "FACTS" + ".md"
+    dirs = ("server", "web_panels", "policies", "datastore", "benchmarks", "docs")
+    files = [p for d in dirs for p in (root / d).rglob("*") if p.suffix in (".py", ".md")]
+    citing = [str(p.relative_to(root)) for p in [*files, root / "README.md"] if outside in p.read_text()]
+    assert citing == []
