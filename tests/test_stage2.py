@@ -13,6 +13,7 @@ from mcap.reader import make_reader
 
 from datastore import channels as ch
 from datastore.catalog import read_info
+from datastore.episode_arrays import load_episode
 from datastore.layout import DatasetLayout
 from datastore.reader import DatasetReader, ReaderConfig
 from policies.interface import Observation
@@ -141,7 +142,14 @@ def test_stage2_runs_a_varied_policy_on_a_while_the_operator_drives_b(tmp_path: 
     reader = DatasetReader(Path(console.dataset), ReaderConfig(chunk=10, stages=("stage2",)))
     robots_sampled = {str(reader.sample(i)["robot"]) for i in range(len(reader))}
     assert robots_sampled == {"B"}, "stage 2 trains B only"
-    assert reader.sample(0)["loss_mask"].all()
+    # The loss mask is the recorded one: all dims wherever the operator's command drove B. Only
+    # B's first tick or two lack one: they executed a command sent just before the episode began.
+    arrays = load_episode(episode, ("B",)).robots["B"]
+    unlabelled = np.flatnonzero(~arrays.mask.any(axis=1))
+    assert unlabelled.tolist() == list(range(len(unlabelled))) and len(unlabelled) <= 3, unlabelled
+    assert arrays.mask[len(unlabelled) :].all()
+    first_labelled = next(i for i in range(len(reader)) if int(reader.sample(i)["tick"]) == len(unlabelled))
+    assert reader.sample(first_labelled)["loss_mask"].all()
 
 
 def test_a_stage1_episode_a_policy_drove_yields_no_training_sample(tmp_path: Path) -> None:

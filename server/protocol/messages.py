@@ -394,7 +394,7 @@ class OperatorRequest(_Base):
     robot: str = ""  # take_control
     force: bool = False  # take_control: take over from another holder
     override: bool = False  # take_control: take a robot the stage does not teleoperate (safety override)
-    token: str = ""  # take_control when the console requires an operator token
+    token: str = ""  # take_control, run_policy and reset_estop, when the console requires an operator token
     source: str = ""  # select_source
     stage: str = ""  # set_stage, episode_start (empty: the console's stage): stage1, stage2, stage3 or eval
     seed: int = 0  # episode_start: the seed the scene was reset with
