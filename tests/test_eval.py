@@ -179,3 +179,24 @@ def test_a_background_eval_stopped_mid_rollout_records_it_as_aborted_and_leaves_
                 node.close()
     (info,) = list_episodes(Path(stack.console.dataset))[0]
     assert (info.stage, info.outcome) == ("eval", "aborted")
+
+
+@pytest.mark.parametrize("task", ["painting", "tablecloth"])
+@pytest.mark.parametrize("human_for", ["A", "B"])
+def test_the_compliant_partner_stands_in_for_either_robot(task: str, human_for: str) -> None:
+    """Stage 1 demonstrates either robot: the scripted demonstrator of the other one, with the
+    partner holding the replaced robot's side, reaches every checkpoint of the task in order."""
+    robot = "B" if human_for == "A" else "A"
+    build = build_scene(task, human_for=human_for)
+    assert set(build.spec.robots) == {robot}
+    world = SimWorld(build.xml, build.spec)
+    world.reset(0)
+    env = env_state_of(world, 0, 0)
+    held = sorted(g.target for g in env.grasps if g.gripper.startswith("partner/"))
+    prefix = "board" if task == "painting" else "cloth"
+    assert held == [f"{prefix}/{human_for}_left", f"{prefix}/{human_for}_right"], "it holds the replaced robot's side"
+    tracker = CheckpointTracker(task)
+    reached: list[str] = []
+    for tick in run_in_world(world, {robot: ScriptedPolicy(task, robot)}, 14.0):
+        reached += [r.name for r in tracker.update(env_state_of(world, tick, tick))]
+    assert reached == [c.name for c in checkpoints(task)]

@@ -122,7 +122,7 @@ def stage1_episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
     helper holding the other side (it never lets go). As in a console recording, each tick's
     environment state comes first and robot A's state a few milliseconds later."""
     root = tmp_path_factory.mktemp("stage1")
-    build = build_scene("painting", partner=True)
+    build = build_scene("painting", human_for="B")
     world = SimWorld(build.xml, build.spec)
     world.reset(0)
     recorder = Recorder(root, model=describe_world(world, "sim", {}, T0))

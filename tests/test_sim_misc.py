@@ -7,6 +7,7 @@ import sys
 import time
 
 from server.protocol import messages as m
+from server.protocol import topics as t
 from server.sim.status_line import format_status
 from tests.support import RobotClient, sim_process, wait_until
 
@@ -129,3 +130,14 @@ def test_no_source_or_doc_cites_a_file_the_project_does_not_have() -> None:
     files = [p for d in dirs for p in (root / d).rglob("*") if p.suffix in (".py", ".md")]
     citing = [str(p.relative_to(root)) for p in [*files, root / "README.md"] if outside in p.read_text()]
     assert citing == []
+
+
+def test_sim_with_the_partner_standing_in_for_a_drives_robot_b_alone(tmp_path) -> None:
+    with sim_process("--cameras.no-enabled", "--partner", "human", "--human-for", "A", tmp_path=str(tmp_path)) as sim:
+        client = RobotClient(sim, robots=("B",))
+        try:
+            client.wait_ready()
+            assert not client.bus.alive(t.Role.ROBOT, "A"), "robot A's place is the partner's"
+            assert [r.robot for r in client.description().robots] == ["B"]
+        finally:
+            client.close()

@@ -60,8 +60,9 @@ class _Scene:
         return self.holders(prefix) - {PARTNER}
 
     def both_hold(self, prefix: str) -> bool:
-        sides = self.holders(prefix)
-        return "A" in sides and ("B" in sides or PARTNER in sides)
+        """Both sides of the object are held: by robots A and B, or by one of them and the Stage-1
+        partner standing in for the other (there are only two sides)."""
+        return len(self.holders(prefix) & {"A", "B", PARTNER}) >= 2
 
     # Board.
     def rise(self) -> float:

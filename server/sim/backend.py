@@ -46,7 +46,7 @@ def load_world(config: SimConfig) -> SimWorld:
         xml = config.mjcf.read_text()
         assets = _load_assets(config.mjcf.parent)
         return SimWorld(xml, spec, assets=assets, control_hz=config.control_hz)
-    build = build_scene(config.task, partner=config.partner == "human")
+    build = build_scene(config.task, human_for=config.human_for if config.partner == "human" else None)
     return SimWorld(build.xml, build.spec, control_hz=config.control_hz)
 
 
@@ -138,9 +138,7 @@ class SimBackend:
             every = max(1, round(hz / cc.wrist_hz))
             for robot, spec in self.world.spec.robots.items():
                 for name, cam in spec.cameras.items():
-                    streams.append(
-                        CameraStream(robot, name, cam, cc.wrist_width, cc.wrist_height, every, masks and robot == "A")
-                    )
+                    streams.append(CameraStream(robot, name, cam, cc.wrist_width, cc.wrist_height, every, masks))
         return tuple(streams)
 
     def start(self) -> None:

@@ -29,7 +29,9 @@ class CameraConfig:
 class SimConfig:
     task: Literal["painting", "tablecloth"] = "painting"
     partner: Literal["robot", "human"] = "robot"
-    """robot: robots A and B. human: Stage 1, a compliant human-like partner replaces B."""
+    """robot: robots A and B. human: Stage 1, a compliant human-like partner replaces one robot."""
+    human_for: Literal["A", "B"] = "B"
+    """With --partner human: the robot the partner stands in for (B: demonstrate A; A: demonstrate B)."""
     lockstep: bool = False
     """Advance only on step queries (deterministic, faster than real time) instead of pacing."""
     seed: int = 0
@@ -57,3 +59,5 @@ class ExportSceneConfig:
     """Folder to write scene.xml and mapping.json into (created if missing)."""
     task: Literal["painting", "tablecloth"] = "painting"
     partner: Literal["robot", "human"] = "robot"
+    human_for: Literal["A", "B"] = "B"
+    """With --partner human: the robot the partner stands in for."""

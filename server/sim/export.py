@@ -12,7 +12,7 @@ from .scenes import build_scene
 
 
 def export_scene(config: ExportSceneConfig) -> tuple[Path, Path]:
-    build = build_scene(config.task, partner=config.partner == "human")
+    build = build_scene(config.task, human_for=config.human_for if config.partner == "human" else None)
     config.out.mkdir(parents=True, exist_ok=True)
     xml_path = config.out / "scene.xml"
     mapping_path = config.out / "mapping.json"

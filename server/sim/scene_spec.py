@@ -52,7 +52,7 @@ class ClothSpec(msgspec.Struct, forbid_unknown_fields=True):
 
 
 class PartnerSpec(msgspec.Struct, forbid_unknown_fields=True):
-    """The compliant human-like partner of Stage 1, standing where robot B would."""
+    """The compliant human-like partner of Stage 1, standing where the robot it replaces would."""
 
     base_joints: list[str]
     base_actuators: list[str]
@@ -62,7 +62,7 @@ class PartnerSpec(msgspec.Struct, forbid_unknown_fields=True):
     grasps: list[GraspSlot]  # always active: the partner never lets go
     body: str  # root body; every geom under it gets the partner segmentation id
     initial_base: list[float]
-    mirror_targets: list[str]  # sites of robot A's side whose height the partner matches
+    mirror_targets: list[str]  # sites (or bodies) of the other robot's side whose height the partner matches
 
 
 class SceneSpec(msgspec.Struct, forbid_unknown_fields=True):

@@ -1,4 +1,4 @@
-"""Procedural task scenes: two robots (or robot A and the Stage-1 partner), a table, the object.
+"""Procedural task scenes: two robots (or one robot and the Stage-1 partner), a table, the object.
 
 Geometry is derived from the robot's forward kinematics, so the object's grasp points sit
 exactly under the grippers' reach: robot A stands at -x facing +x, robot B at +x facing -x.
@@ -96,11 +96,16 @@ def _robot_spec(robot: str, base: tuple[float, float, float]) -> RobotSpec:
 
 
 def _partner(base_x: float, hand_points: list[tuple[float, float, float]]) -> tuple[str, str]:
-    """MJCF body, actuators and contact-free geoms of the Stage-1 human-like partner at +x."""
+    """MJCF body, actuators and contact-free geoms of the Stage-1 human-like partner standing at
+    (base_x, 0) and facing the table: -x from B's place (base_x > 0), +x from A's. Its body frame
+    is turned with it, so its hands, springs and walking all act in its own frame."""
     hands, hand_acts = [], []
     skin, shirt = "0.87 0.72 0.60 1", "0.35 0.55 0.35 1"
+    facing = -1.0 if base_x > 0 else 1.0  # +1: the partner faces +x (it stands in for A)
+    yaw = 0.0 if facing < 0 else math.pi  # the figure's geometry is drawn facing -x
     for (hx, hy, hz), side in zip(hand_points, ("left", "right"), strict=True):
-        lx, ly = hx - base_x, hy  # hand position relative to the partner's root at (base_x, 0)
+        # Hand position in the partner's frame: the world offset from its root, turned by -yaw.
+        lx, ly = (hx - base_x, hy) if facing < 0 else (base_x - hx, -hy)
         hands.append(f"""
         <body name="partner_{side}_hand" pos="{lx} {ly} {hz}">
           <joint name="partner_{side}_hx" type="slide" axis="1 0 0" stiffness="150" damping="40"/>
@@ -113,7 +118,7 @@ def _partner(base_x: float, hand_points: list[tuple[float, float, float]]) -> tu
             f'<position name="partner_{side}_hz_act" joint="partner_{side}_hz" kp="800" forcerange="-200 200"/>'
         )
     body = f"""
-    <body name="partner" pos="{base_x} 0 0">
+    <body name="partner" pos="{base_x} 0 0" euler="0 0 {yaw}">
       <joint name="partner_x" type="slide" axis="1 0 0" damping="30"/>
       <joint name="partner_y" type="slide" axis="0 1 0" damping="30"/>
       <joint name="partner_yaw" type="hinge" axis="0 0 1" damping="30"/>
@@ -185,20 +190,25 @@ def _scene_xml(bodies: str, actuators: str, equalities: str, table_top: float, t
 </mujoco>"""
 
 
+ROBOT_PLACES = {"A": (-1.0, 0.0), "B": (1.0, math.pi)}  # robot -> (side of the table in x, yaw)
+
+
 def _robots_and_partner(
-    partner: bool, reach: ArmReach, half_span: float
+    human_for: str | None, reach: ArmReach, half_span: float
 ) -> tuple[list[str], list[str], list[str], dict[str, RobotSpec], float]:
-    """Bodies/actuators/equalities of A (and B unless the Stage-1 partner stands in)."""
+    """Bodies/actuators/equalities of robots A and B, except the one the Stage-1 partner
+    stands in for (`human_for`)."""
+    if human_for not in (None, *ROBOT_PLACES):
+        raise ValueError(f"the human-like partner stands in for robot A or B, not {human_for!r}")
     robot_x = half_span + reach.forward
-    bodies = [rm.robot_body("A_", rm.ROBOT_COLORS["A"])]
-    actuators = [rm.robot_actuators("A_")]
-    equalities = [rm.robot_equalities("A_")]
-    robots = {"A": _robot_spec("A", (-robot_x, 0.0, 0.0))}
-    if not partner:
-        bodies.append(rm.robot_body("B_", rm.ROBOT_COLORS["B"]))
-        actuators.append(rm.robot_actuators("B_"))
-        equalities.append(rm.robot_equalities("B_"))
-        robots["B"] = _robot_spec("B", (robot_x, 0.0, math.pi))
+    bodies, actuators, equalities, robots = [], [], [], {}
+    for robot, (side, yaw) in ROBOT_PLACES.items():
+        if robot == human_for:
+            continue
+        bodies.append(rm.robot_body(f"{robot}_", rm.ROBOT_COLORS[robot]))
+        actuators.append(rm.robot_actuators(f"{robot}_"))
+        equalities.append(rm.robot_equalities(f"{robot}_"))
+        robots[robot] = _robot_spec(robot, (side * robot_x, 0.0, yaw))
     return bodies, actuators, equalities, robots, robot_x
 
 
@@ -245,7 +255,8 @@ def _add_partner(
     actuators: list[str],
     equalities: list[str],
 ) -> PartnerSpec:
-    """The Stage-1 partner at B's place, holding `held` (side, target, body, site) from the start."""
+    """The Stage-1 partner at `robot_x` (the place of the robot it stands in for), holding `held`
+    (side, target, body, site) from the start."""
     body, acts = _partner(robot_x, hand_points)
     bodies.append(body)
     actuators.append(acts)
@@ -266,11 +277,11 @@ def _add_partner(
     return _partner_spec(grasps, mirror)
 
 
-def build_painting(partner: bool = False) -> SceneBuild:
+def build_painting(human_for: str | None = None) -> SceneBuild:
     reach = arm_reach()
     length, width, thick = BOARD_SIZE
     half_span = length / 2 - BOARD_GRIP_INSET
-    bodies, actuators, equalities, robots, robot_x = _robots_and_partner(partner, reach, half_span)
+    bodies, actuators, equalities, robots, robot_x = _robots_and_partner(human_for, reach, half_span)
     board_z = reach.height
     handles = {  # grasp point name -> board-frame position
         "A_left": (-half_span, reach.lateral),
@@ -292,12 +303,15 @@ def build_painting(partner: bool = False) -> SceneBuild:
     targets = [(f"board/{h}", "board", f"board_{h}") for h in handles]
     slots = _robot_grasp_slots(robots, "weld", targets, equalities)
     partner_spec = None
-    if partner:
-        points = [(half_span, -reach.lateral, board_z), (half_span, reach.lateral, board_z)]
-        held = [("left", "board/B_left", "board", "board_B_left"), ("right", "board/B_right", "board", "board_B_right")]
-        partner_spec = _add_partner(
-            robot_x, points, "weld", held, ["board_A_left", "board_A_right"], bodies, actuators, equalities
-        )
+    if human_for is not None:
+        other = "A" if human_for == "B" else "B"
+        side = ROBOT_PLACES[human_for][0]
+        # Its hands take the grasp points of the robot it stands in for, left and right as that
+        # robot's would; it lifts to match the other robot's side.
+        points = [(*handles[f"{human_for}_{hand}"], board_z) for hand in ("left", "right")]
+        held = [(hand, f"board/{human_for}_{hand}", "board", f"board_{human_for}_{hand}") for hand in ("left", "right")]
+        mirror = [f"board_{other}_left", f"board_{other}_right"]
+        partner_spec = _add_partner(side * robot_x, points, "weld", held, mirror, bodies, actuators, equalities)
     table_top = board_z - thick / 2
     xml = _scene_xml("".join(bodies), "\n    ".join(actuators), "\n    ".join(equalities), table_top, (0.32, 0.36))
     spec = SceneSpec(
@@ -312,12 +326,12 @@ def build_painting(partner: bool = False) -> SceneBuild:
     return SceneBuild(xml=xml, spec=spec)
 
 
-def build_tablecloth(partner: bool = False) -> SceneBuild:
+def build_tablecloth(human_for: str | None = None) -> SceneBuild:
     reach = arm_reach()
     nx, ny = CLOTH_COUNT
     spacing_y = 2 * reach.lateral / (ny - 1)
     half_span = CLOTH_SPACING_X * (nx - 1) / 2
-    bodies, actuators, equalities, robots, robot_x = _robots_and_partner(partner, reach, half_span)
+    bodies, actuators, equalities, robots, robot_x = _robots_and_partner(human_for, reach, half_span)
     radius = 0.008
     cloth_z = reach.height
     # flexcomp numbers vertices with y fastest: index = ix * ny + iy.
@@ -331,13 +345,19 @@ def build_tablecloth(partner: bool = False) -> SceneBuild:
     targets = [(f"cloth/{c}", f"cloth_{i}", "") for c, i in corners.items()]
     slots = _robot_grasp_slots(robots, "connect", targets, equalities)
     partner_spec = None
-    if partner:
-        points = [(half_span, -reach.lateral, cloth_z), (half_span, reach.lateral, cloth_z)]
+    if human_for is not None:
+        other = "A" if human_for == "B" else "B"
+        side = ROBOT_PLACES[human_for][0]
+        # A's left corner is at +y, B's (facing -x) at -y: the hands take that robot's corners.
+        hand_y = {("A", "left"): reach.lateral, ("A", "right"): -reach.lateral}
+        hand_y |= {("B", "left"): -reach.lateral, ("B", "right"): reach.lateral}
+        points = [(side * half_span, hand_y[(human_for, hand)], cloth_z) for hand in ("left", "right")]
         held = [
-            (side, f"cloth/{c}", f"cloth_{corners[c]}", "") for side, c in (("left", "B_left"), ("right", "B_right"))
+            (hand, f"cloth/{human_for}_{hand}", f"cloth_{corners[f'{human_for}_{hand}']}", "")
+            for hand in ("left", "right")
         ]
-        mirror = [f"cloth_{corners['A_left']}", f"cloth_{corners['A_right']}"]
-        partner_spec = _add_partner(robot_x, points, "connect", held, mirror, bodies, actuators, equalities)
+        mirror = [f"cloth_{corners[f'{other}_left']}", f"cloth_{corners[f'{other}_right']}"]
+        partner_spec = _add_partner(side * robot_x, points, "connect", held, mirror, bodies, actuators, equalities)
     table_top = cloth_z - radius
     xml = _scene_xml(
         "".join(bodies),
@@ -357,15 +377,17 @@ def build_tablecloth(partner: bool = False) -> SceneBuild:
     return SceneBuild(xml=xml, spec=spec)
 
 
-TASKS: dict[str, Callable[[bool], SceneBuild]] = {
+TASKS: dict[str, Callable[[str | None], SceneBuild]] = {
     "painting": build_painting,
     "tablecloth": build_tablecloth,
 }
 
 
-def build_scene(task: str, partner: bool = False) -> SceneBuild:
+def build_scene(task: str, human_for: str | None = None) -> SceneBuild:
+    """The task's scene with robots A and B, or with the Stage-1 human-like partner standing in
+    for robot `human_for` ("A" or "B")."""
     try:
         builder = TASKS[task]
     except KeyError:
         raise ValueError(f"unknown task {task!r}; choose one of {sorted(TASKS)}") from None
-    return builder(partner)
+    return builder(human_for)
