@@ -366,6 +366,21 @@ def test_a_correction_mask_and_a_partner_pause_chosen_in_the_page(stack: Stack, 
         page.close()
 
 
+def test_stage1_of_robot_b_is_chosen_in_the_page(stack: Stack, browser) -> None:
+    page = open_page(browser, stack.url)
+    try:
+        choose(page, "Stage 1 teleoperates", "B")
+        assert wait_until(lambda: stack.app.stage_panel.stage1_robot.value == "B", 10.0, 0.05)
+        page.get_by_role("button", name="stage1", exact=True).click()
+        page.get_by_text("Stage 1 (bootstrap B): robot B is teleoperated").wait_for(timeout=30_000)
+        refused = stack.operator.call("take_control", robot="A", operator="Script")
+        assert not refused.ok and refused.error.startswith("not_teleoperated")
+    finally:
+        stack.app.stage_panel.stage1_robot.value = "A"
+        stack.operator.call("set_stage", stage="stage1")
+        page.close()
+
+
 def test_an_episode_started_and_stopped_in_the_page_is_recorded(stack: Stack, browser) -> None:
     page = open_page(browser, stack.url)
     try:

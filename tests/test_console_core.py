@@ -412,3 +412,20 @@ def test_the_stage_decides_who_is_teleoperated_and_an_override_is_never_a_label(
     assert core.tick_detailed()["A"].label
     kinds = [e.kind for e in core.drain_events()]
     assert kinds.count("stage_selected") == 2 and kinds.count("safety_override") == 1
+
+
+def test_stage1_may_teleoperate_b_and_no_other_stage_lets_the_robot_be_chosen() -> None:
+    core, _ = ready_core()
+    rules = core.set_stage("alice", "stage1", "B")
+    assert (rules.teleoperated, rules.title) == ("B", "Stage 1 (bootstrap B)")
+    assert [e.detail for e in core.drain_events() if e.kind == "stage_selected"][-1]["teleoperated"] == "B"
+    with pytest.raises(ControlError) as refused:
+        core.take_control("alice", "A", "Alice")
+    assert refused.value.code == "not_teleoperated"
+    core.take_control("alice", "B", "Alice")
+    assert core.tick_detailed()["B"].label, "B's commands are stage 1's labels"
+    core.release("alice")
+    with pytest.raises(ControlError) as refused:
+        core.set_stage("alice", "stage2", "A")
+    assert refused.value.code == "invalid" and "cannot be A" in str(refused.value)
+    assert core.set_stage("alice", "stage1").teleoperated == "A", "the default stays A"

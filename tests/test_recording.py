@@ -278,3 +278,35 @@ def test_a_robot_off_the_bus_mid_episode_is_marked_and_no_sample_crosses_the_gap
     assert spawn_cli(["export", str(dataset), "--out", str(out), "--cameras"], export_log).wait(timeout=120) == 0
     exported = json.loads((out / "meta/info.json").read_text())
     assert exported["total_episodes"] == len(np.unique(arrays.stretch_start)) == 2, read_log(export_log)
+
+
+def test_a_stage1_demonstration_of_b_with_the_partner_standing_in_for_a(tmp_path: Path) -> None:
+    """Independent Imitation's pi_B(1) needs B's own unilateral demonstrations: the simulator's
+    compliant partner takes A's place and the operator teleoperates B in stage 1."""
+    dataset = tmp_path / "dataset"
+    args = ("--cameras.no-enabled", "--partner", "human", "--human-for", "A")
+    with sim_process(*args, tmp_path=str(tmp_path)) as backend:
+        robots = RobotClient(backend, robots=("B",))
+        try:
+            robots.wait_ready()
+            with console_process(backend, tmp_path=str(tmp_path), dataset=str(dataset)):
+                operator = OperatorClient(robots.bus, "bea")
+                operator.wait_console(robots=("B",))
+                assert operator.call("set_stage", stage="stage1", robot="B").ok
+                assert operator.call("take_control", robot="B", operator="Bea").ok
+                assert operator.call("select_source", source="bus:rig").ok
+                index = start_episode(operator)
+                start = robots.hold_pose_action("B")
+                for i in range(60):
+                    action = start.copy()
+                    action[3] += 0.2 * np.sin(i * 0.05)
+                    operator.teleop("rig", "B", action)
+                    time.sleep(0.02)
+                assert operator.call("episode_stop", outcome="success").ok
+        finally:
+            robots.close()
+    info = read_info(DatasetLayout(dataset).episode_path(index))
+    assert (info.stage, info.teleoperated, info.operator) == ("stage1", "B", "Bea")
+    assert ch.STATE.key("A") not in info.channels, "robot A's place is the partner's"
+    reader = DatasetReader(dataset, ReaderConfig(chunk=10, history=5, history_frames=3, robots=("A", "B")))
+    assert len(reader) > 20 and {str(reader.sample(i)["robot"]) for i in range(len(reader))} == {"B"}

@@ -45,6 +45,13 @@ class StagePanel:
         gui = server.gui
         with gui.add_folder("Stage", order=1.2):
             self.stages = gui.add_button_group("Stage", options=list(STAGES))
+            stage1 = STAGES["stage1"]
+            self.stage1_robot = gui.add_dropdown(
+                "Stage 1 teleoperates",
+                options=list(stage1.teleoperable),
+                initial_value=stage1.teleoperated,
+                hint="B: demonstrate robot B, with the compliant partner standing in for A",
+            )
             self.summary = gui.add_markdown("No stage chosen: free driving, no episodes.")
             self.robot = gui.add_dropdown("Policy robot", options=list(core.robots), initial_value=core.robots[0])
             self.node = gui.add_dropdown("Policy node", options=[str(NO_NODE)], initial_value=str(NO_NODE))
@@ -65,7 +72,7 @@ class StagePanel:
             self.run = gui.add_button("Run policy", color="green")
             self.stop = gui.add_button("Stop policy")
             self.message = gui.add_markdown("")
-        self.stages.on_click(lambda event: self._call(self.episodes.set_stage, event.client, self.stages.value))
+        self.stages.on_click(lambda event: self._call(self._set_stage, event.client, self.stages.value))
         self.run.on_click(lambda event: self._call(self._deploy, event.client))
         self.stop.on_click(lambda event: self._call(self._stop, event.client))
 
@@ -76,6 +83,10 @@ class StagePanel:
         except ControlError as refused:
             self.message.content = f"**Refused:** {refused}"
         self.refresh()
+
+    def _set_stage(self, client: str, stage: str) -> None:
+        robot = self.stage1_robot.value if STAGES[stage].teleoperable else ""
+        self.episodes.set_stage(client, stage, robot)
 
     def _variation(self) -> m.DeploymentVariation:
         stage = self.core.stage

@@ -239,14 +239,15 @@ class ConsoleCore:
     def stage_name(self) -> str:
         return self.stage.name if self.stage is not None else ""
 
-    def set_stage(self, client: str, stage: str) -> StageRules:
+    def set_stage(self, client: str, stage: str, robot: str = "") -> StageRules:
         """Choose the collection stage (server.intervention.stages): it decides which robot is
-        teleoperated (its commands are labels) and which must run policies for an episode."""
+        teleoperated (its commands are labels; `robot` picks it where the stage allows, e.g. B in
+        stage 1) and which must run policies for an episode."""
         with self._lock:
             if client not in self.clients:
                 raise ControlError("unknown_client", f"client {client!r} is not connected")
             try:
-                rules = stage_rules(stage)
+                rules = stage_rules(stage, robot)
             except ValueError as error:
                 raise ControlError("invalid", str(error)) from None
             holder = self.holder
@@ -260,7 +261,7 @@ class ConsoleCore:
                 self.holder = Holder(holder.client, holder.operator, holder.robot, holder.since_s, False)
             if self.stage != rules:
                 self.stage = rules
-                self._emit("stage_selected", stage=rules.name, client=client)
+                self._emit("stage_selected", stage=rules.name, teleoperated=rules.teleoperated, client=client)
             return rules
 
     def missing_policies(self) -> list[str]:

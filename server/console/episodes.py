@@ -39,11 +39,12 @@ class EpisodeControl:
             raise ControlError("recording_off", "this console was started with recording off")
         return self.recorder
 
-    def set_stage(self, client: str, stage: str) -> None:
-        """Choose the collection stage; not while an episode records (its label would lie)."""
+    def set_stage(self, client: str, stage: str, robot: str = "") -> None:
+        """Choose the collection stage (and, in stage 1, the teleoperated robot); not while an
+        episode records (its label would lie)."""
         if self.recorder is not None and self.recorder.episode_index:
             raise ControlError("recording", f"episode {self.recorder.episode_index} is recording; stop it first")
-        self.core.set_stage(client, stage)
+        self.core.set_stage(client, stage, robot)
 
     def start(self, stage: str = "", seed: int = 0, notes: str = "", client: str = "") -> int:
         """Start an episode of `stage` ("" for the console's stage; another one is chosen first,

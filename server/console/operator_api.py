@@ -50,7 +50,7 @@ class OperatorApi:
             "estop": lambda r: self.core.estop_all(r.client),
             "reset_estop": lambda r: self.core.reset_estop(r.client, r.token, r.operator),
             "select_source": lambda r: self.core.select_source(r.client, r.source),
-            "set_stage": lambda r: self.episodes.set_stage(r.client, r.stage),
+            "set_stage": lambda r: self.episodes.set_stage(r.client, r.stage, r.robot),
             "episode_start": lambda r: self.episodes.start(r.stage, r.seed, r.notes, r.client),
             "episode_stop": lambda r: self.episodes.stop(r.outcome, r.notes),
             "run_policy": lambda r: self.deployer.deploy(r.client, r.robot, r.source, r.token, r.variation),

@@ -1,7 +1,9 @@
 """The SAI collection stages, written down once: who is teleoperated, who runs a policy.
 
-- stage1: an operator teleoperates robot A; its partner is a compliant human or passive one
-  (in the simulator: the compliant partner, or a policy node standing in for it).
+- stage1: an operator teleoperates robot A (or B, chosen with the stage: the unilateral
+  demonstrations of B that Independent Imitation trains pi_B(1) from); its partner is a
+  compliant human or passive one (in the simulator: the compliant partner standing in for the
+  other robot, or a policy node).
 - stage2: robot A runs its frozen policy (with bounded deployment variation) and the operator
   teleoperates robot B against it.
 - stage3: both robots run policies; the operator intervenes on robot A, on the dims chosen.
@@ -13,7 +15,7 @@ allowed, recorded, and flagged so that the training reader never uses it as a la
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 
 @dataclass(frozen=True)
@@ -23,6 +25,7 @@ class StageRules:
     teleoperated: str  # the robot whose operator commands are this stage's training labels; "" for none
     policy_robots: tuple[str, ...]  # robots that must run a deployed policy while an episode records
     varied_robot: str  # the robot whose deployment variation the stage exposes; "" for none
+    teleoperable: tuple[str, ...] = ()  # robots that may be chosen as the teleoperated one instead
 
     def is_label(self, robot: str) -> bool:
         return robot == self.teleoperated
@@ -36,7 +39,7 @@ class StageRules:
 STAGES: dict[str, StageRules] = {
     rules.name: rules
     for rules in (
-        StageRules("stage1", "Stage 1 (bootstrap A)", "A", (), ""),
+        StageRules("stage1", "Stage 1 (bootstrap A)", "A", (), "", teleoperable=("A", "B")),
         StageRules("stage2", "Stage 2 (teleoperate B against A's policy)", "B", ("A",), "A"),
         StageRules("stage3", "Stage 3 (intervene on A)", "A", ("A", "B"), ""),
         StageRules("eval", "Evaluation (both policies)", "", ("A", "B"), ""),
@@ -44,8 +47,17 @@ STAGES: dict[str, StageRules] = {
 }
 
 
-def stage_rules(name: str) -> StageRules:
+def stage_rules(name: str, robot: str = "") -> StageRules:
+    """The stage's rules; `robot` picks its teleoperated robot where the stage allows a choice
+    (stage1: A or B), "" keeps the default."""
     try:
-        return STAGES[name]
+        rules = STAGES[name]
     except KeyError:
         raise ValueError(f"unknown stage {name!r}; stages: {', '.join(STAGES)}") from None
+    if not robot or robot == rules.teleoperated:
+        return rules
+    if robot not in rules.teleoperable:
+        raise ValueError(f"{rules.title} teleoperates robot {rules.teleoperated or 'none'}; it cannot be {robot}")
+    return replace(
+        rules, teleoperated=robot, title=rules.title.replace(f"bootstrap {rules.teleoperated}", f"bootstrap {robot}")
+    )

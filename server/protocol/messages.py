@@ -391,7 +391,7 @@ class OperatorRequest(_Base):
     header: Header
     client: str
     operator: str = ""  # the person's name, shown and recorded (take_control)
-    robot: str = ""  # take_control
+    robot: str = ""  # take_control, pause, run_policy, ...; set_stage: stage 1's teleoperated robot (A or B)
     force: bool = False  # take_control: take over from another holder
     override: bool = False  # take_control: take a robot the stage does not teleoperate (safety override)
     token: str = ""  # take_control, run_policy and reset_estop, when the console requires an operator token
