@@ -1,0 +1,197 @@
+"""A scripted stand-in for the person who demonstrates one robot's side of a task (Stage 1).
+
+It decides, each control tick, the 17-dim teleop target a person at the console would send:
+reach for the object's grasp points, close the grippers, wait until the grasp holds and the
+load is shared, lift, carry (painting) or back away to spread (tablecloth), settle, lower,
+release, retreat. Like a person watching the scene it gates each step on what it sees (the
+robot's own joint positions, and the simulator's privileged EnvState for grasps and the object);
+what the console records stays the robot's own data.
+
+No two demonstrations are alike: a seeded DemoStyle scales the speed, delays the start, adds
+hand tremor (smoothed noise on the arm joints) and makes the demonstrator hesitate now and
+then at a step. Pure logic: the bus client that sends its targets is ScriptedOperator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from server.protocol import messages as m
+from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
+from server.sim.scenes import GRASP_ARM
+
+TICK_S = 0.02
+SHOULDER = 1  # the shoulder lift within an arm's six joints
+LIFT_RAD = 0.35
+CARRY_SPEED = 0.12  # m/s
+AT_TARGET_RAD = 0.04  # arm joints this close to the reach target: the hands are at the object
+GATE_TIMEOUT_S = 4.0  # a step whose condition never comes goes on anyway (the recording shows it)
+OBJECT_PREFIX = {"painting": "board", "tablecloth": "cloth"}
+# Base motion while carrying, in the robot's own frame (A faces +x, B faces -x).
+CARRY = {
+    "painting": {"A": (0.0, CARRY_SPEED, 0.0), "B": (0.0, -CARRY_SPEED, 0.0)},
+    "tablecloth": {"A": (-CARRY_SPEED / 2, 0.0, 0.0), "B": (-CARRY_SPEED / 2, 0.0, 0.0)},
+}
+# Nominal seconds of each timed step at speed 1.
+SECONDS = {
+    "painting": {"reach": 2.0, "grasp": 0.6, "lift": 1.4, "carry": 2.2, "settle": 1.0, "lower": 1.4, "release": 0.6},
+    "tablecloth": {"reach": 2.0, "grasp": 0.6, "lift": 1.4, "carry": 0.6, "settle": 0.6, "lower": 1.4, "release": 0.6},
+}
+STEPS = ("wait", "reach", "grasp", "share", "lift", "carry", "settle", "lower", "release", "retreat", "done")
+RETREAT_S = 1.0
+
+
+@dataclass(frozen=True)
+class DemoStyle:
+    """How one demonstration differs from another, as people's do."""
+
+    speed: float = 1.0  # time scale of every step
+    start_delay_s: float = 0.0
+    tremor_std: float = 0.0  # rad, smoothed noise on the arm joints
+    hesitation_p: float = 0.0  # chance of a pause at the start of each step
+    hesitation_s: float = 0.4  # longest such pause
+    seed: int = 0
+
+    @classmethod
+    def draw(cls, seed: int) -> DemoStyle:
+        rng = np.random.default_rng(seed)
+        return cls(
+            speed=float(rng.uniform(0.8, 1.2)),
+            start_delay_s=float(rng.uniform(0.0, 0.6)),
+            tremor_std=float(rng.uniform(0.002, 0.008)),
+            hesitation_p=0.25,
+            hesitation_s=0.6,
+            seed=seed,
+        )
+
+
+class Demonstrator:
+    def __init__(self, task: str, robot: str, style: DemoStyle | None = None) -> None:
+        if task not in SECONDS:
+            raise ValueError(f"no demonstrator for task {task!r}; tasks: {sorted(SECONDS)}")
+        if robot not in CARRY[task]:
+            raise ValueError(f"unknown robot {robot!r}")
+        self.task, self.robot = task, robot
+        self.style = style or DemoStyle()
+        self.rng = np.random.default_rng(self.style.seed)
+        self.step_name = "wait"
+        self.timeline: list[tuple[str, float]] = []  # (step, time it began): what this demonstration did
+        self._time_s = 0.0
+        self._step_s = 0.0  # time in the current step
+        self._pause_s = 0.0  # hesitation left
+        self._home: np.ndarray | None = None
+        self._tremor = np.zeros(12)
+        self._last: np.ndarray | None = None
+
+    @property
+    def done(self) -> bool:
+        return self.step_name == "done"
+
+    def act(self, position: np.ndarray, env: m.EnvState | None) -> np.ndarray:
+        """The teleop target for this tick, from the robot's measured state (17) and the scene."""
+        if self._home is None:
+            self._home = np.asarray(position, dtype=float).copy()
+            self._home[list(BASE)] = 0.0
+            self.timeline.append(("wait", 0.0))
+        self._advance(np.asarray(position, dtype=float), env)
+        if self._pause_s > 0 and self._last is not None:  # hesitating: hold still where it was
+            self._pause_s -= TICK_S
+            held = self._last.copy()
+            held[list(BASE)] = 0.0
+            return held
+        action = self._target()
+        arms = [*LEFT_ARM, *RIGHT_ARM]
+        self._tremor = 0.9 * self._tremor + 0.1 * self.rng.normal(0.0, self.style.tremor_std * 4.4, 12)
+        if self.step_name not in ("wait", "done"):
+            action[arms] += self._tremor
+        action = np.clip(action, ACTION_LOW, ACTION_HIGH)
+        self._last = action
+        return action
+
+    # ------------------------------------------------------------------ steps
+    def _duration(self, step: str) -> float:
+        return SECONDS[self.task].get(step, RETREAT_S) / self.style.speed
+
+    def _advance(self, position: np.ndarray, env: m.EnvState | None) -> None:
+        self._time_s += TICK_S
+        if self._pause_s > 0:
+            return
+        self._step_s += TICK_S
+        if self._finished(position, env):
+            following = STEPS[STEPS.index(self.step_name) + 1]
+            self.step_name, self._step_s = following, 0.0
+            self.timeline.append((following, self._time_s))
+            if following != "done" and self.rng.random() < self.style.hesitation_p:
+                self._pause_s = float(self.rng.uniform(0.1, self.style.hesitation_s))
+
+    def _finished(self, position: np.ndarray, env: m.EnvState | None) -> bool:
+        step, elapsed = self.step_name, self._step_s
+        if step == "wait":
+            return elapsed >= self.style.start_delay_s
+        if step == "done":
+            return False
+        timed_out = elapsed >= self._duration(step) + GATE_TIMEOUT_S
+        if step == "reach":
+            arms = [*LEFT_ARM, *RIGHT_ARM]
+            there = np.abs(position[arms] - self._arms(0.0, 0.0)[arms]).max() < AT_TARGET_RAD
+            return elapsed >= self._duration(step) and (there or timed_out)
+        if step == "grasp":  # the grippers are closed and the scene shows both hands holding
+            return elapsed >= self._duration(step) and (self._my_hands_hold(env) or timed_out)
+        if step == "share":  # the load is shared: the other side is held too
+            return self._other_side_held(env) or elapsed >= GATE_TIMEOUT_S
+        if step == "release":
+            return elapsed >= self._duration(step) and (not self._my_hands_hold(env) or timed_out)
+        return elapsed >= self._duration(step)
+
+    def _holders(self, env: m.EnvState | None) -> list[str]:
+        if env is None:
+            return []
+        prefix = OBJECT_PREFIX[self.task]
+        return [g.gripper for g in env.grasps if g.target.startswith(prefix)]
+
+    def _my_hands_hold(self, env: m.EnvState | None) -> bool:
+        holders = self._holders(env)
+        return all(f"{self.robot}/{hand}" in holders for hand in ("left", "right"))
+
+    def _other_side_held(self, env: m.EnvState | None) -> bool:
+        sides = {holder.split("/")[0] for holder in self._holders(env)}
+        return len(sides - {self.robot}) > 0
+
+    # ------------------------------------------------------------------ targets
+    def _arms(self, lift: float, closed: float) -> np.ndarray:
+        assert self._home is not None
+        action = self._home.copy()
+        for arm in (LEFT_ARM, RIGHT_ARM):
+            target = np.array(GRASP_ARM)
+            target[SHOULDER] -= lift
+            action[list(arm)] = target
+        action[[LEFT_GRIPPER, RIGHT_GRIPPER]] = closed
+        return action
+
+    def _target(self) -> np.ndarray:
+        assert self._home is not None
+        step = self.step_name
+        frac = min(self._step_s / self._duration(step), 1.0) if step not in ("wait", "share", "done") else 1.0
+        ease = 0.5 - 0.5 * np.cos(np.pi * frac)
+        if step == "wait":
+            return self._home.copy()
+        if step == "reach":
+            return self._home + ease * (self._arms(0.0, 0.0) - self._home)
+        if step == "grasp":
+            return self._arms(0.0, ease)
+        if step == "share":
+            return self._arms(0.0, 1.0)
+        if step == "lift":
+            return self._arms(LIFT_RAD * ease, 1.0)
+        if step in ("carry", "settle"):
+            action = self._arms(LIFT_RAD, 1.0)
+            if step == "carry":
+                action[list(BASE)] = np.array(CARRY[self.task][self.robot]) * self.style.speed
+            return action
+        if step == "lower":
+            return self._arms(LIFT_RAD * (1.0 - ease), 1.0)
+        if step == "release":
+            return self._arms(0.0, 1.0 - ease)
+        return self._arms(LIFT_RAD * ease if step == "retreat" else LIFT_RAD, 0.0)

@@ -1,0 +1,104 @@
+"""A scripted operator on the bus: drives the console exactly as a person's tools do.
+
+It declares its operator-API liveliness token, takes control of a robot under an operator
+name, selects its own bus teleop device as the source and streams TeleopCommand targets from a
+Demonstrator, fed with the robot's published state and (as a person watching the scene would
+see it) the simulator's EnvState. `tick()` sends one target, so a real-time loop (`run`) and a
+lockstep driver use the same code.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from server.console.operator_client import OperatorClient
+from server.protocol import messages as m
+from server.protocol import topics as t
+from server.protocol.bus import Bus
+
+from .demonstrator import TICK_S, Demonstrator
+
+
+class OperatorError(RuntimeError):
+    """The console refused what the scripted operator asked (the reply's error says why)."""
+
+
+class ScriptedOperator:
+    def __init__(self, bus: Bus, name: str, console: str = "console", token: str = "") -> None:
+        self.bus = bus
+        self.name = name
+        self.device = f"{name}-rig"
+        self.token = token
+        self.client = OperatorClient(bus, name, console)
+        self._lock = threading.Lock()
+        self._states: dict[str, m.RobotState] = {}
+        self._env: m.EnvState | None = None
+        self._subscriptions = [
+            bus.subscribe(t.STATE, self._on_state, key=t.STATE.wildcard()),
+            bus.subscribe(t.ENV_STATE, self._on_env),
+        ]
+
+    def _on_state(self, state: m.RobotState, _key: str) -> None:
+        with self._lock:
+            self._states[state.header.robot] = state
+
+    def _on_env(self, env: m.EnvState, _key: str) -> None:
+        with self._lock:
+            self._env = env
+
+    def call(self, action: str, **request: object) -> m.OperatorReply:
+        reply = self.client.call(action, token=self.token, **request)  # type: ignore[arg-type]
+        if not reply.ok:
+            raise OperatorError(f"{action}: {reply.error}")
+        return reply
+
+    def take(self, robot: str, operator: str, dims: list[int] | None = None) -> None:
+        """Take control of `robot` as `operator` (correcting `dims` only, on a policy rollout) and
+        drive it from this operator's bus device."""
+        self.call("take_control", robot=robot, operator=operator, dims=dims or [])
+        self.call("select_source", source=f"bus:{self.device}")
+
+    def release(self) -> None:
+        self.call("release")
+
+    def wait_state(self, robot: str, timeout_s: float = 10.0) -> m.RobotState:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                state = self._states.get(robot)
+            if state is not None:
+                return state
+            time.sleep(0.01)
+        raise OperatorError(f"no state from robot {robot} within {timeout_s:.0f} s")
+
+    def tick(self, robot: str, demonstrator: Demonstrator) -> np.ndarray:
+        """One teleop target from the latest state and scene, sent on this operator's device."""
+        with self._lock:
+            state, env = self._states.get(robot), self._env
+        if state is None:
+            raise OperatorError(f"no state from robot {robot} yet")
+        action = demonstrator.act(np.array(state.position), env)
+        self.client.teleop(self.device, robot, action)
+        return action
+
+    def run(self, robot: str, demonstrator: Demonstrator, timeout_s: float = 60.0) -> bool:
+        """Stream the demonstration in real time at the control rate until it is done; False if
+        it was still going after `timeout_s`."""
+        self.wait_state(robot)
+        next_tick = time.monotonic()
+        deadline = next_tick + timeout_s
+        while not demonstrator.done:
+            if time.monotonic() > deadline:
+                return False
+            self.tick(robot, demonstrator)
+            next_tick += TICK_S
+            time.sleep(max(0.0, next_tick - time.monotonic()))
+        return True
+
+    def close(self) -> None:
+        for subscription in self._subscriptions:
+            self.bus.undeclare(subscription)
+        self.client.close()

@@ -1,0 +1,106 @@
+"""Scripted Stage-1 demonstrators: the stand-in for the person at the console. In the simulator
+alone (fast) and through the real console over the bus, recorded as a person's episode."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datastore.catalog import read_info
+from datastore.layout import DatasetLayout
+from datastore.reader import DatasetReader, ReaderConfig
+from server.eval.checkpoints import CheckpointTracker, checkpoints
+from server.eval.proposals import propose
+from server.sim.backend import env_state_of
+from server.sim.scenes import build_scene
+from server.sim.world import SimWorld
+from server.teleop.demonstrator import TICK_S, Demonstrator, DemoStyle
+from server.teleop.scripted_operator import ScriptedOperator
+from tests.support import RobotClient, client_bus, console_process, sim_process
+
+
+def demonstrate(task: str, robot: str, seed: int) -> tuple[list[str], np.ndarray, Demonstrator]:
+    """One demonstration of `robot` with the compliant partner standing in for the other:
+    the checkpoints reached and the actions sent."""
+    build = build_scene(task, human_for="B" if robot == "A" else "A")
+    world = SimWorld(build.xml, build.spec)
+    world.reset(seed)
+    demonstrator = Demonstrator(task, robot, DemoStyle.draw(seed))
+    tracker = CheckpointTracker(task)
+    reached: list[str] = []
+    actions = []
+    for tick in range(int(25.0 / TICK_S)):
+        position, _ = world.robot_state(robot)
+        env = env_state_of(world, tick, tick)
+        reached += [r.name for r in tracker.update(env)]
+        actions.append(demonstrator.act(position, env))
+        world.apply(robot, actions[-1])
+        world.step()
+        if demonstrator.done and tracker.done:
+            break
+    return reached, np.array(actions), demonstrator
+
+
+@pytest.mark.parametrize("task", ["painting", "tablecloth"])
+@pytest.mark.parametrize("robot", ["A", "B"])
+def test_a_demonstration_of_either_robot_completes_the_task(task: str, robot: str) -> None:
+    reached, _, demonstrator = demonstrate(task, robot, seed=3)
+    assert reached == [c.name for c in checkpoints(task)]
+    assert demonstrator.done
+    steps = [step for step, _ in demonstrator.timeline]
+    assert steps[:4] == ["wait", "reach", "grasp", "share"] and steps[-1] == "done"
+
+
+def test_no_two_demonstrations_are_alike_and_each_seed_repeats_exactly() -> None:
+    first, actions_1, demo_1 = demonstrate("painting", "A", seed=1)
+    second, actions_2, demo_2 = demonstrate("painting", "A", seed=2)
+    again, actions_1b, _ = demonstrate("painting", "A", seed=1)
+    assert first == second == again == [c.name for c in checkpoints("painting")]
+    assert demo_1.style != demo_2.style
+    assert [t for _, t in demo_1.timeline] != [t for _, t in demo_2.timeline], "different timing"
+    assert len(actions_1) != len(actions_2) or np.abs(actions_1 - actions_2).max() > 0.01
+    np.testing.assert_array_equal(actions_1, actions_1b)
+    tremor = np.diff(actions_1[:, 3], n=2)
+    assert tremor.std() > 0, "a person's hand is never perfectly still"
+
+
+def test_the_grasp_waits_for_the_hands_to_hold() -> None:
+    """The demonstrator lifts only once the scene shows both its hands holding and the load
+    shared: the grasp step lasts at least its nominal time, and lift starts after it."""
+    _, _, demonstrator = demonstrate("painting", "A", seed=4)
+    began = dict(demonstrator.timeline)
+    assert began["share"] - began["grasp"] >= 0.6 / demonstrator.style.speed - 1e-9
+    assert began["lift"] >= began["share"]
+
+
+def test_a_scripted_operator_demonstrates_through_the_console_and_it_is_recorded(tmp_path: Path) -> None:
+    dataset = tmp_path / "dataset"
+    with sim_process("--cameras.no-enabled", "--partner", "human", tmp_path=str(tmp_path)) as backend:
+        robots = RobotClient(backend, robots=("A",))
+        bus = client_bus(backend.endpoint)
+        try:
+            robots.wait_ready()
+            with console_process(backend, tmp_path=str(tmp_path), dataset=str(dataset)):
+                operator = ScriptedOperator(bus, "demo-1")
+                try:
+                    operator.client.wait_console(robots=("A",))
+                    operator.call("set_stage", stage="stage1")
+                    operator.take("A", "Demonstrator 1")
+                    index = operator.call("episode_start", seed=0).status.episode
+                    assert operator.run("A", Demonstrator("painting", "A", DemoStyle.draw(7)), timeout_s=40.0)
+                    operator.call("episode_stop", outcome="success")
+                    operator.release()
+                finally:
+                    operator.close()
+        finally:
+            bus.close()
+            robots.close()
+    path = DatasetLayout(dataset).episode_path(index)
+    info = read_info(path)
+    assert (info.stage, info.teleoperated, info.operator, info.outcome) == ("stage1", "A", "Demonstrator 1", "success")
+    labels = propose(path)
+    assert [(c.name, c.reached) for c in labels.checkpoints] == [(c.name, True) for c in checkpoints("painting")]
+    reader = DatasetReader(dataset, ReaderConfig(chunk=10, history=5, history_frames=3))
+    assert len(reader) > 300 and reader.sample(len(reader) // 2)["loss_mask"].all()
