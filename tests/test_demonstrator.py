@@ -11,14 +11,17 @@ import pytest
 from datastore.catalog import read_info
 from datastore.layout import DatasetLayout
 from datastore.reader import DatasetReader, ReaderConfig
+from policies.history import HistoryBuffer
+from policies.scripted import ScriptedPolicy
 from server.eval.checkpoints import CheckpointTracker, checkpoints
 from server.eval.proposals import propose
+from server.protocol import messages as m
 from server.sim.backend import env_state_of
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
 from server.teleop.demonstrator import TICK_S, Demonstrator, DemoStyle
 from server.teleop.scripted_operator import ScriptedOperator
-from tests.support import RobotClient, client_bus, console_process, sim_process
+from tests.support import RobotClient, client_bus, console_process, sim_process, wait_until
 
 
 def demonstrate(task: str, robot: str, seed: int) -> tuple[list[str], np.ndarray, Demonstrator]:
@@ -88,7 +91,8 @@ def test_a_scripted_operator_demonstrates_through_the_console_and_it_is_recorded
                     operator.client.wait_console(robots=("A",))
                     operator.call("set_stage", stage="stage1")
                     operator.take("A", "Demonstrator 1")
-                    index = operator.call("episode_start", seed=0).status.episode
+                    assert wait_until(lambda: operator.client.call("episode_start", seed=0).ok, 30.0, 0.1)
+                    index = operator.call("status").status.episode
                     assert operator.run("A", Demonstrator("painting", "A", DemoStyle.draw(7)), timeout_s=40.0)
                     operator.call("episode_stop", outcome="success")
                     operator.release()
@@ -104,3 +108,39 @@ def test_a_scripted_operator_demonstrates_through_the_console_and_it_is_recorded
     assert [(c.name, c.reached) for c in labels.checkpoints] == [(c.name, True) for c in checkpoints("painting")]
     reader = DatasetReader(dataset, ReaderConfig(chunk=10, history=5, history_frames=3))
     assert len(reader) > 300 and reader.sample(len(reader) // 2)["loss_mask"].all()
+
+
+def rollout_against_scripted_a(task: str, speed: float, delay_s: float, lead: str) -> list[str]:
+    """Scripted A (the stand-in for a deployed pi_A(1), varied in speed and start) with a
+    demonstrator driving B: the checkpoints the pair reaches."""
+    build = build_scene(task)
+    world = SimWorld(build.xml, build.spec)
+    world.reset(0)
+    policy_a = ScriptedPolicy(task, "A", speed=speed, delay_s=delay_s)
+    history, last = HistoryBuffer(), np.zeros(17)
+    demonstrator = Demonstrator(task, "B", DemoStyle.draw(5), lead=lead)
+    tracker = CheckpointTracker(task)
+    reached: list[str] = []
+    for tick in range(int(30.0 / TICK_S)):
+        position, velocity = world.robot_state("A")
+        history.push(tick, position, velocity, last, world.arm_torques("A"))
+        last = policy_a.predict(history.observation())[0]
+        world.apply("A", last)
+        env = env_state_of(world, tick, tick)
+        reached += [r.name for r in tracker.update(env)]
+        header = m.Header(stamp_ns=tick, seq=tick, robot="A")
+        seen = m.RobotState(header=header, position=position.tolist(), velocity=velocity.tolist(), holding=False)
+        world.apply("B", demonstrator.act(world.robot_state("B")[0], env, seen))
+        world.step()
+        if tracker.done and demonstrator.done:
+            break
+    return reached
+
+
+@pytest.mark.parametrize(("speed", "delay_s"), [(1.0, 0.0), (0.7, 0.5)])
+def test_the_stage2_operator_follows_a_lagging_or_on_time_partner(speed: float, delay_s: float) -> None:
+    """Following A's actual progress (lift when A lifts, carry at A's measured speed, lower when
+    it lowers) completes the painting with A on time or slow and late; on its own clock the same
+    demonstrator, against the same A, loses the board during the carry."""
+    assert rollout_against_scripted_a("painting", speed, delay_s, lead="A") == [c.name for c in checkpoints("painting")]
+    assert rollout_against_scripted_a("painting", speed, delay_s, lead="") == ["grasp", "lift", "enter_path"]

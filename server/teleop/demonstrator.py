@@ -10,6 +10,12 @@ what the console records stays the robot's own data.
 No two demonstrations are alike: a seeded DemoStyle scales the speed, delays the start, adds
 hand tremor (smoothed noise on the arm joints) and makes the demonstrator hesitate now and
 then at a step. Pure logic: the bus client that sends its targets is ScriptedOperator.
+
+Stage 2 (teleoperating B against A's deployed policy): given the lead robot's state, the
+demonstrator follows the lead's actual progress instead of its own clock. It lifts once the
+object has risen on the lead's side, carries at the lead's measured base velocity (so it
+waits while the lead lags and keeps up when it leads), lowers once the object starts down, and
+releases once it is back on the table.
 """
 
 from __future__ import annotations
@@ -28,6 +34,9 @@ LIFT_RAD = 0.35
 CARRY_SPEED = 0.12  # m/s
 AT_TARGET_RAD = 0.04  # arm joints this close to the reach target: the hands are at the object
 GATE_TIMEOUT_S = 4.0  # a step whose condition never comes goes on anyway (the recording shows it)
+RISEN_M = 0.015  # the object this far above (below) where it was: the lead lifts (lowers) it
+LEAD_MOVING = 0.02  # m/s of lead base speed that counts as carrying
+LEAD_STOPPED_S = 0.5  # the lead still this long after moving: the carry is over
 OBJECT_PREFIX = {"painting": "board", "tablecloth": "cloth"}
 # Base motion while carrying, in the robot's own frame (A faces +x, B faces -x).
 CARRY = {
@@ -68,7 +77,8 @@ class DemoStyle:
 
 
 class Demonstrator:
-    def __init__(self, task: str, robot: str, style: DemoStyle | None = None) -> None:
+    def __init__(self, task: str, robot: str, style: DemoStyle | None = None, lead: str = "") -> None:
+        """`lead`: the robot whose progress to follow (Stage 2: "A"); "" follows its own clock."""
         if task not in SECONDS:
             raise ValueError(f"no demonstrator for task {task!r}; tasks: {sorted(SECONDS)}")
         if robot not in CARRY[task]:
@@ -84,18 +94,30 @@ class Demonstrator:
         self._home: np.ndarray | None = None
         self._tremor = np.zeros(12)
         self._last: np.ndarray | None = None
+        self.lead = lead
+        self._lead: np.ndarray | None = None  # the lead's latest (position, velocity), 34 values
+        self._rest_z: float | None = None  # the object's height when this demonstration began
+        self._carried_z = 0.0
+        self._lead_moved = False
+        self._lead_still_s = 0.0
 
     @property
     def done(self) -> bool:
         return self.step_name == "done"
 
-    def act(self, position: np.ndarray, env: m.EnvState | None) -> np.ndarray:
-        """The teleop target for this tick, from the robot's measured state (17) and the scene."""
+    def act(self, position: np.ndarray, env: m.EnvState | None, lead: m.RobotState | None = None) -> np.ndarray:
+        """The teleop target for this tick, from the robot's measured state (17), the scene and,
+        when following, the lead robot's published state."""
+        if lead is not None:
+            self._lead = np.concatenate([lead.position, lead.velocity])
+        if self._rest_z is None and env is not None:
+            self._rest_z = self._object_z(env)
         if self._home is None:
             self._home = np.asarray(position, dtype=float).copy()
             self._home[list(BASE)] = 0.0
             self.timeline.append(("wait", 0.0))
-        self._advance(np.asarray(position, dtype=float), env)
+        self._position = np.asarray(position, dtype=float)
+        self._advance(self._position, env)
         if self._pause_s > 0 and self._last is not None:  # hesitating: hold still where it was
             self._pause_s -= TICK_S
             held = self._last.copy()
@@ -143,7 +165,46 @@ class Demonstrator:
             return self._other_side_held(env) or elapsed >= GATE_TIMEOUT_S
         if step == "release":
             return elapsed >= self._duration(step) and (not self._my_hands_hold(env) or timed_out)
+        if self.lead and step in ("share", "lift", "carry", "settle", "lower"):
+            return self._lead_finished(step, elapsed, env)
         return elapsed >= self._duration(step)
+
+    def _lead_finished(self, step: str, elapsed: float, env: m.EnvState | None) -> bool:
+        """Following the lead: each step ends when the lead has done its part of it."""
+        rise = self._object_z(env) - (self._rest_z or 0.0) if env is not None else 0.0
+        if step == "share":  # lift only once the lead lifts its side
+            return (self._other_side_held(env) and rise > RISEN_M) or elapsed >= 2 * GATE_TIMEOUT_S
+        if step == "lift":
+            self._carried_z = rise
+            return elapsed >= self._duration(step)
+        if step == "carry":
+            moving = self._lead_speed() > LEAD_MOVING
+            self._lead_moved |= moving
+            self._lead_still_s = 0.0 if moving else self._lead_still_s + TICK_S
+            return (self._lead_moved and self._lead_still_s >= LEAD_STOPPED_S) or elapsed >= 3 * GATE_TIMEOUT_S
+        if step == "settle":  # lower once the object starts down
+            return rise < self._carried_z - RISEN_M or elapsed >= 2 * GATE_TIMEOUT_S
+        return elapsed >= self._duration(step)
+
+    def _lead_speed(self) -> float:
+        return float(np.hypot(*self._lead[17:19])) if self._lead is not None else 0.0
+
+    def _lead_velocity_here(self, position: np.ndarray) -> np.ndarray:
+        """The lead's base velocity (its own frame) in this robot's frame: moving with it."""
+        if self._lead is None:
+            return np.zeros(3)
+        lead_yaw, vx, vy = self._lead[2], self._lead[17], self._lead[18]
+        wx = np.cos(lead_yaw) * vx - np.sin(lead_yaw) * vy
+        wy = np.sin(lead_yaw) * vx + np.cos(lead_yaw) * vy
+        yaw = position[2]
+        return np.array([np.cos(yaw) * wx + np.sin(yaw) * wy, -np.sin(yaw) * wx + np.cos(yaw) * wy, 0.0])
+
+    def _object_z(self, env: m.EnvState) -> float:
+        if env.object_pose:
+            return float(env.object_pose[2])
+        if env.cloth_vertices:
+            return float(np.max(np.asarray(env.cloth_vertices).reshape(-1, 3)[:, 2]))
+        return 0.0
 
     def _holders(self, env: m.EnvState | None) -> list[str]:
         if env is None:
@@ -187,7 +248,9 @@ class Demonstrator:
             return self._arms(LIFT_RAD * ease, 1.0)
         if step in ("carry", "settle"):
             action = self._arms(LIFT_RAD, 1.0)
-            if step == "carry":
+            if step == "carry" and self.lead:
+                action[list(BASE)] = self._lead_velocity_here(self._position)
+            elif step == "carry":
                 action[list(BASE)] = np.array(CARRY[self.task][self.robot]) * self.style.speed
             return action
         if step == "lower":
