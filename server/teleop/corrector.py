@@ -1,0 +1,141 @@
+"""A scripted stand-in for the Stage-3 operator: watches a joint rollout of two policies and
+intervenes on one robot only near a coordination failure, on only the dims that need it.
+
+- The partner is stalled (base and arms still for STALL_S) or paused while the watched robot's
+  base moves the shared object on: correct the base (dims 0-2), to a stop while the partner
+  stands and then moving with it, until the partner's own move is over (it stops again): the
+  pair carried the object together, and the policy takes the base back.
+- The object tilts past TILT_RAD while lifted (painting): hold the watched robot's arms where
+  they were until the partner has caught up (tilt back under half of it).
+- The watched robot lifts while the partner does not hold its side yet: hold its arms down.
+
+It hands back once the pair is in phase again and has stayed so for HAND_BACK_S. Like a person
+watching, it reads the robots' published states and the simulator's privileged EnvState; the
+console records only the dims corrected (the intervention mask). Pure logic: ScriptedOperator
+sends its targets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from server.protocol import messages as m
+from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, RIGHT_ARM
+
+from .demonstrator import OBJECT_PREFIX, TICK_S
+
+ARMS = (*LEFT_ARM, *RIGHT_ARM)
+MOVING = 0.03  # m/s of base speed
+STILL_JOINTS = 0.02  # rad/s of the fastest arm joint: the arms are still
+TILT_RAD = 0.12
+HAND_BACK_S = 0.3
+STALL_S = 0.3  # the partner still this long while the watched robot carries: stalled
+GIVE_UP_S = 1.0  # unpaused and still this long: the partner will not move on, hand back
+LIFTING = 0.05  # rad/s of shoulder lift
+
+
+@dataclass(frozen=True)
+class Correction:
+    dims: tuple[int, ...]
+    reason: str  # partner_stalled, tilt, lift_alone
+
+
+def _tilt(env: m.EnvState) -> float:
+    if len(env.object_pose) != 7:
+        return 0.0
+    q = np.asarray(env.object_pose[3:7], dtype=float)
+    _w, x, y, _z = q / np.linalg.norm(q)
+    return float(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0)))
+
+
+def _in_frame_of(own: m.RobotState, partner: m.RobotState) -> np.ndarray:
+    """The partner's base velocity (its own frame) in the watched robot's frame."""
+    yaw_p, vx, vy = partner.position[2], partner.velocity[0], partner.velocity[1]
+    wx, wy = np.cos(yaw_p) * vx - np.sin(yaw_p) * vy, np.sin(yaw_p) * vx + np.cos(yaw_p) * vy
+    yaw = own.position[2]
+    return np.array([np.cos(yaw) * wx + np.sin(yaw) * wy, -np.sin(yaw) * wx + np.cos(yaw) * wy, 0.0])
+
+
+class Corrector:
+    def __init__(self, task: str, robot: str = "A", partner: str = "B") -> None:
+        self.task, self.robot, self.partner = task, robot, partner
+        self.active: Correction | None = None
+        self.corrections: list[tuple[Correction, int]] = []  # what it did, and at which tick it began
+        self._frozen: np.ndarray | None = None  # the watched robot's pose when the correction began
+        self._calm_s = 0.0
+        self._tick = 0
+        self._partner_still_s = 0.0
+        self._partner_resumed = False
+        self._base_still_s = 0.0
+        self._follow = np.zeros(3)  # base velocity that moves with the partner (watched robot's frame)
+
+    def _failure(self, own: m.RobotState, partner: m.RobotState, env: m.EnvState, paused: bool) -> Correction | None:
+        own_speed = float(np.hypot(own.velocity[0], own.velocity[1]))
+        partner_base = float(np.hypot(partner.velocity[0], partner.velocity[1]))
+        partner_arms = float(np.abs(np.asarray(partner.velocity)[list(ARMS)]).max())
+        self._partner_still_s = (
+            self._partner_still_s + TICK_S if partner_base < MOVING / 3 and partner_arms < STILL_JOINTS else 0.0
+        )
+        partner_still = self._partner_still_s >= STALL_S
+        holders = self._holders(env)
+        if self.robot in holders and (paused or partner_still) and own_speed > MOVING:
+            return Correction(BASE, "partner_stalled")
+        if self.task == "painting" and self.robot in holders and _tilt(env) > TILT_RAD:
+            return Correction(ARMS, "tilt")
+        lifting = max(-own.velocity[LEFT_ARM[1]], -own.velocity[RIGHT_ARM[1]]) > LIFTING
+        if self.robot in holders and self.partner not in holders and lifting:
+            return Correction(ARMS, "lift_alone")
+        return None
+
+    def _resolved(self, correction: Correction, partner: m.RobotState, env: m.EnvState, paused: bool) -> bool:
+        if correction.reason == "partner_stalled":
+            moving = float(np.hypot(partner.velocity[0], partner.velocity[1])) > MOVING / 3
+            self._partner_resumed |= moving and not paused
+            # Its move is over (it stopped again), or it never came: still, unpaused, for GIVE_UP_S.
+            self._base_still_s = 0.0 if moving or paused else self._base_still_s + TICK_S
+            gave_up = self._base_still_s >= GIVE_UP_S
+            return (self._partner_resumed and not moving) or gave_up
+        if correction.reason == "tilt":
+            return _tilt(env) < TILT_RAD / 2
+        return self.partner in self._holders(env)
+
+    def _holders(self, env: m.EnvState) -> set[str]:
+        """The sides (robot ids, "partner") holding the task's object."""
+        return {g.gripper.split("/")[0] for g in env.grasps if g.target.startswith(OBJECT_PREFIX[self.task])}
+
+    def decide(
+        self, own: m.RobotState, partner: m.RobotState, env: m.EnvState, paused: bool = False
+    ) -> Correction | None:
+        """The correction to apply this tick (None: the policy drives alone). `paused`: the
+        partner is paused by the console (a person knows: they pressed Pause)."""
+        self._tick += 1
+        self._follow = _in_frame_of(own, partner)
+        if self.active is None:
+            found = self._failure(own, partner, env, paused)
+            if found is not None:
+                self.active = found
+                self.corrections.append((found, self._tick))
+                self._frozen = np.asarray(own.position, dtype=float).copy()
+                self._calm_s = 0.0
+                self._partner_resumed = False
+                self._base_still_s = 0.0
+            return self.active
+        if self._resolved(self.active, partner, env, paused):
+            self._calm_s += TICK_S
+            if self._calm_s >= HAND_BACK_S:
+                self.active = None
+                self._frozen = None
+        else:
+            self._calm_s = 0.0
+        return self.active
+
+    def target(self) -> np.ndarray:
+        """The teleop action while correcting: the base stopped while the partner stands and
+        moving with it once it goes on, the arms held where they were (only the corrected dims
+        count; the policy keeps the others)."""
+        assert self._frozen is not None, "no correction is active"
+        action = self._frozen.copy()
+        action[list(BASE)] = self._follow if self.active and self.active.reason == "partner_stalled" else 0.0
+        return np.clip(action, ACTION_LOW, ACTION_HIGH)

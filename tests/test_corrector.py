@@ -1,0 +1,89 @@
+"""The scripted Stage-3 corrector: it watches a joint rollout in which robot B is paused
+mid-carry and robot A's policy moves on regardless, and intervenes on A's base alone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from policies.history import HistoryBuffer
+from policies.scripted import ScriptedPolicy
+from server.eval.checkpoints import CheckpointTracker, checkpoints
+from server.protocol import messages as m
+from server.protocol.layout import ACTION_DIM, BASE
+from server.sim.backend import env_state_of
+from server.sim.scenes import build_scene
+from server.sim.world import SimWorld
+from server.teleop.corrector import Corrector
+from server.teleop.demonstrator import TICK_S
+
+# Paused 0.6-1.3 s, the uncorrected pair fails and the corrected one succeeds. At 1.5 s both fail:
+# B's scripted clock runs on through its pause, so it carries too little of the way afterwards.
+PAUSE_S = 1.0
+
+
+def observed(world: SimWorld, robot: str, tick: int) -> m.RobotState:
+    position, velocity = world.robot_state(robot)
+    header = m.Header(stamp_ns=tick, seq=tick, robot=robot)
+    return m.RobotState(header=header, position=position.tolist(), velocity=velocity.tolist(), holding=False)
+
+
+def rollout(task: str, correct: bool) -> tuple[list[str], Corrector, np.ndarray]:
+    """A ignores its partner (it carries on whatever B does); B is paused for PAUSE_S shortly
+    after A starts carrying. Returns the checkpoints reached, the corrector and the per-tick
+    mask of the dims it drove."""
+    build = build_scene(task)
+    world = SimWorld(build.xml, build.spec)
+    world.reset(0)
+    policies = {"A": ScriptedPolicy(task, "A", ignore_partner=True), "B": ScriptedPolicy(task, "B")}
+    history = {robot: HistoryBuffer() for robot in "AB"}
+    last = {robot: np.zeros(ACTION_DIM) for robot in "AB"}
+    corrector, tracker = Corrector(task), CheckpointTracker(task)
+    reached: list[str] = []
+    masks = []
+    pause: tuple[int, int] | None = None
+    for tick in range(int(25.0 / TICK_S)):
+        env = env_state_of(world, tick, tick)
+        reached += [r.name for r in tracker.update(env)]
+        for robot in "AB":
+            position, velocity = world.robot_state(robot)
+            history[robot].push(tick, position, velocity, last[robot], world.arm_torques(robot))
+        action = {robot: policies[robot].predict(history[robot].observation())[0] for robot in "AB"}
+        if pause is None and policies["A"].phase_at(policies["A"]._clock_s)[0] == "carry":
+            pause = (tick + 10, tick + 10 + int(PAUSE_S / TICK_S))
+        paused = pause is not None and pause[0] <= tick < pause[1]
+        if paused:  # the console holds B: base stopped, arms where they were
+            action["B"] = last["B"].copy()
+            action["B"][list(BASE)] = 0.0
+        mask = np.zeros(ACTION_DIM, dtype=bool)
+        if correct:
+            correction = corrector.decide(observed(world, "A", tick), observed(world, "B", tick), env, paused)
+            if correction is not None:
+                dims = list(correction.dims)
+                action["A"][dims] = corrector.target()[dims]
+                mask[dims] = True
+        masks.append(mask)
+        for robot in "AB":
+            last[robot] = action[robot]
+            world.apply(robot, action[robot])
+        world.step()
+    return reached, corrector, np.array(masks)
+
+
+def test_a_base_correction_during_the_partners_pause_saves_the_carry() -> None:
+    uncorrected, _, _ = rollout("painting", correct=False)
+    assert uncorrected == ["grasp", "lift", "enter_path"], "A carrying on alone loses the board"
+    reached, corrector, masks = rollout("painting", correct=True)
+    assert reached == [c.name for c in checkpoints("painting")]
+    assert [(c.reason, c.dims) for c, _ in corrector.corrections] == [("partner_stalled", BASE)]
+    corrected = masks.any(axis=1)
+    assert 0.05 < corrected.mean() < 0.3, f"sparse: {corrected.mean():.2f} of the ticks"
+    assert (masks[corrected] == np.isin(np.arange(ACTION_DIM), BASE)).all(), "exactly the base dims"
+
+
+@pytest.mark.parametrize("task", ["painting", "tablecloth"])
+def test_the_corrector_hands_back_and_stays_out_of_a_pair_in_phase(task: str) -> None:
+    reached, corrector, masks = rollout(task, correct=True)
+    assert reached == [c.name for c in checkpoints(task)]
+    assert corrector.active is None, "handed back by the end"
+    assert masks.any(axis=1).mean() < 0.3
