@@ -87,3 +87,78 @@ def test_the_corrector_hands_back_and_stays_out_of_a_pair_in_phase(task: str) ->
     assert reached == [c.name for c in checkpoints(task)]
     assert corrector.active is None, "handed back by the end"
     assert masks.any(axis=1).mean() < 0.3
+
+
+def test_a_stage3_session_through_the_console_records_exactly_the_corrected_dims(tmp_path) -> None:
+    """Both robots run policy nodes; B is paused mid-carry by the operator API; the corrector,
+    driving the console like a person, takes A on its base alone and hands back. The recorded
+    masks are sparse, cover only the base and only on A, and the reader up-weights those ticks."""
+    import time
+    from pathlib import Path
+
+    from datastore.episode_arrays import load_episode
+    from datastore.layout import DatasetLayout
+    from datastore.reader import DatasetReader, ReaderConfig
+    from policies.node import PolicyNode
+    from server.teleop.scripted_operator import ScriptedOperator
+    from tests.support import client_bus, console_process, recorded_events, sim_process, wait_until
+
+    dataset = Path(tmp_path) / "dataset"
+    with (
+        sim_process("--cameras.no-enabled", tmp_path=str(tmp_path)) as backend,
+        console_process(backend, tmp_path=str(tmp_path), dataset=str(dataset)),
+    ):
+        bus = client_bus(backend.endpoint)
+        nodes = [
+            PolicyNode(ScriptedPolicy("painting", "A", ignore_partner=True), "A", bus, name="pi-A"),
+            PolicyNode(ScriptedPolicy("painting", "B"), "B", bus, name="pi-B"),
+        ]
+        operator = ScriptedOperator(bus, "corrector")
+        try:
+            for node in nodes:
+                node.start()
+            operator.client.wait_console()
+            assert wait_until(lambda: all(node.proposed > 0 for node in nodes), 20.0)
+            operator.call("set_stage", stage="stage3")
+            assert wait_until(lambda: operator.client.call("run_policy", robot="A", source="pi-A").ok, 10.0, 0.1)
+            operator.call("run_policy", robot="B", source="pi-B")
+            index = operator.call("episode_start").status.episode
+            corrector = Corrector("painting")
+            start = time.monotonic()
+            pause_at, paused_until = 4.3, 4.3 + PAUSE_S  # B's scripted carry starts at 4.0 s
+            pause_sent = False
+            # Until the pair has set the board down again (lowering ends ~9 s in). Later, in this
+            # real-time run, the corrector steps in once more near the release; see issue 13's note.
+            while time.monotonic() - start < 9.0:
+                now = time.monotonic() - start
+                if now >= pause_at and not pause_sent:
+                    operator.call("pause", robot="B", duration_s=PAUSE_S)
+                    pause_sent = True
+                operator.correct_tick(corrector, "Corrector", paused=pause_at <= now < paused_until)
+                time.sleep(TICK_S)
+            operator.call("episode_stop", outcome="success")
+        finally:
+            operator.close()
+            for node in nodes:
+                node.close()
+            bus.close()
+    path = DatasetLayout(dataset).episode_path(index)
+    first, *_ = corrector.corrections
+    assert (first[0].reason, first[0].dims) == ("partner_stalled", BASE), corrector.corrections
+    episode = load_episode(path, ("A", "B"))
+    masks_a = episode.robots["A"].mask
+    corrected = masks_a.any(axis=1)
+    # Sparse: the base alone (3 of 17 dims), while B stands and then until its carry is over.
+    assert 0.02 < corrected.mean() < 0.5, f"{corrected.mean():.2f} of A's ticks corrected"
+    assert masks_a.mean() < 0.1, f"mask density {masks_a.mean():.3f}"
+    recorded = {tuple(np.flatnonzero(row)) for row in masks_a[corrected]}
+    assert recorded == {c.dims for c, _ in corrector.corrections}, "the masks are exactly the dims corrected"
+    assert not episode.robots["B"].mask.any(), "nobody drove B"
+    started = [e["detail"]["dims"] for e in recorded_events(path) if e["kind"] == "intervention_started"]
+    assert started == [",".join(map(str, c.dims)) for c, _ in corrector.corrections]
+    reader = DatasetReader(dataset, ReaderConfig(chunk=10, history=5, history_frames=3, stages=("stage3",)))
+    samples = [reader.sample(i) for i in range(len(reader))]
+    assert samples and {str(s["robot"]) for s in samples} == {"A"}
+    assert max(float(s["weight"]) for s in samples) > 1.0, "interventions are up-weighted"
+    base_only = [s for s in samples if s["loss_mask"][:, list(BASE)].any() and int(s["tick"]) < 300]
+    assert base_only and all(not s["loss_mask"][:, 3:].any() for s in base_only), "the pause: base dims alone"

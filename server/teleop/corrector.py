@@ -2,12 +2,15 @@
 intervenes on one robot only near a coordination failure, on only the dims that need it.
 
 - The partner is stalled (base and arms still for STALL_S) or paused while the watched robot's
-  base moves the shared object on: correct the base (dims 0-2), to a stop while the partner
-  stands and then moving with it, until the partner's own move is over (it stops again): the
-  pair carried the object together, and the policy takes the base back.
-- The object tilts past TILT_RAD while lifted (painting): hold the watched robot's arms where
-  they were until the partner has caught up (tilt back under half of it).
-- The watched robot lifts while the partner does not hold its side yet: hold its arms down.
+  base moves the shared object on, off the table (LIFTED_M above where it rested): correct the
+  base (dims 0-2), to a stop while the partner stands and then moving with it, until the
+  partner's own move is over (it stops again): the pair carried the object together, and the
+  policy takes the base back.
+- The object tilts past TILT_RAD while both robots hold it off the table (painting, LIFTED_M
+  above its rest height): hold the watched robot's arms where they were until the partner has
+  caught up (tilt back under half of it).
+- Before the pair has first lifted together, the watched robot lifts while the partner does
+  not hold its side yet: hold its arms down until it does (or the robot lets go).
 
 It hands back once the pair is in phase again and has stayed so for HAND_BACK_S. Like a person
 watching, it reads the robots' published states and the simulator's privileged EnvState; the
@@ -33,7 +36,9 @@ TILT_RAD = 0.12
 HAND_BACK_S = 0.3
 STALL_S = 0.3  # the partner still this long while the watched robot carries: stalled
 GIVE_UP_S = 1.0  # unpaused and still this long: the partner will not move on, hand back
+CARRYING_S = 0.1  # the watched robot's base moving this long: it is carrying on (not a jolt)
 LIFTING = 0.05  # rad/s of shoulder lift
+LIFTED_M = 0.02  # the board this far above where it rested: off the table
 
 
 @dataclass(frozen=True)
@@ -48,6 +53,15 @@ def _tilt(env: m.EnvState) -> float:
     q = np.asarray(env.object_pose[3:7], dtype=float)
     _w, x, y, _z = q / np.linalg.norm(q)
     return float(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0)))
+
+
+def _object_height(env: m.EnvState) -> float:
+    """The board's height, or the cloth's highest vertex."""
+    if len(env.object_pose) == 7:
+        return float(env.object_pose[2])
+    if env.cloth_vertices:
+        return float(np.max(np.asarray(env.cloth_vertices).reshape(-1, 3)[:, 2]))
+    return 0.0
 
 
 def _in_frame_of(own: m.RobotState, partner: m.RobotState) -> np.ndarray:
@@ -69,10 +83,14 @@ class Corrector:
         self._partner_still_s = 0.0
         self._partner_resumed = False
         self._base_still_s = 0.0
+        self._lifted_together = False
+        self._own_moving_s = 0.0
+        self._rest_z: float | None = None  # the object's height when the corrector started watching
         self._follow = np.zeros(3)  # base velocity that moves with the partner (watched robot's frame)
 
     def _failure(self, own: m.RobotState, partner: m.RobotState, env: m.EnvState, paused: bool) -> Correction | None:
         own_speed = float(np.hypot(own.velocity[0], own.velocity[1]))
+        self._own_moving_s = self._own_moving_s + TICK_S if own_speed > MOVING else 0.0
         partner_base = float(np.hypot(partner.velocity[0], partner.velocity[1]))
         partner_arms = float(np.abs(np.asarray(partner.velocity)[list(ARMS)]).max())
         self._partner_still_s = (
@@ -80,12 +98,17 @@ class Corrector:
         )
         partner_still = self._partner_still_s >= STALL_S
         holders = self._holders(env)
-        if self.robot in holders and (paused or partner_still) and own_speed > MOVING:
+        height = _object_height(env)
+        if self._rest_z is None:
+            self._rest_z = height
+        lifted = height - self._rest_z > LIFTED_M
+        if lifted and self.robot in holders and (paused or partner_still) and self._own_moving_s >= CARRYING_S:
             return Correction(BASE, "partner_stalled")
-        if self.task == "painting" and self.robot in holders and _tilt(env) > TILT_RAD:
+        if lifted and {self.robot, self.partner} <= holders and _tilt(env) > TILT_RAD:
             return Correction(ARMS, "tilt")
         lifting = max(-own.velocity[LEFT_ARM[1]], -own.velocity[RIGHT_ARM[1]]) > LIFTING
-        if self.robot in holders and self.partner not in holders and lifting:
+        self._lifted_together |= lifting and {self.robot, self.partner} <= holders
+        if not self._lifted_together and self.robot in holders and self.partner not in holders and lifting:
             return Correction(ARMS, "lift_alone")
         return None
 
@@ -99,7 +122,8 @@ class Corrector:
             return (self._partner_resumed and not moving) or gave_up
         if correction.reason == "tilt":
             return _tilt(env) < TILT_RAD / 2
-        return self.partner in self._holders(env)
+        holders = self._holders(env)
+        return self.partner in holders or self.robot not in holders
 
     def _holders(self, env: m.EnvState) -> set[str]:
         """The sides (robot ids, "partner") holding the task's object."""

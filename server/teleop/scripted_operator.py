@@ -19,6 +19,7 @@ from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus
 
+from .corrector import Corrector
 from .demonstrator import TICK_S, Demonstrator
 
 
@@ -36,6 +37,7 @@ class ScriptedOperator:
         self._lock = threading.Lock()
         self._states: dict[str, m.RobotState] = {}
         self._env: m.EnvState | None = None
+        self._intervening = False  # correct_tick holds control
         self._subscriptions = [
             bus.subscribe(t.STATE, self._on_state, key=t.STATE.wildcard()),
             bus.subscribe(t.ENV_STATE, self._on_env),
@@ -97,6 +99,26 @@ class ScriptedOperator:
             next_tick += TICK_S
             time.sleep(max(0.0, next_tick - time.monotonic()))
         return True
+
+    def correct_tick(self, corrector: Corrector, operator: str, paused: bool = False) -> bool:
+        """One tick of a Stage-3 operator watching the rollout: take control of the corrector's
+        robot on exactly the dims it corrects when it steps in, send its target while it does,
+        and release (hand back to the policy) when it is done. True while intervening."""
+        robot, partner = corrector.robot, corrector.partner
+        with self._lock:
+            own, other, env = self._states.get(robot), self._states.get(partner), self._env
+        if own is None or other is None or env is None:
+            return False
+        holding = self._intervening
+        correction = corrector.decide(own, other, env, paused)
+        if correction is not None and not holding:
+            self.take(robot, operator, dims=list(correction.dims))
+        if correction is not None:
+            self.client.teleop(self.device, robot, corrector.target())
+        elif holding:
+            self.release()
+        self._intervening = correction is not None
+        return self._intervening
 
     def close(self) -> None:
         for subscription in self._subscriptions:
