@@ -55,14 +55,15 @@ class AsyncPolicyRunner:
             self._done.clear()
             return done
 
-    def restart(self) -> None:
-        """Start afresh: discard, and reset the policy on the inference thread before its next
-        prediction (never while one runs); an answer still being computed is dropped."""
+    def restart(self, reset_policy: bool = True) -> None:
+        """Start afresh: discard what is waiting or being computed (an answer still being
+        computed is dropped) and, with `reset_policy`, reset the policy on the inference thread
+        before its next prediction (never while one runs)."""
         with self._lock:
             self._pending = None
             self._done.clear()
             self._generation += 1
-            self._reset_pending = True
+            self._reset_pending = self._reset_pending or reset_policy
 
     def close(self) -> None:
         with self._lock:

@@ -129,11 +129,15 @@ class PolicyNode:
     def _on_console(self, status: m.ConsoleStatus, key: str) -> None:
         self._seen(key)
         held = status.held_robot == self.robot
-        if self._held and not held:  # a person handed control back: start afresh
+        if self._held and not held:
+            # A person handed control back: the chunks predicted before the intervention are
+            # stale, so the ensembler and the pending answers go. The policy keeps its own state
+            # (a stateful policy, such as a scripted one, carries on where it was rather than
+            # starting the task over); only a new deployment resets it.
             with self._lock:
                 self.ensembler.reset()
                 self.variation.reset()
-            self.runner.restart()
+            self.runner.restart(reset_policy=False)
         self._held = held
 
     def _on_executed(self, executed: m.ExecutedCommand, key: str) -> None:

@@ -127,9 +127,7 @@ def test_a_stage3_session_through_the_console_records_exactly_the_corrected_dims
             start = time.monotonic()
             pause_at, paused_until = 4.3, 4.3 + PAUSE_S  # B's scripted carry starts at 4.0 s
             pause_sent = False
-            # Until the pair has set the board down again (lowering ends ~9 s in). Later, in this
-            # real-time run, the corrector steps in once more near the release; see issue 13's note.
-            while time.monotonic() - start < 9.0:
+            while time.monotonic() - start < 13.0:
                 now = time.monotonic() - start
                 if now >= pause_at and not pause_sent:
                     operator.call("pause", robot="B", duration_s=PAUSE_S)
@@ -149,7 +147,7 @@ def test_a_stage3_session_through_the_console_records_exactly_the_corrected_dims
     masks_a = episode.robots["A"].mask
     corrected = masks_a.any(axis=1)
     # Sparse: the base alone (3 of 17 dims), while B stands and then until its carry is over.
-    assert 0.02 < corrected.mean() < 0.5, f"{corrected.mean():.2f} of A's ticks corrected"
+    assert 0.02 < corrected.mean() < 0.3, f"{corrected.mean():.2f} of A's ticks corrected"
     assert masks_a.mean() < 0.1, f"mask density {masks_a.mean():.3f}"
     recorded = {tuple(np.flatnonzero(row)) for row in masks_a[corrected]}
     assert recorded == {c.dims for c, _ in corrector.corrections}, "the masks are exactly the dims corrected"

@@ -18,6 +18,7 @@ from policies.history import HistoryBuffer
 from policies.interface import Observation
 from policies.variation import VariationApplier, time_warp
 from server.protocol import messages as m
+from tests.support import wait_until
 from tests.test_reader import record_demo
 
 
@@ -180,3 +181,50 @@ def test_a_restart_resets_the_policy_between_predictions_and_drops_the_answer_in
     assert [a.tick for a in answers] == [2], "the answer computed before the restart is dropped"
     assert answers[0].chunk[0, 0] == pytest.approx(2 + 1000.0 * 2), "the model started afresh at tick 2"
     assert model.reset_threads == ["policy-inference"], "reset on the inference thread, between predictions"
+
+
+def test_a_hand_back_drops_stale_answers_but_keeps_the_policys_own_state() -> None:
+    """After a person hands control back the node discards chunks predicted before, but a
+    stateful policy (a scripted one) carries on where it was: resetting it restarted the task
+    from its first step mid-episode (seen in a Stage-3 run). Only a new deployment resets it."""
+    from policies.node import PolicyNode
+    from server.protocol.bus import Bus, BusConfig
+
+    def status(held: str) -> m.ConsoleStatus:
+        return m.ConsoleStatus(
+            header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID),
+            console="console",
+            holder_client="x" if held else "",
+            holder_operator="X" if held else "",
+            held_robot=held,
+            source="",
+            estop=False,
+            input_fresh=False,
+            robots_online=["A"],
+            clamped={},
+            token_required=False,
+        )
+
+    model = StatefulModel()
+    with Bus(BusConfig()) as bus:
+        node = PolicyNode(model, "A", bus, name="stateful")
+        try:
+            history = HistoryBuffer()
+            history.push(1, np.zeros(17), np.zeros(17), np.zeros(17))
+            node.runner.submit(history.observation())
+            assert wait_until(lambda: model.first == 1, 5.0)
+            node._on_console(status("A"), "console")  # a person takes A ...
+            node._on_console(status(""), "console")  # ... and hands it back
+            history.push(2, np.zeros(17), np.zeros(17), np.zeros(17))
+            node.runner.submit(history.observation())
+            time.sleep(0.3)
+            assert model.reset_threads == [] and model.first == 1, "the policy's state carried on"
+            configure = m.PolicyConfigure(
+                header=m.Header(stamp_ns=0, seq=0, robot=m.ENV_ID), variation=m.DeploymentVariation()
+            )
+            node._on_configure(configure)
+            history.push(3, np.zeros(17), np.zeros(17), np.zeros(17))
+            node.runner.submit(history.observation())
+            assert wait_until(lambda: model.first == 3, 5.0), "a new deployment starts it afresh"
+        finally:
+            node.close()
