@@ -79,8 +79,7 @@ def load_episode(path: Path, robots: tuple[str, ...] = ("A", "B"), images: bool 
     with open(path, "rb") as stream:
         for _schema, channel, message in make_reader(stream).iter_messages(log_time_order=True):
             if channel.topic == ch.EVENTS.key():
-                event = json.loads(message.data)
-                offline.feed(event["kind"], event["detail"].get("robot", ""), message.log_time)
+                offline.feed_recorded(message.data, message.log_time)
             elif channel.topic in wanted:
                 rows.setdefault(channel.topic, []).append(
                     (message.log_time, message.publish_time, json.loads(message.data))

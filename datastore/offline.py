@@ -41,6 +41,11 @@ class OfflineTracker:
         elif kind == ONLINE_EVENT and robot in self._open:
             self._closed.append(OfflineSpan(robot, self._open.pop(robot), log_ns))
 
+    def feed_recorded(self, data: bytes, log_ns: int) -> None:
+        """An event as the recorder wrote it to /events (JSON), for readers of a finished file."""
+        event = json.loads(data)
+        self.feed(event["kind"], event["detail"].get("robot", ""), log_ns)
+
     def spans(self) -> list[OfflineSpan]:
         still = [OfflineSpan(robot, start, -1) for robot, start in self._open.items()]
         return sorted([*self._closed, *still], key=lambda span: span.start_ns)

@@ -8,7 +8,6 @@ the outcome "interrupted". The rebuilt file takes the finished name; the .partia
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,8 +82,7 @@ def recover_file(source: Path, target: Path) -> RecoverReport:
                         messages += 1
                         last_log_ns = max(last_log_ns, record.log_time)
                         if events.get(record.channel_id):
-                            event = json.loads(record.data)
-                            offline.feed(event["kind"], event["detail"].get("robot", ""), record.log_time)
+                            offline.feed_recorded(record.data, record.log_time)
                 elif isinstance(record, Metadata):
                     writer.add_metadata(record.name, record.metadata)
                     metadata_names.add(record.name)

@@ -64,7 +64,6 @@ class ProgressReport:
     def __init__(self, steps: int, every: int, enabled: bool) -> None:
         self.steps = steps
         self.every = every
-        self.enabled = enabled
         self.started = time.monotonic()
         self.bar = Progress(
             TextColumn("training"),

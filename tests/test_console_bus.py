@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import re
 import signal
 import subprocess
@@ -217,7 +218,9 @@ KILLABLE_CLIENT = textwrap.dedent("""
 """)
 
 
-def test_killing_the_client_that_holds_control_stops_the_robot(rig: Rig, tmp_path) -> None:
+@contextlib.contextmanager
+def driving_client(rig: Rig) -> Iterator[subprocess.Popen[bytes]]:
+    """KILLABLE_CLIENT in its own process, holding robot A and driving it backwards."""
     action = forward_action(rig, "A", -0.15)
     proc = subprocess.Popen(
         [sys.executable, "-c", KILLABLE_CLIENT, rig.backend.endpoint, ",".join(map(str, action))],
@@ -227,6 +230,13 @@ def test_killing_the_client_that_holds_control_stops_the_robot(rig: Rig, tmp_pat
     try:
         assert proc.stdout is not None
         assert proc.stdout.readline().strip() == b"driving"
+        yield proc
+    finally:
+        stop_process(proc)
+
+
+def test_killing_the_client_that_holds_control_stops_the_robot(rig: Rig, tmp_path) -> None:
+    with driving_client(rig) as proc:
         assert wait_until(lambda: not rig.robots.rx.latest_state("A").holding, 5.0)  # type: ignore[union-attr]
         time.sleep(0.3)
         killed_ns = time.time_ns()
@@ -235,22 +245,12 @@ def test_killing_the_client_that_holds_control_stops_the_robot(rig: Rig, tmp_pat
         print(f"killed client: base stopped after {stopped * 1e3:.0f} ms, holding after {holding * 1e3:.0f} ms")
         assert stopped < 0.1 and holding < 0.35
         assert rig.alice.call("status").status.holder_client == ""
-    finally:
-        stop_process(proc)
 
 
 def test_a_frozen_client_that_holds_control_loses_it_within_its_short_lease(rig: Rig) -> None:
     """The client (the project's own OperatorClient on a default BusConfig) freezes: its socket
     stays open, so only its link lease tells. 600 ms, not Zenoh's default 10 s."""
-    action = forward_action(rig, "A", -0.15)
-    proc = subprocess.Popen(
-        [sys.executable, "-c", KILLABLE_CLIENT, rig.backend.endpoint, ",".join(map(str, action))],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-    )
-    try:
-        assert proc.stdout is not None
-        assert proc.stdout.readline().strip() == b"driving"
+    with driving_client(rig) as proc:
         assert rig.alice.call("status").status.holder_operator == "Doomed"
         frozen = time.monotonic()
         proc.send_signal(signal.SIGSTOP)
@@ -258,8 +258,6 @@ def test_a_frozen_client_that_holds_control_loses_it_within_its_short_lease(rig:
         released_s = time.monotonic() - frozen
         print(f"frozen client: control released {released_s * 1e3:.0f} ms after the freeze")
         assert released_s < SHORT_LEASE_MS / 1000 + 0.4
-    finally:
-        stop_process(proc)
 
 
 def test_off_loopback_taking_control_needs_the_printed_token(rig: Rig, tmp_path) -> None:

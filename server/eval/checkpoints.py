@@ -44,6 +44,20 @@ class Reached:
     stamp_ns: int  # the environment state that first met it
 
 
+def holding_sides(env: m.EnvState, prefix: str) -> set[str]:
+    """Sides (robot ids, or "partner") with a gripper on a target starting with `prefix`."""
+    return {g.gripper.split("/")[0] for g in env.grasps if g.target.startswith(prefix)}
+
+
+def board_tilt(object_pose: list[float]) -> float:
+    """Angle between the board's normal and the vertical (0 without a board pose): acos of the
+    rotation matrix's zz entry, 1 - 2 (x^2 + y^2) for the unit quaternion (w, x, y, z)."""
+    if len(object_pose) != 7:
+        return 0.0
+    _w, x, y, _z = np.asarray(object_pose[3:7], dtype=float) / np.linalg.norm(object_pose[3:7])
+    return float(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0)))
+
+
 class _Scene:
     """What the conditions read from one EnvState, against the rest state."""
 
@@ -52,8 +66,7 @@ class _Scene:
         self.rest = rest
 
     def holders(self, prefix: str) -> set[str]:
-        """Sides (robot ids, or "partner") with a gripper on a target starting with `prefix`."""
-        return {g.gripper.split("/")[0] for g in self.env.grasps if g.target.startswith(prefix)}
+        return holding_sides(self.env, prefix)
 
     def robots_holding(self, prefix: str) -> set[str]:
         """Robots (not the Stage-1 helper, which holds its side throughout) gripping the object."""
@@ -72,10 +85,7 @@ class _Scene:
         return float(np.hypot(*(np.array(self.env.object_pose[:2]) - self.rest.object_pose[:2])))
 
     def tilt(self) -> float:
-        """Angle between the board's normal and the vertical: acos of the rotation matrix's zz
-        entry, 1 - 2 (x^2 + y^2) for the unit quaternion (w, x, y, z)."""
-        _w, x, y, _z = np.asarray(self.env.object_pose[3:7], dtype=float) / np.linalg.norm(self.env.object_pose[3:7])
-        return float(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0)))
+        return board_tilt(self.env.object_pose)
 
     # Cloth.
     def cloth(self, env: m.EnvState) -> np.ndarray:

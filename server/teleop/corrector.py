@@ -24,10 +24,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from server.eval.checkpoints import board_tilt, holding_sides
 from server.protocol import messages as m
 from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, RIGHT_ARM
 
-from .demonstrator import OBJECT_PREFIX, TICK_S
+from .demonstrator import OBJECT_PREFIX, TICK_S, base_velocity_in_frame, object_height
 
 ARMS = (*LEFT_ARM, *RIGHT_ARM)
 MOVING = 0.03  # m/s of base speed
@@ -45,31 +46,6 @@ LIFTED_M = 0.02  # the board this far above where it rested: off the table
 class Correction:
     dims: tuple[int, ...]
     reason: str  # partner_stalled, tilt, lift_alone
-
-
-def _tilt(env: m.EnvState) -> float:
-    if len(env.object_pose) != 7:
-        return 0.0
-    q = np.asarray(env.object_pose[3:7], dtype=float)
-    _w, x, y, _z = q / np.linalg.norm(q)
-    return float(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0)))
-
-
-def _object_height(env: m.EnvState) -> float:
-    """The board's height, or the cloth's highest vertex."""
-    if len(env.object_pose) == 7:
-        return float(env.object_pose[2])
-    if env.cloth_vertices:
-        return float(np.max(np.asarray(env.cloth_vertices).reshape(-1, 3)[:, 2]))
-    return 0.0
-
-
-def _in_frame_of(own: m.RobotState, partner: m.RobotState) -> np.ndarray:
-    """The partner's base velocity (its own frame) in the watched robot's frame."""
-    yaw_p, vx, vy = partner.position[2], partner.velocity[0], partner.velocity[1]
-    wx, wy = np.cos(yaw_p) * vx - np.sin(yaw_p) * vy, np.sin(yaw_p) * vx + np.cos(yaw_p) * vy
-    yaw = own.position[2]
-    return np.array([np.cos(yaw) * wx + np.sin(yaw) * wy, -np.sin(yaw) * wx + np.cos(yaw) * wy, 0.0])
 
 
 class Corrector:
@@ -98,13 +74,13 @@ class Corrector:
         )
         partner_still = self._partner_still_s >= STALL_S
         holders = self._holders(env)
-        height = _object_height(env)
+        height = object_height(env)
         if self._rest_z is None:
             self._rest_z = height
         lifted = height - self._rest_z > LIFTED_M
         if lifted and self.robot in holders and (paused or partner_still) and self._own_moving_s >= CARRYING_S:
             return Correction(BASE, "partner_stalled")
-        if lifted and {self.robot, self.partner} <= holders and _tilt(env) > TILT_RAD:
+        if lifted and {self.robot, self.partner} <= holders and board_tilt(env.object_pose) > TILT_RAD:
             return Correction(ARMS, "tilt")
         lifting = max(-own.velocity[LEFT_ARM[1]], -own.velocity[RIGHT_ARM[1]]) > LIFTING
         self._lifted_together |= lifting and {self.robot, self.partner} <= holders
@@ -121,13 +97,12 @@ class Corrector:
             gave_up = self._base_still_s >= GIVE_UP_S
             return (self._partner_resumed and not moving) or gave_up
         if correction.reason == "tilt":
-            return _tilt(env) < TILT_RAD / 2
+            return board_tilt(env.object_pose) < TILT_RAD / 2
         holders = self._holders(env)
         return self.partner in holders or self.robot not in holders
 
     def _holders(self, env: m.EnvState) -> set[str]:
-        """The sides (robot ids, "partner") holding the task's object."""
-        return {g.gripper.split("/")[0] for g in env.grasps if g.target.startswith(OBJECT_PREFIX[self.task])}
+        return holding_sides(env, OBJECT_PREFIX[self.task])
 
     def decide(
         self, own: m.RobotState, partner: m.RobotState, env: m.EnvState, paused: bool = False
@@ -135,7 +110,7 @@ class Corrector:
         """The correction to apply this tick (None: the policy drives alone). `paused`: the
         partner is paused by the console (a person knows: they pressed Pause)."""
         self._tick += 1
-        self._follow = _in_frame_of(own, partner)
+        self._follow = base_velocity_in_frame(own.position, partner)
         if self.active is None:
             found = self._failure(own, partner, env, paused)
             if found is not None:

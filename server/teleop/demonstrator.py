@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from server.eval.checkpoints import holding_sides
 from server.protocol import messages as m
 from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
 from server.sim.scenes import GRASP_ARM
@@ -50,6 +51,25 @@ SECONDS = {
 }
 STEPS = ("wait", "reach", "grasp", "share", "lift", "carry", "settle", "lower", "release", "retreat", "done")
 RETREAT_S = 1.0
+
+
+def object_height(env: m.EnvState) -> float:
+    """The board's height, or the cloth's highest vertex (0 when the scene has neither)."""
+    if len(env.object_pose) == 7:
+        return float(env.object_pose[2])
+    if env.cloth_vertices:
+        return float(np.max(np.asarray(env.cloth_vertices).reshape(-1, 3)[:, 2]))
+    return 0.0
+
+
+def base_velocity_in_frame(position: np.ndarray | list[float], other: m.RobotState) -> np.ndarray:
+    """`other`'s base velocity (in its own frame) expressed in the frame of a robot at
+    `position` (base x, y, yaw first): the base command that moves along with it."""
+    other_yaw, vx, vy = other.position[2], other.velocity[0], other.velocity[1]
+    wx = np.cos(other_yaw) * vx - np.sin(other_yaw) * vy
+    wy = np.sin(other_yaw) * vx + np.cos(other_yaw) * vy
+    yaw = position[2]
+    return np.array([np.cos(yaw) * wx + np.sin(yaw) * wy, -np.sin(yaw) * wx + np.cos(yaw) * wy, 0.0])
 
 
 @dataclass(frozen=True)
@@ -95,7 +115,7 @@ class Demonstrator:
         self._tremor = np.zeros(12)
         self._last: np.ndarray | None = None
         self.lead = lead
-        self._lead: np.ndarray | None = None  # the lead's latest (position, velocity), 34 values
+        self._lead: m.RobotState | None = None  # the lead's latest published state
         self._rest_z: float | None = None  # the object's height when this demonstration began
         self._carried_z = 0.0
         self._lead_moved = False
@@ -108,10 +128,10 @@ class Demonstrator:
     def act(self, position: np.ndarray, env: m.EnvState | None, lead: m.RobotState | None = None) -> np.ndarray:
         """The teleop target for this tick, from the robot's measured state (17), the scene and,
         when following, the lead robot's published state."""
-        if lead is not None:
-            self._lead = np.concatenate([lead.position, lead.velocity])
+        if lead is not None and self.lead:
+            self._lead = lead
         if self._rest_z is None and env is not None:
-            self._rest_z = self._object_z(env)
+            self._rest_z = object_height(env)
         if self._home is None:
             self._home = np.asarray(position, dtype=float).copy()
             self._home[list(BASE)] = 0.0
@@ -171,7 +191,7 @@ class Demonstrator:
 
     def _lead_finished(self, step: str, elapsed: float, env: m.EnvState | None) -> bool:
         """Following the lead: each step ends when the lead has done its part of it."""
-        rise = self._object_z(env) - (self._rest_z or 0.0) if env is not None else 0.0
+        rise = object_height(env) - (self._rest_z or 0.0) if env is not None else 0.0
         if step == "share":  # lift only once the lead lifts its side
             return (self._other_side_held(env) and rise > RISEN_M) or elapsed >= 2 * GATE_TIMEOUT_S
         if step == "lift":
@@ -187,24 +207,7 @@ class Demonstrator:
         return elapsed >= self._duration(step)
 
     def _lead_speed(self) -> float:
-        return float(np.hypot(*self._lead[17:19])) if self._lead is not None else 0.0
-
-    def _lead_velocity_here(self, position: np.ndarray) -> np.ndarray:
-        """The lead's base velocity (its own frame) in this robot's frame: moving with it."""
-        if self._lead is None:
-            return np.zeros(3)
-        lead_yaw, vx, vy = self._lead[2], self._lead[17], self._lead[18]
-        wx = np.cos(lead_yaw) * vx - np.sin(lead_yaw) * vy
-        wy = np.sin(lead_yaw) * vx + np.cos(lead_yaw) * vy
-        yaw = position[2]
-        return np.array([np.cos(yaw) * wx + np.sin(yaw) * wy, -np.sin(yaw) * wx + np.cos(yaw) * wy, 0.0])
-
-    def _object_z(self, env: m.EnvState) -> float:
-        if env.object_pose:
-            return float(env.object_pose[2])
-        if env.cloth_vertices:
-            return float(np.max(np.asarray(env.cloth_vertices).reshape(-1, 3)[:, 2]))
-        return 0.0
+        return float(np.hypot(self._lead.velocity[0], self._lead.velocity[1])) if self._lead is not None else 0.0
 
     def _holders(self, env: m.EnvState | None) -> list[str]:
         if env is None:
@@ -217,8 +220,7 @@ class Demonstrator:
         return all(f"{self.robot}/{hand}" in holders for hand in ("left", "right"))
 
     def _other_side_held(self, env: m.EnvState | None) -> bool:
-        sides = {holder.split("/")[0] for holder in self._holders(env)}
-        return len(sides - {self.robot}) > 0
+        return env is not None and bool(holding_sides(env, OBJECT_PREFIX[self.task]) - {self.robot})
 
     # ------------------------------------------------------------------ targets
     def _arms(self, lift: float, closed: float) -> np.ndarray:
@@ -248,8 +250,8 @@ class Demonstrator:
             return self._arms(LIFT_RAD * ease, 1.0)
         if step in ("carry", "settle"):
             action = self._arms(LIFT_RAD, 1.0)
-            if step == "carry" and self.lead:
-                action[list(BASE)] = self._lead_velocity_here(self._position)
+            if step == "carry" and self._lead is not None:
+                action[list(BASE)] = base_velocity_in_frame(self._position, self._lead)
             elif step == "carry":
                 action[list(BASE)] = np.array(CARRY[self.task][self.robot]) * self.style.speed
             return action
