@@ -46,6 +46,9 @@ class TrainConfig:
     """Transformer width; default: the preset's."""
     use_cvae: bool = True
     """Train with ACT's CVAE latent (zero at inference)."""
+    init: Path | None = None
+    """Fine-tune: start from this checkpoint's weights and normalization (pi_A(3) from pi_A(1));
+    its backbone and model settings must be the ones given here."""
 
     def model_config(self) -> ActConfig | DiffusionConfig:
         from .backbones import model_config  # torch loads only when training starts

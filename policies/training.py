@@ -101,6 +101,7 @@ class ProgressReport:
 def train(config: TrainConfig, progress: bool = True) -> TrainResult:
     torch.manual_seed(config.seed)
     model_config = config.model_config()
+    init = init_record(config, model_config)
     reader = DatasetReader(
         config.dataset,
         ReaderConfig(
@@ -129,7 +130,10 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
         scored = torch.randperm(len(heldout_index), generator=torch.Generator().manual_seed(config.seed))
         heldout_index = heldout_index[scored[:HELDOUT_SAMPLES]]
     model = build_model(config.backbone, model_config)
-    model.fit_normalization({key: value[train_index] for key, value in data.items()})
+    if init is not None:
+        model.load_state_dict(init["state_dict"])  # with the normalization the weights were trained with
+    else:
+        model.fit_normalization({key: value[train_index] for key, value in data.items()})
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     generator = torch.Generator().manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
@@ -166,6 +170,7 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
         for info in reader.episodes
     ]
     config.out.parent.mkdir(parents=True, exist_ok=True)
+    partial = config.out.with_name(config.out.name + ".partial")  # a killed save leaves no checkpoint
     torch.save(
         {
             "kind": CHECKPOINT_KIND,
@@ -175,13 +180,31 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
             "train": json.loads(json.dumps(asdict(config), default=str)),
             "robot": config.robot,
             "manifest": manifest,
+            "init": None if config.init is None else {"path": str(config.init), "sha256": file_sha256(config.init)},
             "loss_history": history,
             "created_ns": time.time_ns(),
         },
-        config.out,
+        partial,
     )
+    partial.replace(config.out)
     log.info("wrote %s (%d samples from %d episodes)", config.out, len(train_index), len(manifest))
     return TrainResult(config.out, losses, len(train_index), history, heldout)
+
+
+def init_record(config: TrainConfig, model_config: Any) -> dict | None:
+    """The checkpoint `config.init` names, checked before any data is read: one of another
+    backbone, model shape or robot is refused (its weights would not mean the same thing)."""
+    if config.init is None:
+        return None
+    _, record = load_model(config.init)
+    if record["backbone"] != config.backbone or record["model"] != config_record(model_config):
+        raise ValueError(
+            f"--init {config.init}: a {record['backbone']} model {record['model']}, not the "
+            f"{config.backbone} model {config_record(model_config)} asked for"
+        )
+    if record["robot"] != config.robot:
+        raise ValueError(f"--init {config.init}: a policy for robot {record['robot']}, not {config.robot}")
+    return record
 
 
 @torch.no_grad()

@@ -19,6 +19,7 @@ from policies.node_config import PolicyNodeConfig
 from policies.train_config import TrainConfig
 from server.console.config import ConsoleConfig, DemoConfig
 from server.eval.config import EvalConfig, MetricsConfig
+from server.experiment.config import ExperimentConfig
 from server.review.config import ReviewConfig
 from server.router import RouterConfig, run_router
 from server.sim.config import ExportSceneConfig, SimConfig
@@ -105,6 +106,12 @@ def run_metrics_table(config: MetricsConfig) -> None:
     run_metrics(config)
 
 
+def run_curriculum(config: ExperimentConfig) -> None:
+    from server.experiment.run import run_experiment
+
+    run_experiment(config)
+
+
 def run_export_dataset(config: ExportConfig) -> None:
     from datastore.lerobot_export import run_export
 
@@ -137,6 +144,11 @@ COMMANDS: dict[str, tuple[type, Callable[[Any], object], str]] = {
     "eval": (EvalConfig, run_eval_rollouts, "N evaluation rollouts of both deployed policies, with phase checkpoints"),
     "review": (ReviewConfig, run_review, "browse, replay and label recorded episodes in the browser"),
     "metrics": (MetricsConfig, run_metrics_table, "Success, Phase Sync and Yield/Wait per task x method (CSV too)"),
+    "experiment": (
+        ExperimentConfig,
+        run_curriculum,
+        "the SAI curriculum end to end: stages 1-3, training, the three pipelines evaluated, a report",
+    ),
 }
 
 

@@ -7,7 +7,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -21,17 +20,12 @@ import numpy as np
 from policies.history import HistoryBuffer
 from policies.interface import Policy
 from server.console.operator_client import START_TIMEOUT_S, OperatorClient
+from server.experiment.processes import free_port
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus, BusConfig, TypedPublisher
 from server.protocol.layout import ACTION_DIM
 from server.sim.world import SimWorld
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @dataclass

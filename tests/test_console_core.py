@@ -429,3 +429,16 @@ def test_stage1_may_teleoperate_b_and_no_other_stage_lets_the_robot_be_chosen() 
         core.set_stage("alice", "stage2", "A")
     assert refused.value.code == "invalid" and "cannot be A" in str(refused.value)
     assert core.set_stage("alice", "stage1").teleoperated == "A", "the default stays A"
+
+
+def test_a_robot_the_compliant_partner_replaces_needs_no_policy() -> None:
+    """Evaluating pi_A(1) alone with the simulator's partner in B's place: B is not on the bus,
+    so eval needs A's policy only; once B is back it needs B's too."""
+    core, _ = ready_core()
+    core.robot_online("B", False)
+    core.set_stage("alice", "eval")
+    assert core.missing_policies() == ["A"]
+    core.run_policy("bob", "A", "pi_a")
+    assert core.missing_policies() == []
+    core.robot_online("B", True)
+    assert core.missing_policies() == ["B"]

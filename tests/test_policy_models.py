@@ -176,3 +176,25 @@ def test_a_frozen_pretrained_backbone_loads_from_a_local_file_and_never_trains(t
     (tmp_path / "junk.pt2").write_bytes(b"not a program")
     with pytest.raises(ValueError, match=r"not a torch\.export program"):
         ActPolicyModel(ActConfig(chunk=K, cameras=("top",), backbone=str(tmp_path / "junk.pt2")))
+
+
+def test_fine_tuning_starts_from_the_given_checkpoint_and_refuses_another_model(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    """pi_A(3) is fine-tuned from pi_A(1): `init` loads its weights and normalization, so the
+    first steps already have the trained model's loss, and the checkpoint names where it began."""
+    base = train(TrainConfig(dataset=tiny_dataset, out=tmp_path / "a1.pt", chunk=K, steps=300, lr=1e-3), progress=False)
+    tuned = train(
+        TrainConfig(dataset=tiny_dataset, out=tmp_path / "a3.pt", chunk=K, steps=20, lr=1e-4, init=base.path),
+        progress=False,
+    )
+    fresh = train(TrainConfig(dataset=tiny_dataset, out=tmp_path / "f.pt", chunk=K, steps=20, lr=1e-4), progress=False)
+    trained_loss = np.mean(base.losses[-10:])
+    assert np.mean(tuned.losses[:5]) < 2 * trained_loss < np.mean(fresh.losses[:5])
+    _, record = load_model(tuned.path)
+    assert record["init"]["path"] == str(base.path) and len(record["init"]["sha256"]) == 64
+    assert not (tmp_path / "a3.pt.partial").exists()
+    with pytest.raises(ValueError, match="not the act model"):
+        train(TrainConfig(dataset=tiny_dataset, out=tmp_path / "x.pt", chunk=2 * K, steps=1, init=base.path))
+    with pytest.raises(ValueError, match="a policy for robot A, not B"):
+        train(TrainConfig(dataset=tiny_dataset, out=tmp_path / "x.pt", robot="B", chunk=K, steps=1, init=base.path))

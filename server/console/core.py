@@ -265,11 +265,13 @@ class ConsoleCore:
             return rules
 
     def missing_policies(self) -> list[str]:
-        """Robots the stage needs a policy on that have none deployed."""
+        """Robots on the bus that the stage needs a policy on and have none deployed. A robot
+        whose place the simulator's compliant partner takes is not on the bus and needs none:
+        a policy can then be evaluated alone, with the partner (as Stage 1 trained it)."""
         with self._lock:
             if self.stage is None:
                 return []
-            return [robot for robot in self.stage.policy_robots if robot not in self.policies]
+            return [r for r in self.stage.policy_robots if r not in self.policies and r in self.online]
 
     def _check_request(self, client: str, robot: str, token: str, what: str) -> None:
         """Who may move a robot: a connected client, with the token when one is required, of a

@@ -45,9 +45,10 @@ class PausePlan:
 @dataclass
 class EvalConfig:
     policy_a: str
-    """The policy node to deploy on robot A (its name on the bus)."""
+    """The policy node to deploy on robot A (its name on the bus); "" where the simulator's
+    compliant partner takes A's place (`sim --partner human --human-for A`)."""
     policy_b: str
-    """The policy node to deploy on robot B."""
+    """The policy node to deploy on robot B; "" where the compliant partner takes B's place."""
     rollouts: int = 10
     first_seed: int = 0
     """Rollout i resets the scene with seed first_seed + i."""
@@ -55,6 +56,12 @@ class EvalConfig:
     """Scale of the seeded object-pose perturbation at each reset (0 = none)."""
     pause: list[str] = field(default_factory=list)
     """Partner pauses at phases, CHECKPOINT:ROBOT:SECONDS (e.g. lift:B:1.0); repeat for more."""
+    speed_spread: float = 0.0
+    """Each robot's policy plays at a speed drawn uniformly in 1 +- this, per rollout seed."""
+    max_delay_ticks: int = 0
+    """Each robot's policy starts 0..this many ticks late, drawn per rollout seed."""
+    noise_std: float = 0.0
+    """Gaussian action noise of each deployed policy."""
     timeout_s: float = 30.0
     """A rollout that has not reached its last checkpoint by then is a failure."""
     settle_s: float = 1.0
@@ -68,6 +75,8 @@ class EvalConfig:
     bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))
 
     def __post_init__(self) -> None:
+        if not (self.policy_a or self.policy_b):
+            raise ValueError("name a policy node for robot A, B or both")
         if self.rollouts < 1:
             raise ValueError("rollouts must be at least 1")
         if not (self.timeout_s > 0 and self.settle_s >= 0):

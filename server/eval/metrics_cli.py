@@ -10,12 +10,12 @@ from datastore.catalog import list_episodes
 from datastore.labels import EpisodeLabels, load_labels, merge
 
 from .config import MetricsConfig
-from .metrics import HEADER, compute, table_rows, write_csv
+from .metrics import HEADER, MetricRow, compute, table_rows, write_csv
 from .proposals import method_of, propose
 
 
-def run_metrics(config: MetricsConfig) -> None:
-    out = Console()
+def dataset_rows(config: MetricsConfig, out: Console) -> list[MetricRow]:
+    """The table's rows over the dataset's rollouts (what `sai-console metrics` prints)."""
     infos, problems = list_episodes(config.dataset)
     for problem in problems:
         out.print(f"[yellow]skipped[/yellow] {problem}")
@@ -26,8 +26,13 @@ def run_metrics(config: MetricsConfig) -> None:
     for info in track(rollouts, description="labels", console=out, transient=True):
         proposed = propose(info.path, info) if config.auto else EpisodeLabels(method=method_of(info))
         episodes.append((info, merge(proposed, load_labels(info.path)), proposed.outcome))
-    rows = compute(episodes)
-    table = Table(*HEADER, title=f"{config.dataset}: {len(rollouts)} rollouts")
+    return compute(episodes)
+
+
+def run_metrics(config: MetricsConfig) -> None:
+    out = Console()
+    rows = dataset_rows(config, out)
+    table = Table(*HEADER, title=f"{config.dataset}: {sum(row.rollouts for row in rows)} rollouts")
     for cells in table_rows(rows):
         table.add_row(*cells)
     out.print(table)

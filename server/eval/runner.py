@@ -23,6 +23,7 @@ from server.protocol.bus import Bus, BusError
 
 from .checkpoints import CheckpointTracker, Reached, checkpoints
 from .config import EvalConfig, PausePlan
+from .variation import draw_variation
 
 ROBOTS = ("A", "B")
 ENV_WAIT_S = 10.0
@@ -41,6 +42,21 @@ class RolloutResult:
     pauses: list[PausePlan] = field(default_factory=list)
     outcome: str = "failure"
     duration_s: float = 0.0
+
+
+def reset_scene(bus: Bus, backend: str, seed: int, perturbation: float) -> int:
+    """Reset the scene; returns the backend's clock at its reply, so that states from before the
+    reset can be told apart on the backend's own clock (it may be another host)."""
+    request = m.ResetRequest(
+        header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID), seed=seed, perturbation=perturbation
+    )
+    try:
+        reply = bus.request(t.RESET, request, m.Reply, timeout_s=5.0, backend=backend)
+    except BusError as error:
+        raise EvalError(f"reset: {error}") from None
+    if not reply.ok:
+        raise EvalError(f"reset: {reply.error}")
+    return reply.header.stamp_ns
 
 
 class EvalRunner:
@@ -98,9 +114,14 @@ class EvalRunner:
 
     def prepare(self) -> None:
         """Wait for the console and the scene, learn the task, check the pause plan, choose eval."""
-        self.operator.wait_console()
+        config = self.config
+        robots = tuple(r for r, p in zip(ROBOTS, (config.policy_a, config.policy_b), strict=True) if p)
+        self.operator.wait_console(robots=robots)
         self.task = self._next_env(ENV_WAIT_S).task
-        self.pauses = [PausePlan.parse(text, self.task) for text in self.config.pause]
+        self.pauses = [PausePlan.parse(text, self.task) for text in config.pause]
+        for plan in self.pauses:
+            if plan.robot not in robots:
+                raise EvalError(f"pause of {plan.robot}: no policy runs on it (the compliant partner cannot be paused)")
         self._call("set_stage", stage="eval")
 
     def run(self) -> list[RolloutResult]:
@@ -114,22 +135,6 @@ class EvalRunner:
                 progress.advance(bar)
         return self.results
 
-    def _reset(self, seed: int) -> int:
-        """Reset the scene; returns the backend's clock at its reply, so that env states from
-        before the reset can be told apart on the backend's own clock (it may be another host)."""
-        request = m.ResetRequest(
-            header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID),
-            seed=seed,
-            perturbation=self.config.perturbation,
-        )
-        try:
-            reply = self.bus.request(t.RESET, request, m.Reply, timeout_s=5.0, backend=self.config.backend)
-        except BusError as error:
-            raise EvalError(f"reset: {error}") from None
-        if not reply.ok:
-            raise EvalError(f"reset: {reply.error}")
-        return reply.header.stamp_ns
-
     def _stop_policies(self) -> None:
         status = self._call("status").status
         for robot in status.policies:
@@ -139,10 +144,13 @@ class EvalRunner:
         config = self.config
         seed = config.first_seed + i
         self._stop_policies()
-        reset_ns = self._reset(seed)
+        reset_ns = reset_scene(self.bus, config.backend, seed, config.perturbation)
         self._drain()
         for robot, policy in zip(ROBOTS, (config.policy_a, config.policy_b), strict=True):
-            self._call("run_policy", robot=robot, source=policy, token=config.token)
+            if not policy:
+                continue  # the compliant partner stands in for this robot
+            variation = draw_variation(seed, robot, config.speed_spread, config.max_delay_ticks, config.noise_std)
+            self._call("run_policy", robot=robot, source=policy, token=config.token, variation=variation)
         notes = f"eval rollout {i + 1}/{config.rollouts}"
         episode = self._call("episode_start", stage="eval", seed=seed, notes=notes).status.episode
         result = self.current = RolloutResult(i, seed, episode)

@@ -65,6 +65,7 @@ class ScriptedOperator:
 
     def release(self) -> None:
         self.call("release")
+        self._intervening = False
 
     def wait_state(self, robot: str, timeout_s: float = 10.0) -> m.RobotState:
         deadline = time.monotonic() + timeout_s
@@ -76,13 +77,33 @@ class ScriptedOperator:
             time.sleep(0.01)
         raise OperatorError(f"no state from robot {robot} within {timeout_s:.0f} s")
 
+    def wait_fresh(self, robots: tuple[str, ...], after_ns: int, timeout_s: float = 10.0) -> None:
+        """Wait until the robots' states and the scene are stamped at or after `after_ns` (on
+        the backend's clock): after a reset, nothing from the world before it is acted on."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                stamps = [s.header.stamp_ns for r in robots if (s := self._states.get(r)) is not None]
+                env = self._env
+            if len(stamps) == len(robots) and min(stamps) >= after_ns and env and env.header.stamp_ns >= after_ns:
+                return
+            time.sleep(0.01)
+        raise OperatorError(f"no state of robots {', '.join(robots)} since the reset within {timeout_s:.0f} s")
+
+    def scene(self) -> m.EnvState | None:
+        """The latest environment state (privileged: what a person watching the scene sees)."""
+        with self._lock:
+            return self._env
+
     def tick(self, robot: str, demonstrator: Demonstrator) -> np.ndarray:
-        """One teleop target from the latest state and scene, sent on this operator's device."""
+        """One teleop target from the latest state and scene (and the lead robot's state, for a
+        demonstrator that follows one), sent on this operator's device."""
         with self._lock:
             state, env = self._states.get(robot), self._env
+            lead = self._states.get(demonstrator.lead) if demonstrator.lead else None
         if state is None:
             raise OperatorError(f"no state from robot {robot} yet")
-        action = demonstrator.act(np.array(state.position), env)
+        action = demonstrator.act(np.array(state.position), env, lead)
         self.client.teleop(self.device, robot, action)
         return action
 

@@ -1,0 +1,1 @@
+"""The SAI curriculum end to end: `sai-console experiment` (collection, training, evaluation, report)."""

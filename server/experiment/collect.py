@@ -1,0 +1,174 @@
+"""Collection through the console by scripted operators, as a person's session records it:
+
+- Stage 1: a Demonstrator teleoperates one robot; the simulator's compliant partner holds the
+  other side (the backend runs with --partner human).
+- Stage 2: the Demonstrator teleoperates B, following A's actual progress, while the console
+  runs pi_A(1) on A with a deployment variation drawn from the episode's seed.
+- Stage 3: pi_A(1) on A and pi_B(2) on B, each varied; B is paused once at a random phase, and
+  the Corrector takes A on only the dims it corrects when coordination starts to fail.
+
+Each episode: reset with its seed, wait for the world after the reset, hand the robots out,
+record, end with the outcome (success: every phase checkpoint reached), hand everything back.
+Each episode's notes keep what varied (the demonstrator's style, the pause) as JSON; the
+console records the deployed policies with their variation itself.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from server.eval.checkpoints import CheckpointTracker, checkpoints
+from server.eval.runner import reset_scene
+from server.protocol import messages as m
+from server.protocol.bus import Bus
+from server.teleop.corrector import Corrector
+from server.teleop.demonstrator import TICK_S, Demonstrator, DemoStyle
+from server.teleop.scripted_operator import ScriptedOperator
+
+SETTLE_S = 0.5  # kept recording after the episode's end condition
+OPERATOR = "scripted-operator"
+
+
+@dataclass
+class CollectedEpisode:
+    index: int
+    seed: int
+    outcome: str
+    reached: list[str]
+    notes: dict[str, object] = field(default_factory=dict)
+    interventions: int = 0  # Stage 3: the corrector's takeovers
+
+
+class Collector:
+    """One scripted operator at the console, collecting episodes of one task."""
+
+    def __init__(self, bus: Bus, task: str, timeout_s: float, perturbation: float, backend: str = "sim") -> None:
+        self.bus = bus
+        self.task = task
+        self.timeout_s = timeout_s
+        self.perturbation = perturbation
+        self.backend = backend
+        self.operator = ScriptedOperator(bus, OPERATOR)
+
+    def close(self) -> None:
+        self.operator.close()
+
+    def wait_console(self, robots: tuple[str, ...]) -> None:
+        self.operator.client.wait_console(robots=robots)
+
+    # ------------------------------------------------------------------ stages
+    def stage1(self, robot: str, seed: int) -> CollectedEpisode:
+        style = DemoStyle.draw(seed)
+        demonstrator = Demonstrator(self.task, robot, style)
+        self.operator.call("set_stage", stage="stage1", robot=robot)
+
+        def begin() -> None:
+            self.operator.take(robot, f"demonstrator-{robot}")
+
+        def step(_env: m.EnvState | None, _tracker: CheckpointTracker) -> bool:
+            self.operator.tick(robot, demonstrator)
+            return demonstrator.done
+
+        notes = {"demonstrator": robot, "style": asdict(style)}
+        return self._episode("stage1", seed, (robot,), notes, begin, step)
+
+    def stage2(self, seed: int, policy_a: str, variation_a: m.DeploymentVariation) -> CollectedEpisode:
+        style = DemoStyle.draw(seed)
+        demonstrator = Demonstrator(self.task, "B", style, lead="A")
+        self.operator.call("set_stage", stage="stage2")
+
+        def begin() -> None:
+            self.operator.call("run_policy", robot="A", source=policy_a, variation=variation_a)
+            self.operator.take("B", "demonstrator-B")
+
+        def step(_env: m.EnvState | None, _tracker: CheckpointTracker) -> bool:
+            self.operator.tick("B", demonstrator)
+            return demonstrator.done
+
+        notes = {"demonstrator": "B", "style": asdict(style), "lead": "A"}
+        return self._episode("stage2", seed, ("A", "B"), notes, begin, step)
+
+    def stage3(
+        self,
+        seed: int,
+        policies: tuple[str, str],
+        variations: tuple[m.DeploymentVariation, m.DeploymentVariation],
+        pause_s: tuple[float, float],
+    ) -> CollectedEpisode:
+        rng = np.random.default_rng([seed, 3])
+        phases = [c.name for c in checkpoints(self.task)][:-1]  # a pause after the last one tests nothing
+        pause_at, pause_len = str(rng.choice(phases)), round(float(rng.uniform(*pause_s)), 2)
+        corrector = Corrector(self.task)
+        self.operator.call("set_stage", stage="stage3")
+        paused_until = [0.0]
+
+        def begin() -> None:
+            for robot, policy, variation in zip(("A", "B"), policies, variations, strict=True):
+                self.operator.call("run_policy", robot=robot, source=policy, variation=variation)
+
+        def step(_env: m.EnvState | None, tracker: CheckpointTracker) -> bool:
+            reached = [r.name for r in tracker.reached]
+            if pause_at in reached and paused_until[0] == 0.0:
+                self.operator.call("pause", robot="B", duration_s=pause_len)
+                paused_until[0] = time.monotonic() + pause_len
+            self.operator.correct_tick(corrector, "corrector", paused=time.monotonic() < paused_until[0])
+            return tracker.done
+
+        notes = {"corrector": "A", "pause": {"robot": "B", "at": pause_at, "seconds": pause_len}}
+        episode = self._episode("stage3", seed, ("A", "B"), notes, begin, step)
+        episode.interventions = len(corrector.corrections)
+        return episode
+
+    # ------------------------------------------------------------------ one episode
+    def _episode(
+        self,
+        stage: str,
+        seed: int,
+        robots: tuple[str, ...],
+        notes: dict[str, object],
+        begin: Callable[[], None],
+        step: Callable[[m.EnvState | None, CheckpointTracker], bool],
+    ) -> CollectedEpisode:
+        self._hand_back()
+        reset_ns = reset_scene(self.bus, self.backend, seed, self.perturbation)
+        self.operator.wait_fresh(robots, reset_ns)
+        begin()
+        notes_text = json.dumps(notes, sort_keys=True)
+        index = self.operator.call("episode_start", stage=stage, seed=seed, notes=notes_text).status.episode
+        tracker = CheckpointTracker(self.task)
+        last_env_ns = -1
+        started = next_tick = time.monotonic()
+        ended_at: float | None = None
+        outcome = "aborted"  # until the loop ends by itself
+        try:
+            while time.monotonic() - started < self.timeout_s:
+                env = self.operator.scene()
+                if env is not None and env.header.stamp_ns != last_env_ns and env.header.stamp_ns >= reset_ns:
+                    last_env_ns = env.header.stamp_ns
+                    tracker.update(env)
+                if step(env, tracker) and ended_at is None:
+                    ended_at = time.monotonic()
+                if ended_at is not None and time.monotonic() - ended_at >= SETTLE_S:
+                    break
+                next_tick += TICK_S
+                time.sleep(max(0.0, next_tick - time.monotonic()))
+            outcome = "success" if tracker.done else "failure"
+        finally:
+            reached = [r.name for r in tracker.reached]
+            total = len(checkpoints(self.task))
+            self.operator.call("episode_stop", outcome=outcome, notes=f"{len(reached)}/{total} checkpoints")
+            self._hand_back()
+        return CollectedEpisode(index, seed, outcome, reached, notes)
+
+    def _hand_back(self) -> None:
+        """Nobody holds a robot and no policy runs: the state every episode starts from."""
+        status = self.operator.call("status").status
+        if status.holder_client == OPERATOR:
+            self.operator.release()
+        for robot in status.policies:
+            self.operator.call("stop_policy", robot=robot)

@@ -1,0 +1,111 @@
+"""`sai-console experiment` options and its presets, from a tiny one (minutes, for tests) to the
+paper's protocol (30 rollouts per pipeline). Light: the CLI imports this on every start."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Literal
+
+from server.eval.config import PausePlan
+
+
+@dataclass(frozen=True)
+class Preset:
+    stage1_episodes: int  # demonstrations per robot, with the compliant partner
+    stage2_episodes: int  # B teleoperated against the deployed pi_A(1)
+    stage3_episodes: int  # joint rollouts of pi_A(1) + pi_B(2) watched by the corrector
+    train_steps: int  # pi_A(1), pi_B(1), pi_B(2)
+    finetune_steps: int  # pi_A(3), fine-tuned from pi_A(1)
+    chunk: int  # action horizon K
+    d_model: int | None  # transformer width (None: the backbone's cpu preset)
+    rollouts: int  # per pipeline
+    timeout_s: float  # per rollout and per collected episode
+
+
+# Stage 3 collects about 30% as many episodes as Stage 1 gave robot A (the paper's ratio).
+PRESETS: dict[str, Preset] = {
+    "tiny": Preset(2, 2, 1, 30, 20, 20, 32, 2, 16.0),
+    "small": Preset(10, 10, 3, 3000, 1500, 100, None, 10, 30.0),
+    "paper": Preset(20, 20, 6, 8000, 4000, 100, None, 30, 30.0),
+}
+
+# Eval: partner pauses at fixed checkpoints (the Yield/Wait opportunities), the same in every
+# rollout of every pipeline.
+EVAL_PAUSES = {"painting": ("enter_path:B:1.0",), "tablecloth": ("grasp:B:1.0",)}
+
+
+@dataclass(frozen=True)
+class Variation:
+    """A deployed policy's variation, drawn per episode from its seed: Stage 2 varies pi_A(1),
+    Stage 3 both policies, eval both robots of every pipeline alike (within the console's Stage-2
+    bounds)."""
+
+    speed_spread: float = 0.15
+    """Each policy plays at a speed uniform in 1 +- this."""
+    max_delay_ticks: int = 15
+    """Each policy starts 0..this many control ticks late."""
+    noise_std: float = 0.0
+    """Gaussian action noise per dim and tick. Off by default: white noise of 0.005 already
+    trips the scripted pair's torque-based partner-lag check, and the reference row then
+    waits forever."""
+
+
+@dataclass
+class ExperimentConfig:
+    out: Path
+    """Folder for everything: dataset/, checkpoints/, logs/, report.md, experiment.json. Run
+    the same command again to resume: finished steps are reused, not redone."""
+    task: Literal["painting", "tablecloth"] = "painting"
+    backbone: Literal["act", "diffusion"] = "act"
+    preset: Literal["tiny", "small", "paper"] = "small"
+    stage1_episodes: int | None = None
+    """Override the preset's demonstrations per robot."""
+    stage2_episodes: int | None = None
+    stage3_episodes: int | None = None
+    train_steps: int | None = None
+    finetune_steps: int | None = None
+    rollouts: int | None = None
+    """Override the preset's rollouts per pipeline."""
+    collect_seed: int = 0
+    """Episode i of a stage resets the scene with collect_seed + i + the stage's offset
+    (stage 1 A 0, stage 1 B 100, stage 2 200, stage 3 300)."""
+    eval_seed: int = 1000
+    """Rollout i of every pipeline resets with eval_seed + i: scenes no collection saw."""
+    perturbation: float = 1.0
+    """Scale of the seeded object-pose perturbation at every reset."""
+    pause: list[str] = field(default_factory=list)
+    """Eval partner pauses CHECKPOINT:ROBOT:SECONDS; default: the task's (painting enter_path:B:1.0,
+    tablecloth grasp:B:1.0)."""
+    stage3_pause_s: tuple[float, float] = (0.6, 1.3)
+    """Stage 3: B is paused once per episode at a random phase for a duration in this range."""
+    variation: Variation = field(default_factory=Variation)
+    scripted_reference: bool = True
+    """Also evaluate the scripted pair (the demonstrators' policies) as a reference row."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            if f.name.endswith(("_episodes", "_steps")) or f.name == "rollouts":
+                value = getattr(self, f.name)
+                if value is not None and value < 1:
+                    raise ValueError(f"{f.name} must be at least 1")
+        low, high = self.stage3_pause_s
+        if not (math.isfinite(low) and math.isfinite(high) and 0 < low <= high <= 60):
+            raise ValueError("stage3_pause_s must be two seconds 0 < low <= high <= 60")
+        for text in self.eval_pauses():
+            PausePlan.parse(text, self.task)  # a clear error now rather than at the eval step
+
+    def settings(self) -> Preset:
+        """The preset with this run's overrides."""
+        overrides = {
+            name: getattr(self, name)
+            for name in ("stage1_episodes", "stage2_episodes", "stage3_episodes", "train_steps", "finetune_steps")
+            if getattr(self, name) is not None
+        }
+        if self.rollouts is not None:
+            overrides["rollouts"] = self.rollouts
+        return replace(PRESETS[self.preset], **overrides)
+
+    def eval_pauses(self) -> list[str]:
+        return list(self.pause) or list(EVAL_PAUSES[self.task])

@@ -1,0 +1,159 @@
+"""The experiment's child processes: the simulator, the console and policy nodes, each a real
+`sai-console` process on loopback with its output in a log file, so that an experiment runs
+through exactly the code a person's session runs. Stopped (SIGTERM, then SIGKILL) on close."""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+START_TIMEOUT_S = 60.0
+PORT_TRIES = 5
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+class ProcessError(RuntimeError):
+    """A child process did not start; the message ends with its log's tail."""
+
+
+def _parent_death_signal() -> Callable[[], None] | None:
+    """A function for the child to run before exec: the kernel sends it SIGTERM when the
+    experiment dies, even by SIGKILL, so no simulator or console is left running on its own.
+    libc is loaded here, in the parent: the child only makes the call (Linux only)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    return lambda: prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Child:
+    name: str
+    process: subprocess.Popen[bytes]
+    log_path: Path
+
+    def log(self, since: int = 0) -> str:
+        """The log from byte `since` on (a log is appended to by every start of its name)."""
+        if not self.log_path.exists():
+            return ""
+        with open(self.log_path, "rb") as stream:
+            stream.seek(since)
+            return stream.read().decode(errors="replace")
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(timeout=10)
+
+
+class ProcessRig:
+    """Starts children with logs under `logs`; `close()` stops them, newest first."""
+
+    def __init__(self, logs: Path) -> None:
+        self.logs = logs
+        self.children: list[Child] = []
+        logs.mkdir(parents=True, exist_ok=True)
+
+    def spawn(self, name: str, argv: list[str], ready: str) -> Child:
+        """`sai-console ARGV`; waits until its log shows `ready` (raises if it exits first)."""
+        log_path = self.logs / f"{name}.log"
+        env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+        with open(log_path, "ab") as log:
+            log.write(f"\n$ sai-console {' '.join(argv)}\n".encode())
+            log.flush()
+            offset = log.tell()
+            process = subprocess.Popen(
+                [sys.executable, "-m", "server.cli", *argv],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+                preexec_fn=_parent_death_signal(),
+            )
+        child = Child(name, process, log_path)
+        self.children.append(child)
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while time.monotonic() < deadline:
+            if ready in child.log(offset):
+                return child
+            if process.poll() is not None:
+                break
+            time.sleep(0.05)
+        self.stop(child)
+        tail = child.log(offset)[-2000:]
+        raise ProcessError(f"{name} did not start (see {log_path}):\n{tail}")
+
+    def spawn_on_port(self, name: str, argv_for: Callable[[int], list[str]], ready: str) -> tuple[Child, int]:
+        """Spawn with a free port; another process may take the port between the pick and the
+        bind, so a child that lost it is started again on another."""
+        for attempt in range(PORT_TRIES):
+            port = free_port()
+            try:
+                return self.spawn(name, argv_for(port), ready), port
+            except ProcessError as error:
+                if "in use" not in str(error).lower() or attempt == PORT_TRIES - 1:
+                    raise
+        raise AssertionError("unreachable")
+
+    def stop(self, child: Child) -> None:
+        child.stop()
+        if child in self.children:
+            self.children.remove(child)
+
+    def close(self) -> None:
+        for child in reversed(list(self.children)):
+            self.stop(child)
+
+
+@dataclass
+class SimArgs:
+    task: str
+    human_for: str = ""  # "": both robots; "A"/"B": the compliant partner replaces that robot
+    cameras: bool = False
+
+    def __call__(self, port: int) -> list[str]:
+        argv = ["sim", "--task", self.task, "--bus.listen", f"tcp/127.0.0.1:{port}", "--no-status-line"]
+        if self.human_for:
+            argv += ["--partner", "human", "--human-for", self.human_for]
+        if not self.cameras:
+            argv.append("--cameras.no-enabled")
+        return argv
+
+
+@dataclass
+class ConsoleArgs:
+    endpoint: str
+    dataset: Path
+
+    def __call__(self, port: int) -> list[str]:
+        return [
+            "serve",
+            "--bus.connect",
+            self.endpoint,
+            "--port",
+            str(port),
+            "--dataset",
+            str(self.dataset),
+        ]
+
+
+def policy_argv(endpoint: str, robot: str, name: str, checkpoint: Path | None = None, scripted: str = "") -> list[str]:
+    source = ["--checkpoint", str(checkpoint)] if checkpoint is not None else ["--scripted", scripted]
+    return ["policy", "--robot", robot, "--name", name, *source, "--bus.connect", endpoint]

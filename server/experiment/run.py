@@ -1,0 +1,426 @@
+"""`sai-console experiment`: the SAI curriculum end to end, through the real simulator, console,
+recorder, reader, trainer and policy nodes over Zenoh.
+
+    stage 1 A, stage 1 B  -> train pi_A(1), pi_B(1)
+    stage 2 (B against pi_A(1))  -> train pi_B(2)
+    stage 3 (corrector on A, pi_A(1) + pi_B(2))  -> fine-tune pi_A(3) from pi_A(1)
+    eval: Independent (pi_A1 + pi_B1), Partner-Conditioned (pi_A1 + pi_B2), SAI (pi_A3 + pi_B2)
+          and the scripted pair, the same seeds, variations and pauses for each -> report
+
+Everything lands under --out. experiment.json records each finished step (and each collected
+episode), so the same command resumes: finished steps are reused, an interrupted collection or
+eval goes on from its last recorded episode, and a killed training step starts again.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shlex
+import signal
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, fields
+from pathlib import Path
+from typing import Any
+
+from mcap.reader import make_reader
+from rich.console import Console
+
+from datastore import channels as ch
+from datastore.catalog import EpisodeInfo, list_episodes
+from server.eval.checkpoints import checkpoints
+from server.eval.config import EvalConfig, MetricsConfig
+from server.eval.metrics import DECIDED, MetricRow
+from server.eval.metrics_cli import dataset_rows
+from server.eval.proposals import method_of, propose
+from server.eval.runner import EvalRunner
+from server.eval.variation import draw_variation
+from server.protocol.bus import Bus
+from server.protocol.bus_config import BusConfig
+
+from .collect import CollectedEpisode, Collector
+from .config import ExperimentConfig, Preset
+from .processes import ConsoleArgs, ProcessRig, SimArgs, policy_argv
+from .report import PIPELINES, SCRIPTED, SOLO, Pipeline, by_pipeline, cell, write_report
+
+STATE_FILE = "experiment.json"
+SEED_OFFSET = {"stage1-A": 0, "stage1-B": 100, "stage2": 200, "stage3": 300}
+# checkpoint -> (robot, stages, outcomes, fine-tuned from). Stage-1 demonstrations that failed are
+# the demonstrator's own mistakes and are left out; in Stage 2 and 3 the pair may fail through
+# the deployed partner, and what the operator did against it is still the label to learn.
+MODELS = {
+    "pi_A1": ("A", ("stage1",), ("success",), None),
+    "pi_B1": ("B", ("stage1",), ("success",), None),
+    "pi_B2": ("B", ("stage2",), ("success", "failure"), None),
+    "pi_A3": ("A", ("stage1", "stage3"), ("success", "failure"), "pi_A1"),
+}
+
+
+class Experiment:
+    def __init__(self, config: ExperimentConfig, out: Console | None = None) -> None:
+        self.config = config
+        self.settings: Preset = config.settings()
+        self.root = config.out
+        self.dataset = self.root / "dataset"
+        self.checkpoints = self.root / "checkpoints"
+        self.out = out or Console(stderr=True)
+        self.variation = config.variation
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.state = self._load_state()
+
+    # ------------------------------------------------------------------ state (resume)
+    def _load_state(self) -> dict[str, Any]:
+        path = self.root / STATE_FILE
+        record = {
+            "task": self.config.task,
+            "backbone": self.config.backbone,
+            "preset": asdict(self.settings),
+            "variation": asdict(self.config.variation),
+        }
+        if not path.exists():
+            return {**record, "steps": {}}
+        state = json.loads(path.read_text())
+        mismatched = [key for key, value in record.items() if json.loads(json.dumps(value)) != state.get(key)]
+        if mismatched:
+            raise ValueError(
+                f"{self.root} holds an experiment with other {', '.join(mismatched)}: {state.get(mismatched[0])};"
+                " give another --out or the same options"
+            )
+        return state
+
+    def _save(self) -> None:
+        path = self.root / STATE_FILE
+        partial = path.with_suffix(".partial")
+        partial.write_text(json.dumps(self.state, indent=2) + "\n")
+        os.replace(partial, path)
+
+    def _step(self, name: str, run: Callable[[], dict[str, Any] | None]) -> None:
+        if self.state["steps"].get(name, {}).get("done"):
+            self.out.print(f"[dim]{name}: done before, reused[/dim]")
+            return
+        self.out.rule(name)
+        started = time.monotonic()
+        result = run() or {}
+        self.state["steps"][name] = {"done": True, "seconds": round(time.monotonic() - started, 1), **result}
+        self._save()
+
+    # ------------------------------------------------------------------ the whole run
+    def run(self) -> dict[str, object]:
+        started = time.monotonic()
+        s = self.settings
+        self._step("stage1-A", lambda: self._collect_stage1("A", s.stage1_episodes))
+        self._step("stage1-B", lambda: self._collect_stage1("B", s.stage1_episodes))
+        self._step("train pi_A1", lambda: self._train("pi_A1", s.train_steps))
+        self._step("train pi_B1", lambda: self._train("pi_B1", s.train_steps))
+        self._step("stage2", lambda: self._collect_policy_stage("stage2", s.stage2_episodes))
+        self._step("train pi_B2", lambda: self._train("pi_B2", s.train_steps))
+        self._step("stage3", lambda: self._collect_policy_stage("stage3", s.stage3_episodes))
+        self._step("train pi_A3", lambda: self._train("pi_A3", s.finetune_steps))
+        for pipeline in self.evaluated():
+            self._step(f"eval {pipeline.key}", lambda p=pipeline: self._evaluate(p))
+        self.state["wall_s"] = round(self.state.get("wall_s", 0.0) + time.monotonic() - started, 1)
+        self._save()
+        return self.report()
+
+    def evaluated(self) -> list[Pipeline]:
+        """The three pipelines, the scripted pair (unless turned off) and each Stage-1 policy alone."""
+        return [*PIPELINES, *([SCRIPTED] if self.config.scripted_reference else []), *SOLO]
+
+    # ------------------------------------------------------------------ processes
+    @contextmanager
+    def _stack(self, name: str, human_for: str = "") -> Iterator[tuple[ProcessRig, str, Bus]]:
+        """The simulator (the compliant partner replacing `human_for`) and the console recording to
+        the dataset; yields the rig, the simulator's endpoint and a bus session on it."""
+        rig = ProcessRig(self.root / "logs")
+        bus: Bus | None = None
+        try:
+            _, port = rig.spawn_on_port(f"{name}-sim", SimArgs(self.config.task, human_for), "sim: task")
+            endpoint = f"tcp/127.0.0.1:{port}"
+            _, console_port = rig.spawn_on_port(f"{name}-console", ConsoleArgs(endpoint, self.dataset), "console: open")
+            self.out.print(f"{name}: console at http://127.0.0.1:{console_port} (logs in {rig.logs})")
+            bus = Bus(BusConfig(connect=[endpoint]))
+            yield rig, endpoint, bus
+        finally:
+            if bus is not None:
+                bus.close()
+            rig.close()
+
+    def _start_policy(self, rig: ProcessRig, endpoint: str, robot: str, name: str, model: str = "") -> None:
+        checkpoint = self.checkpoints / f"{model}.pt" if model else None
+        argv = policy_argv(endpoint, robot, name, checkpoint, scripted="" if model else self.config.task)
+        rig.spawn(f"policy-{name}", argv, "policy: ")
+
+    # ------------------------------------------------------------------ collection
+    def _finished(self, key: str) -> list[EpisodeInfo]:
+        """The dataset's finished episodes of a collection step (the recordings are the truth: an
+        episode recorded just before a kill counts even if experiment.json missed it)."""
+        infos, _ = list_episodes(self.dataset) if self.dataset.exists() else ([], [])
+        stage, _, robot = key.partition("-")
+        return [
+            info
+            for info in infos
+            if info.stage == stage
+            and info.task == self.config.task
+            and info.outcome in DECIDED
+            and (not robot or info.teleoperated == robot)
+        ]
+
+    def _collect(self, key: str, total: int, collect: Callable[[int], CollectedEpisode]) -> dict[str, Any]:
+        for i in range(len(self._finished(key)), total):
+            seed = self.config.collect_seed + SEED_OFFSET[key] + i
+            started = time.monotonic()
+            episode = collect(seed)
+            extra = f", {episode.interventions} interventions" if key == "stage3" else ""
+            self.out.print(
+                f"{key}: episode {i + 1}/{total} (#{episode.index}, seed {seed}) {episode.outcome}, "
+                f"{len(episode.reached)} checkpoints{extra}, {time.monotonic() - started:.1f} s"
+            )
+        kept = self._finished(key)
+        return {"episodes": len(kept), "successes": sum(i.outcome == "success" for i in kept)}
+
+    def _collector(self, bus: Bus, robots: tuple[str, ...]) -> Collector:
+        collector = Collector(bus, self.config.task, self.settings.timeout_s, self.config.perturbation)
+        collector.wait_console(robots)
+        return collector
+
+    def _collect_stage1(self, robot: str, total: int) -> dict[str, Any]:
+        other = "B" if robot == "A" else "A"
+        with self._stack(f"stage1-{robot}", human_for=other) as (_rig, _endpoint, bus):
+            collector = self._collector(bus, (robot,))
+            try:
+                return self._collect(f"stage1-{robot}", total, lambda seed: collector.stage1(robot, seed))
+            finally:
+                collector.close()
+
+    def _collect_policy_stage(self, stage: str, total: int) -> dict[str, Any]:
+        v = self.variation
+        with self._stack(stage) as (rig, endpoint, bus):
+            self._start_policy(rig, endpoint, "A", "pi-A1", "pi_A1")
+            if stage == "stage3":
+                self._start_policy(rig, endpoint, "B", "pi-B2", "pi_B2")
+            collector = self._collector(bus, ("A", "B"))
+
+            def collect(seed: int) -> CollectedEpisode:
+                vary_a = draw_variation(seed, "A", v.speed_spread, v.max_delay_ticks, v.noise_std)
+                if stage == "stage2":
+                    return collector.stage2(seed, "pi-A1", vary_a)
+                vary_b = draw_variation(seed, "B", v.speed_spread, v.max_delay_ticks, v.noise_std)
+                return collector.stage3(seed, ("pi-A1", "pi-B2"), (vary_a, vary_b), self.config.stage3_pause_s)
+
+            try:
+                return self._collect(stage, total, collect)
+            finally:
+                collector.close()
+
+    # ------------------------------------------------------------------ training
+    def _train(self, model: str, steps: int) -> dict[str, Any]:
+        from policies.train_config import TrainConfig
+        from policies.training import train
+
+        robot, stages, outcomes, init = MODELS[model]
+        out = self.checkpoints / f"{model}.pt"
+        config = TrainConfig(
+            dataset=self.dataset,
+            out=out,
+            robot=robot,
+            stages=stages,
+            tasks=(self.config.task,),
+            outcomes=outcomes,
+            backbone=self.config.backbone,
+            chunk=self.settings.chunk,
+            steps=steps,
+            d_model=self.settings.d_model,
+            init=None if init is None else self.checkpoints / f"{init}.pt",
+        )
+        started = time.monotonic()
+        result = train(config)
+        last = result.history[-1]
+        self.out.print(
+            f"{model}: {result.samples} samples, loss {last['loss']:.4f}, held-out {last['heldout_loss']:.4f}, "
+            f"{time.monotonic() - started:.0f} s"
+        )
+        return {
+            "checkpoint": str(out),
+            "samples": result.samples,
+            "steps": steps,
+            "loss": last["loss"],
+            "heldout_loss": None if last["heldout_loss"] != last["heldout_loss"] else last["heldout_loss"],
+            "heldout_episodes": result.heldout_episodes,
+        }
+
+    # ------------------------------------------------------------------ evaluation
+    def _eval_done(self, pipeline: Pipeline) -> int:
+        infos, _ = list_episodes(self.dataset) if self.dataset.exists() else ([], [])
+        return sum(1 for i in infos if i.stage == "eval" and i.outcome in DECIDED and method_of(i) == pipeline.method)
+
+    def _evaluate(self, pipeline: Pipeline) -> dict[str, Any]:
+        total = self.settings.rollouts
+        done = self._eval_done(pipeline)
+        if done >= total:
+            return {"rollouts": done}
+        v = self.variation
+        with self._stack(f"eval-{pipeline.key}", human_for=pipeline.partner_for) as (rig, endpoint, bus):
+            names = []
+            for robot, part in (("A", pipeline.policy_a), ("B", pipeline.policy_b)):
+                name = part.removesuffix(".pt").replace("_", "-")
+                if part:
+                    self._start_policy(rig, endpoint, robot, name, part.removesuffix(".pt") if ".pt" in part else "")
+                names.append(name)
+            config = EvalConfig(
+                policy_a=names[0],
+                policy_b=names[1],
+                rollouts=total - done,
+                first_seed=self.config.eval_seed + done,
+                perturbation=self.config.perturbation,
+                pause=[] if pipeline.partner_for else self.config.eval_pauses(),  # the partner cannot be paused
+                speed_spread=v.speed_spread,
+                max_delay_ticks=v.max_delay_ticks,
+                noise_std=v.noise_std,
+                timeout_s=self.settings.timeout_s,
+            )
+            runner = EvalRunner(config, bus, self.out)
+            try:
+                runner.run()
+            finally:
+                runner.close()
+        return {"rollouts": self._eval_done(pipeline)}
+
+    # ------------------------------------------------------------------ report
+    def report(self) -> dict[str, object]:
+        rows = dataset_rows(MetricsConfig(self.dataset), self.out)
+        record = write_report(self.root, rows, self.config.task, self.evaluated(), self._header(), self._sections(rows))
+        self.out.print(f"experiment: wrote {self.root / 'report.md'}")
+        return record
+
+    def _header(self) -> list[str]:
+        c, s = self.config, self.settings
+        return [
+            f"# SAI curriculum: {c.task}, {c.backbone}, preset {c.preset}",
+            "",
+            f"- Command: `{command_line(c)}`",
+            f"- Machine: {platform.machine()}, {os.cpu_count()} CPUs, {platform.system()} {platform.release()}, "
+            f"Python {platform.python_version()}",
+            f"- Wall time: {self.state.get('wall_s', 0.0) / 60:.1f} min over all sessions of this run",
+            f"- Settings: {json.dumps(asdict(s))}",
+            f"- Eval: {s.rollouts} rollouts per pipeline, seeds {c.eval_seed}..{c.eval_seed + s.rollouts - 1}, "
+            f"perturbation {c.perturbation:g}, pauses {', '.join(c.eval_pauses())}, each policy's speed "
+            f"1 +- {self.variation.speed_spread:g}, start 0..{self.variation.max_delay_ticks} ticks late, "
+            f"noise {self.variation.noise_std:g} (drawn per seed: the same for every pipeline)",
+        ]
+
+    def _solo_table(self, rows: list[MetricRow]) -> list[str]:
+        """Each Stage-1 policy with the compliant partner next to its demonstrator's success."""
+        keyed = by_pipeline(rows, self.config.task, list(SOLO))
+        lines = [
+            "| Policy | Success | Its demonstrator in Stage 1 | Ratio | At least 90% of it |",
+            "|---|---|---|---|---|",
+        ]
+        for pipeline, key in zip(SOLO, ("stage1-A", "stage1-B"), strict=True):
+            row = keyed.get(pipeline.key)
+            demos = self._finished(key)
+            demo_rate = sum(i.outcome == "success" for i in demos) / len(demos) if demos else 0.0
+            demo_cell = f"{100 * demo_rate:.1f}% ({sum(i.outcome == 'success' for i in demos)}/{len(demos)})"
+            if row is None or row.rollouts == 0 or demo_rate == 0:
+                lines.append(f"| {pipeline.title} | {cell(row, 'success')} | {demo_cell} | - | - |")
+                continue
+            ratio = row.successes / row.rollouts / demo_rate
+            lines.append(
+                f"| {pipeline.title} | {cell(row, 'success')} | {demo_cell} | {ratio:.2f} "
+                f"| {'yes' if ratio >= 0.9 else 'no'} |"
+            )
+        return lines
+
+    def _sections(self, rows: list[MetricRow]) -> list[tuple[str, list[str]]]:
+        steps = self.state["steps"]
+        data = ["| Stage | Episodes | Successful | Interventions | Minutes |", "|---|---|---|---|---|"]
+        for key in SEED_OFFSET:
+            kept = self._finished(key)
+            interventions = str(sum(interventions_in(i.path) for i in kept)) if key == "stage3" else "-"
+            minutes = steps.get(key, {}).get("seconds", 0.0) / 60
+            data.append(
+                f"| {key} | {len(kept)} | {sum(i.outcome == 'success' for i in kept)} | {interventions} "
+                f"| {minutes:.1f} |"
+            )
+        training = [
+            "| Policy | Trained on | Samples | Steps | Loss | Held-out loss | Minutes |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for model, (robot, stages, _, init) in MODELS.items():
+            step = steps.get(f"train {model}", {})
+            if not step:
+                continue
+            held = step.get("heldout_loss")
+            source = f"{robot}: {' + '.join(stages)}" + (f" (from {init})" if init else "")
+            training.append(
+                f"| {model} | {source} | {step['samples']} | {step['steps']} | {step['loss']:.4f} "
+                f"| {'-' if held is None else f'{held:.4f}'} | {step['seconds'] / 60:.1f} |"
+            )
+        return [
+            ("Each Stage-1 policy alone, with the compliant partner", self._solo_table(rows)),
+            ("Where the rollouts stopped", self._phase_table()),
+            ("Data collected through the console", data),
+            ("Training", training),
+        ]
+
+    def _phase_table(self) -> list[str]:
+        """Per pipeline, how many rollouts reached each phase checkpoint (in the task's order)."""
+        names = [c.name for c in checkpoints(self.config.task)]
+        reached: dict[str, list[int]] = {}
+        rollouts: dict[str, int] = {}
+        infos, _ = list_episodes(self.dataset) if self.dataset.exists() else ([], [])
+        for info in infos:
+            if info.stage != "eval" or info.outcome not in DECIDED:
+                continue
+            method = method_of(info)
+            labels = propose(info.path, info)
+            counts = reached.setdefault(method, [0] * len(names))
+            rollouts[method] = rollouts.get(method, 0) + 1
+            for label in labels.checkpoints:
+                counts[label.index - 1] += label.reached
+        lines = ["| Pipeline | Rollouts | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+        for pipeline in self.evaluated():
+            if pipeline.method in reached:
+                cells = " | ".join(str(n) for n in reached[pipeline.method])
+                lines.append(f"| {pipeline.title} | {rollouts[pipeline.method]} | {cells} |")
+        return lines
+
+
+def interventions_in(path: Path) -> int:
+    """How many times a person (here: the corrector) took over during a recorded episode."""
+    with open(path, "rb") as stream:
+        messages = make_reader(stream).iter_messages(topics=[ch.EVENTS.key()])
+        return sum(json.loads(message.data)["kind"] == "intervention_started" for _, _, message in messages)
+
+
+def command_line(config: ExperimentConfig) -> str:
+    """The command that makes (and resumes) this run: every option that is not its default."""
+    argv = ["sai-console", "experiment", "--out", str(config.out)]
+    defaults = ExperimentConfig(out=config.out)
+    for f in fields(config):
+        value, default = getattr(config, f.name), getattr(defaults, f.name)
+        if f.name == "out" or value == default:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(value, bool):
+            argv.append(flag if value else f"--no-{f.name.replace('_', '-')}")
+        elif isinstance(value, list | tuple):
+            argv += [flag, *map(str, value)]
+        else:
+            argv += [flag, str(value)]
+    return shlex.join(argv)
+
+
+def _interrupt(*_: object) -> None:
+    raise KeyboardInterrupt  # SIGTERM stops like Ctrl-C: the episode under way ends as aborted
+
+
+def run_experiment(config: ExperimentConfig) -> None:
+    signal.signal(signal.SIGTERM, _interrupt)
+    experiment = Experiment(config)
+    record = experiment.run()
+    for key, row in record["pipelines"].items():  # type: ignore[union-attr]
+        success = row["success"]
+        print(f"experiment: {key}: success {success['count']}/{success['total']}", flush=True)

@@ -1,0 +1,199 @@
+"""`sai-console experiment`: the SAI curriculum end to end through the real simulator, console,
+recorder, trainer and policy nodes, at the tiny preset; and the pieces of its report."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from datastore.catalog import list_episodes
+from server.eval.variation import draw_variation
+from server.experiment.config import ExperimentConfig, Variation
+from server.experiment.report import PIPELINES, SCRIPTED, SOLO, ordering, wilson
+from server.experiment.run import Experiment, command_line
+
+TINY_TIMEOUT_S = 900
+
+
+def test_wilson_intervals_match_the_published_formula() -> None:
+    lo, hi = wilson(0, 2) or (0, 0)
+    assert lo == 0.0 and hi == pytest.approx(65.76, abs=0.01)
+    lo, hi = wilson(5, 10) or (0, 0)
+    assert (lo, hi) == (pytest.approx(23.66, abs=0.01), pytest.approx(76.34, abs=0.01))
+    lo, hi = wilson(30, 30) or (0, 0)
+    assert lo == pytest.approx(88.65, abs=0.01) and hi == 100.0
+    assert wilson(0, 0) is None
+
+
+def test_the_ordering_line_says_whether_the_intervals_separate() -> None:
+    from server.eval.metrics import MetricRow
+
+    def row(successes: int, n: int) -> MetricRow:
+        return MetricRow("painting", "m", rollouts=n, successes=successes)
+
+    apart = {"independent": row(2, 30), "partner": row(15, 30), "sai": row(29, 30)}
+    assert ordering(apart, "success").endswith("beyond the 95% intervals")
+    close = {"independent": row(10, 30), "partner": row(12, 30), "sai": row(14, 30)}
+    assert ordering(close, "success").endswith("intervals overlap")
+    reversed_ = {"independent": row(14, 30), "partner": row(12, 30), "sai": row(10, 30)}
+    assert ordering(reversed_, "success").startswith("the paper's ordering does not hold")
+    assert ordering(apart, "yield_wait") == "not measured"
+
+
+def test_variations_are_drawn_per_seed_and_robot_within_bounds() -> None:
+    first = draw_variation(7, "A", speed_spread=0.15, max_delay_ticks=15)
+    assert first == draw_variation(7, "A", speed_spread=0.15, max_delay_ticks=15), "the same for every pipeline"
+    assert first != draw_variation(7, "B", speed_spread=0.15, max_delay_ticks=15)
+    drawn = [draw_variation(seed, "A", 0.15, 15) for seed in range(200)]
+    assert all(0.85 <= v.speed <= 1.15 and 0 <= v.delay_ticks <= 15 for v in drawn)
+    assert len({v.delay_ticks for v in drawn}) == 16
+    assert draw_variation(3, "A").speed == 1.0 and draw_variation(3, "A").delay_ticks == 0
+
+
+def test_a_run_folder_refuses_other_options_and_the_command_line_repeats_the_run(tmp_path: Path) -> None:
+    Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))._save()
+    with pytest.raises(ValueError, match="other preset"):
+        Experiment(ExperimentConfig(out=tmp_path, preset="tiny", rollouts=5))
+    with pytest.raises(ValueError, match="other variation"):
+        Experiment(ExperimentConfig(out=tmp_path, preset="tiny", variation=Variation(noise_std=0.01)))
+    config = ExperimentConfig(out=tmp_path, task="tablecloth", preset="tiny", rollouts=3, pause=["grasp:A:0.5"])
+    line = command_line(config)
+    assert line.startswith(f"sai-console experiment --out {tmp_path} ")
+    import tyro
+
+    from server.cli import COMMANDS
+
+    again = tyro.cli(COMMANDS["experiment"][0], args=line.split()[2:])
+    assert again == config
+    with pytest.raises(ValueError, match="checkpoints grasp, spread, place"):
+        ExperimentConfig(out=tmp_path, task="tablecloth", pause=["lift:B:1.0"])
+
+
+def _episodes_by_stage(dataset: Path) -> dict[str, list]:
+    infos, problems = list_episodes(dataset)
+    assert not problems
+    stages: dict[str, list] = {}
+    for info in infos:
+        stages.setdefault(info.stage, []).append(info)
+    return stages
+
+
+def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(tmp_path: Path) -> None:
+    """Every stage through the console, all four models trained, all pipelines evaluated on the
+    same seeds, and the report; the report's counts are `sai-console metrics`' counts, and a
+    second run reuses everything."""
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "server.cli", "experiment", "--out", str(out), "--preset", "tiny"]
+    first = subprocess.run(argv, capture_output=True, text=True, timeout=TINY_TIMEOUT_S)
+    assert first.returncode == 0, first.stderr[-4000:]
+    record = json.loads((out / "report.json").read_text())
+    assert set(record["pipelines"]) == {p.key for p in (*PIPELINES, SCRIPTED, *SOLO)}
+    assert all(row["success"]["total"] == 2 for row in record["pipelines"].values())
+    assert record["pipelines"]["scripted"]["success"]["count"] >= 1, "the scripted reference completes the task"
+    for name in ("report.md", "metrics.csv", "success.svg", "phase_sync.svg", "yield_wait.svg"):
+        assert (out / name).stat().st_size > 0
+    for model in ("pi_A1", "pi_B1", "pi_B2", "pi_A3"):
+        assert (out / "checkpoints" / f"{model}.pt").is_file()
+
+    # The report's counts are what `sai-console metrics` computes from the recorded rollouts.
+    metrics_csv = tmp_path / "metrics.csv"
+    metrics = subprocess.run(
+        [sys.executable, "-m", "server.cli", "metrics", str(out / "dataset"), "--csv", str(metrics_csv)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert metrics.returncode == 0, metrics.stderr[-2000:]
+    with open(metrics_csv) as stream:
+        computed = {row["method"]: row for row in csv.DictReader(stream)}
+    for row in record["pipelines"].values():
+        mine = computed[row["method"]]
+        assert (row["success"]["count"], row["success"]["total"]) == (int(mine["successes"]), int(mine["rollouts"]))
+        assert (row["phase_sync"]["count"], row["phase_sync"]["total"]) == (
+            int(mine["synced_checkpoints"]),
+            int(mine["checkpoints"]),
+        )
+        assert (row["yield_wait"]["count"], row["yield_wait"]["total"]) == (
+            int(mine["yielded"]),
+            int(mine["opportunities"]),
+        )
+
+    # Each stage's episodes say who did what, with which policies and variation.
+    stages = _episodes_by_stage(out / "dataset")
+    stage1 = stages["stage1"]
+    assert sorted(i.teleoperated for i in stage1) == ["A", "A", "B", "B"]
+    assert {i.operator for i in stage1} == {"demonstrator-A", "demonstrator-B"}
+    styles = [json.loads(i.meta["notes"])["style"] for i in stage1]
+    assert len({json.dumps(s, sort_keys=True) for s in styles}) == 4, "no two demonstrations alike"
+    assert all(not i.policies for i in stage1)
+    for info in stages["stage2"]:
+        assert (info.teleoperated, info.operator) == ("B", "demonstrator-B")
+        assert Path(info.policies["A"]["checkpoint"]).name == "pi_A1.pt"
+        assert set(json.loads(info.meta["variation"])) == {"A"}
+    for info in stages["stage3"]:
+        assert {r: Path(p["checkpoint"]).name for r, p in info.policies.items()} == {"A": "pi_A1.pt", "B": "pi_B2.pt"}
+        assert json.loads(info.meta["notes"])["pause"]["robot"] == "B"
+        assert set(json.loads(info.meta["variation"])) == {"A", "B"}
+    seeds: dict[str, list[int]] = {}
+    variations: dict[int, set[str]] = {}
+    for info in stages["eval"]:
+        method = " + ".join(Path(p["checkpoint"]).name or p["policy"] for _, p in sorted(info.policies.items()))
+        seeds.setdefault(method, []).append(int(info.meta["seed"]))
+        if len(info.policies) == 2:
+            variations.setdefault(int(info.meta["seed"]), set()).add(info.meta["variation"])
+        else:  # a Stage-1 policy alone: the compliant partner in the other robot's place
+            assert {info.channels.get(f"/robot/{r}/state", 0) > 0 for r in "AB"} == {True, False}
+    assert len(seeds) == 6 and all(sorted(s) == [1000, 1001] for s in seeds.values()), seeds
+    assert all(len(v) == 1 for v in variations.values()), "every pipeline met the same variation per seed"
+
+    # Run again: every step is reused, nothing is collected, trained or evaluated twice.
+    files = sorted(p.name for p in (out / "dataset").rglob("*.mcap"))
+    again = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr[-4000:]
+    assert again.stderr.count("done before, reused") == 14
+    assert sorted(p.name for p in (out / "dataset").rglob("*.mcap")) == files
+    assert json.loads((out / "report.json").read_text()) == record
+
+
+def test_a_killed_experiment_leaves_no_child_running(tmp_path: Path) -> None:
+    """The experiment's simulator, console and policy nodes get SIGTERM from the kernel when the
+    experiment dies, even by SIGKILL (a session limit, an OOM kill)."""
+    import os
+    import time
+
+    script = (
+        "import os, signal, sys\n"
+        "from pathlib import Path\n"
+        "from server.experiment.processes import ProcessRig, SimArgs\n"
+        "rig = ProcessRig(Path(sys.argv[1]))\n"
+        "child, _ = rig.spawn_on_port('sim', SimArgs('painting'), 'sim: task')\n"
+        "print(child.process.pid, flush=True)\n"
+        "os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    parent = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert parent.returncode == -9, parent.stderr[-2000:]
+    child = int(parent.stdout.split()[0])
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            state = Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except FileNotFoundError:
+            return
+        if state == "Z":  # exited; nobody has reaped it yet
+            return
+        time.sleep(0.1)
+    os.kill(child, 9)
+    raise AssertionError("the simulator outlived the experiment that started it")
+
+
+def test_an_eval_names_at_least_one_policy() -> None:
+    from server.eval.config import EvalConfig
+
+    with pytest.raises(ValueError, match="name a policy node"):
+        EvalConfig(policy_a="", policy_b="")
+    assert EvalConfig(policy_a="pi-A1", policy_b="").policy_b == ""
