@@ -5,11 +5,12 @@ recorder, reader, trainer and policy nodes over Zenoh.
     stage 2 (B against pi_A(1))  -> train pi_B(2)
     stage 3 (corrector on A, pi_A(1) + pi_B(2))  -> fine-tune pi_A(3) from pi_A(1)
     eval: Independent (pi_A1 + pi_B1), Partner-Conditioned (pi_A1 + pi_B2), SAI (pi_A3 + pi_B2)
-          and the scripted pair, the same seeds, variations and pauses for each -> report
+          and the scripted pair, the same seeds, variations and pauses for each; then pi_A1 and
+          pi_B1 each alone with the compliant partner -> report
 
-Everything lands under --out. experiment.json records each finished step (and each collected
-episode), so the same command resumes: finished steps are reused, an interrupted collection or
-eval goes on from its last recorded episode, and a killed training step starts again.
+Everything lands under --out. experiment.json records each finished step, so the same command
+resumes: finished steps are reused, an interrupted collection or eval goes on from the episodes
+the dataset holds, and a killed training step starts again.
 """
 
 from __future__ import annotations
@@ -36,21 +37,24 @@ from server.eval.config import EvalConfig, MetricsConfig
 from server.eval.metrics import DECIDED, MetricRow
 from server.eval.metrics_cli import dataset_rows
 from server.eval.proposals import method_of, propose
-from server.eval.runner import EvalRunner
+from server.eval.runner import EvalError, EvalRunner
 from server.eval.variation import draw_variation
-from server.protocol.bus import Bus
+from server.protocol.bus import Bus, BusError
 from server.protocol.bus_config import BusConfig
+from server.teleop.scripted_operator import OperatorError
 
 from .collect import CollectedEpisode, Collector
 from .config import ExperimentConfig, Preset
-from .processes import ConsoleArgs, ProcessRig, SimArgs, policy_argv
+from .processes import ConsoleArgs, ProcessError, ProcessRig, SimArgs, policy_argv
 from .report import PIPELINES, SCRIPTED, SOLO, Pipeline, by_pipeline, cell, write_report
 
 STATE_FILE = "experiment.json"
 SEED_OFFSET = {"stage1-A": 0, "stage1-B": 100, "stage2": 200, "stage3": 300}
 # checkpoint -> (robot, stages, outcomes, fine-tuned from). Stage-1 demonstrations that failed are
-# the demonstrator's own mistakes and are left out; in Stage 2 and 3 the pair may fail through
-# the deployed partner, and what the operator did against it is still the label to learn.
+# the demonstrator's own mistakes and are left out of pi_A1 and pi_B1; in Stage 2 and 3 the pair
+# may fail through the deployed partner, and what the operator did against it is still the label
+# to learn. The reader's outcome filter spans all stages, so pi_A3 would also read a failed
+# Stage-1 demonstration (the committed run had none).
 MODELS = {
     "pi_A1": ("A", ("stage1",), ("success",), None),
     "pi_B1": ("B", ("stage1",), ("success",), None),
@@ -420,7 +424,10 @@ def _interrupt(*_: object) -> None:
 def run_experiment(config: ExperimentConfig) -> None:
     signal.signal(signal.SIGTERM, _interrupt)
     experiment = Experiment(config)
-    record = experiment.run()
+    try:
+        record = experiment.run()
+    except (OperatorError, EvalError, ProcessError, BusError) as error:
+        raise SystemExit(f"sai-console experiment: {error}\n(the same command resumes from here)") from None
     for key, row in record["pipelines"].items():  # type: ignore[union-attr]
         success = row["success"]
         print(f"experiment: {key}: success {success['count']}/{success['total']}", flush=True)
