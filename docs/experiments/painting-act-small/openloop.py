@@ -1,0 +1,48 @@
+"""Open-loop gripper error of pi_B1 and pi_B2 on their own training episodes, in the reach-grasp
+phase (1.8-3.6 s). Run from the repository root:
+
+    .venv/bin/python docs/experiments/painting-act-small/openloop.py runs/painting-act-small
+"""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from datastore.reader import DatasetReader, ReaderConfig
+from policies.training import load_model
+from server.protocol.layout import LEFT_GRIPPER, RIGHT_GRIPPER
+
+GRIPPERS = [LEFT_GRIPPER, RIGHT_GRIPPER]
+TICK_S = 0.02
+
+
+def main(root: Path) -> None:
+    for name, stages in (("pi_B1", ("stage1",)), ("pi_B2", ("stage2",))):
+        model, _ = load_model(root / "checkpoints" / f"{name}.pt")
+        config = ReaderConfig(
+            history_frames=model.config.history_frames, chunk=model.config.chunk, stages=stages, robots=("B",)
+        )
+        reader = DatasetReader(root / "dataset", config)
+        errors, predicted, wanted = [], [], []
+        for i in range(len(reader)):
+            sample = reader.sample(i)
+            if not 1.8 <= int(sample["tick"]) * TICK_S <= 3.6:
+                continue
+            batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in sample.items() if k != "robot"}
+            with torch.no_grad():
+                chunk = model.predict_actions(batch)[0].numpy()
+            errors.append(np.abs(chunk[:10, GRIPPERS] - sample["target"][:10, GRIPPERS]).mean())
+            wanted.append(sample["target"][0, GRIPPERS].mean())
+            predicted.append(chunk[0, GRIPPERS].mean())
+        wanted_a, predicted_a = np.array(wanted), np.array(predicted)
+        print(
+            f"{name}: {len(errors)} samples, gripper L1 over the first 10 steps: median {np.median(errors):.3f}; "
+            f"closed in the target {np.mean(wanted_a > 0.5):.2f}, predicted {np.mean(predicted_a > 0.5):.2f}; "
+            f"where the target is closed the prediction averages {predicted_a[wanted_a > 0.5].mean():.2f}"
+        )
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]))
