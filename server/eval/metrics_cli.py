@@ -6,7 +6,7 @@ from rich.console import Console
 from rich.progress import track
 from rich.table import Table
 
-from datastore.catalog import list_episodes
+from datastore.catalog import EpisodeInfo, list_episodes
 from datastore.labels import EpisodeLabels, load_labels, merge
 
 from .config import MetricsConfig
@@ -16,6 +16,11 @@ from .proposals import method_of, propose
 
 def dataset_rows(config: MetricsConfig, out: Console) -> list[MetricRow]:
     """The table's rows over the dataset's rollouts (what `sai-console metrics` prints)."""
+    return compute(dataset_episodes(config, out))
+
+
+def dataset_episodes(config: MetricsConfig, out: Console) -> list[tuple[EpisodeInfo, EpisodeLabels, str]]:
+    """(info, merged labels, proposed outcome) of each of the dataset's rollouts: one pass."""
     infos, problems = list_episodes(config.dataset)
     for problem in problems:
         out.print(f"[yellow]skipped[/yellow] {problem}")
@@ -26,7 +31,7 @@ def dataset_rows(config: MetricsConfig, out: Console) -> list[MetricRow]:
     for info in track(rollouts, description="labels", console=out, transient=True):
         proposed = propose(info.path, info) if config.auto else EpisodeLabels(method=method_of(info))
         episodes.append((info, merge(proposed, load_labels(info.path)), proposed.outcome))
-    return compute(episodes)
+    return episodes
 
 
 def run_metrics(config: MetricsConfig) -> None:

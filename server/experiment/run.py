@@ -32,11 +32,12 @@ from rich.console import Console
 
 from datastore import channels as ch
 from datastore.catalog import EpisodeInfo, list_episodes
+from datastore.labels import EpisodeLabels
 from server.eval.checkpoints import checkpoints
 from server.eval.config import EvalConfig, MetricsConfig
-from server.eval.metrics import DECIDED, MetricRow
-from server.eval.metrics_cli import dataset_rows
-from server.eval.proposals import method_of, propose
+from server.eval.metrics import DECIDED, MetricRow, compute
+from server.eval.metrics_cli import dataset_episodes
+from server.eval.proposals import method_of
 from server.eval.runner import EvalError, EvalRunner
 from server.eval.variation import draw_variation
 from server.protocol.bus import Bus, BusError
@@ -158,10 +159,13 @@ class Experiment:
         rig.spawn(f"policy-{name}", argv, "policy: ")
 
     # ------------------------------------------------------------------ collection
+    def _episodes(self) -> list[EpisodeInfo]:
+        return list_episodes(self.dataset)[0] if self.dataset.exists() else []
+
     def _finished(self, key: str) -> list[EpisodeInfo]:
         """The dataset's finished episodes of a collection step (the recordings are the truth: an
         episode recorded just before a kill counts even if experiment.json missed it)."""
-        infos, _ = list_episodes(self.dataset) if self.dataset.exists() else ([], [])
+        infos = self._episodes()
         stage, _, robot = key.partition("-")
         return [
             info
@@ -257,7 +261,7 @@ class Experiment:
 
     # ------------------------------------------------------------------ evaluation
     def _eval_done(self, pipeline: Pipeline) -> int:
-        infos, _ = list_episodes(self.dataset) if self.dataset.exists() else ([], [])
+        infos = self._episodes()
         return sum(1 for i in infos if i.stage == "eval" and i.outcome in DECIDED and method_of(i) == pipeline.method)
 
     def _evaluate(self, pipeline: Pipeline) -> dict[str, Any]:
@@ -294,8 +298,10 @@ class Experiment:
 
     # ------------------------------------------------------------------ report
     def report(self) -> dict[str, object]:
-        rows = dataset_rows(MetricsConfig(self.dataset), self.out)
-        record = write_report(self.root, rows, self.config.task, self.evaluated(), self._header(), self._sections(rows))
+        episodes = dataset_episodes(MetricsConfig(self.dataset), self.out)
+        rows = compute(episodes)
+        sections = self._sections(rows, episodes)
+        record = write_report(self.root, rows, self.config.task, self.evaluated(), self._header(), sections)
         self.out.print(f"experiment: wrote {self.root / 'report.md'}")
         return record
 
@@ -337,7 +343,9 @@ class Experiment:
             )
         return lines
 
-    def _sections(self, rows: list[MetricRow]) -> list[tuple[str, list[str]]]:
+    def _sections(
+        self, rows: list[MetricRow], episodes: list[tuple[EpisodeInfo, EpisodeLabels, str]]
+    ) -> list[tuple[str, list[str]]]:
         steps = self.state["steps"]
         data = ["| Stage | Episodes | Successful | Interventions | Minutes |", "|---|---|---|---|---|"]
         for key in SEED_OFFSET:
@@ -364,22 +372,21 @@ class Experiment:
             )
         return [
             ("Each Stage-1 policy alone, with the compliant partner", self._solo_table(rows)),
-            ("Where the rollouts stopped", self._phase_table()),
+            ("Where the rollouts stopped", self._phase_table(episodes)),
             ("Data collected through the console", data),
             ("Training", training),
         ]
 
-    def _phase_table(self) -> list[str]:
-        """Per pipeline, how many rollouts reached each phase checkpoint (in the task's order)."""
+    def _phase_table(self, episodes: list[tuple[EpisodeInfo, EpisodeLabels, str]]) -> list[str]:
+        """Per pipeline, how many rollouts reached each phase checkpoint (in the task's order),
+        from the labels the metrics were computed with."""
         names = [c.name for c in checkpoints(self.config.task)]
         reached: dict[str, list[int]] = {}
         rollouts: dict[str, int] = {}
-        infos, _ = list_episodes(self.dataset) if self.dataset.exists() else ([], [])
-        for info in infos:
-            if info.stage != "eval" or info.outcome not in DECIDED:
+        for info, labels, _ in episodes:
+            if info.outcome not in DECIDED:
                 continue
             method = method_of(info)
-            labels = propose(info.path, info)
             counts = reached.setdefault(method, [0] * len(names))
             rollouts[method] = rollouts.get(method, 0) + 1
             for label in labels.checkpoints:
