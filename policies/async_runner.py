@@ -83,18 +83,29 @@ class AsyncPolicyRunner:
                 self._pending = None
                 generation = self._generation
                 reset, self._reset_pending = self._reset_pending, False
-            started = time.perf_counter()
-            try:
-                if reset:
-                    self.policy.reset()
-                chunk = check_chunk(self.policy.predict(observation), self.policy.chunk)
-            except Exception as error:
-                self.failures += 1
-                self.last_error = f"{type(error).__name__}: {error}"
-                log.exception("policy inference failed")
-                continue
-            latency = time.perf_counter() - started
-            self.latencies_s.append(latency)
+            prediction = self._answer(observation, stamp_ns, reset)
             with self._lock:
-                if generation == self._generation:
-                    self._done.append(Prediction(observation.tick, chunk, latency, stamp_ns))
+                if prediction is not None and generation == self._generation:
+                    self._done.append(prediction)
+
+    def predict_now(self, observation: Observation, stamp_ns: int = 0) -> Prediction | None:
+        """Lockstep: answer on the caller's thread (the tick waits for the model), after any
+        reset a restart() asked for. None when the model failed (counted)."""
+        with self._lock:
+            reset, self._reset_pending = self._reset_pending, False
+        return self._answer(observation, stamp_ns, reset)
+
+    def _answer(self, observation: Observation, stamp_ns: int, reset: bool) -> Prediction | None:
+        started = time.perf_counter()
+        try:
+            if reset:
+                self.policy.reset()
+            chunk = check_chunk(self.policy.predict(observation), self.policy.chunk)
+        except Exception as error:
+            self.failures += 1
+            self.last_error = f"{type(error).__name__}: {error}"
+            log.exception("policy inference failed")
+            return None
+        latency = time.perf_counter() - started
+        self.latencies_s.append(latency)
+        return Prediction(observation.tick, chunk, latency, stamp_ns)

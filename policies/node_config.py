@@ -30,6 +30,9 @@ class PolicyNodeConfig:
     alpha: float = DEFAULT_ALPHA
     """Temporal-ensembling coefficient."""
     console: str = "console"
+    lockstep: bool = False
+    """Answer every tick before the console steps a --lockstep backend (a lockstep participant:
+    inference runs on each tick and the tick waits for it)."""
     duration_s: float = 0.0
     """Stop after this long; 0 runs until interrupted."""
     bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))

@@ -298,11 +298,11 @@ class LockstepDriver:
         # States and env state are published before the reply, on other keys: wait until they are in.
         def arrived() -> bool:
             states = all(
-                (s := self.client.rx.latest_state(r)) is not None and s.header.stamp_ns >= reply.sim_time_ns
+                (s := self.client.rx.latest_state(r)) is not None and s.header.stamp_ns >= reply.header.stamp_ns
                 for r in self.client.robots
             )
             with self.client.rx.lock:
-                env = bool(self.client.rx.env) and self.client.rx.env[-1].header.stamp_ns >= reply.sim_time_ns
+                env = bool(self.client.rx.env) and self.client.rx.env[-1].header.stamp_ns >= reply.header.stamp_ns
             return states and env
 
         ok = wait_until(arrived, 5.0, interval_s=0.0002)

@@ -26,6 +26,7 @@ from web_panels.teleop import TeleopPanel
 from .config import ConsoleConfig
 from .core import ConsoleCore
 from .gizmos import HandGizmos
+from .lockstep import LockstepClock
 from .node import ConsoleNode
 from .scene_view import ConsoleScene
 from .tab_lease import TabLease
@@ -57,13 +58,15 @@ class ConsoleApp:
     def __init__(self, config: ConsoleConfig) -> None:
         self.config = config
         self.token = operator_token(config)
-        self.core = ConsoleCore(token=self.token, control_hz=config.control_hz)
+        self.clock = LockstepClock() if config.lockstep else None
+        clock = self.clock.seconds if self.clock is not None else time.monotonic
+        self.core = ConsoleCore(token=self.token, control_hz=config.control_hz, clock=clock)
         for path in config.replay:
             self.core.add_replay(ReplayInput.load(path))
         self.recorder = (
             Recorder(config.dataset, {"console": config.name, "backend": config.backend}) if config.record else None
         )
-        self.node = ConsoleNode(config, self.core, self.recorder)
+        self.node = ConsoleNode(config, self.core, self.recorder, self.clock)
         self.server = viser.ViserServer(host=config.host, port=config.port, verbose=False)
         self.server.gui.configure_theme(control_width="large")
         self.status_md = self.server.gui.add_markdown("Waiting for the robot backend's scene description ...")

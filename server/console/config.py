@@ -39,6 +39,12 @@ class ConsoleConfig:
     """The deployment variation operators may give a deployed policy (Stage 2)."""
     record: bool = True
     """Write the session log and allow episodes; --no-record for a console that only drives."""
+    lockstep: bool = False
+    """Drive a --lockstep backend: step it once per control tick, after every lockstep participant
+    (policy nodes and operators started with --lockstep) has answered the tick. Simulated time
+    everywhere; as fast as the slowest participant. Real time (the default) is for people."""
+    lockstep_wait_s: float = 10.0
+    """Lockstep: how long a tick waits for a participant's ack before stepping without it (counted)."""
     bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))
 
 

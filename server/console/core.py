@@ -123,6 +123,8 @@ class ConsoleCore:
         self.paused: dict[str, Pause] = {}
         self.stage: StageRules | None = None  # None: no stage chosen yet, any robot may be teleoperated
         self._events: list[CoreEvent] = []
+        self._reseed: set[str] = set()  # robots whose next state is the first of a reset scene
+        self.reset_ns = 0  # stamp of the backend's latest scene reset
 
     # ------------------------------------------------------------------ clients
     def client_connected(self, client: str, kind: str) -> None:
@@ -166,9 +168,28 @@ class ConsoleCore:
         with self._lock:
             return sorted(r for r in self.online if r in self.measured)
 
-    def update_state(self, robot: str, position: np.ndarray) -> None:
+    def update_state(self, robot: str, position: np.ndarray, stamp_ns: int = 0) -> None:
         with self._lock:
             self.measured[robot] = np.asarray(position, dtype=float)
+            if robot in self._reseed and stamp_ns >= self.reset_ns:  # the first state of a reset world
+                self._reseed.discard(robot)
+                if robot in self.last_command:
+                    self._start_from_measured(robot, browser=self.holder is not None and self.holder.robot == robot)
+
+    def scene_reset(self, stamp_ns: int) -> None:
+        """The backend reset its scene at `stamp_ns` (its reset event, or the first state that
+        reports hold_reason "reset": whichever comes first, as they travel apart). Each robot's
+        next command starts from the pose its state of the new world reports, not from the last
+        command of the world that is gone (which the step limit would drag the first commands
+        towards); proposals answering the old world are dropped, and later ones ignored."""
+        with self._lock:
+            if stamp_ns <= self.reset_ns:
+                return
+            self.reset_ns = stamp_ns
+            self._reseed = set(self.robots)
+            for source in self.policies.values():
+                if source.stamp_ns < stamp_ns:
+                    source.forget()
 
     # ------------------------------------------------------------------ control lock
     def take_control(
@@ -436,13 +457,14 @@ class ConsoleCore:
         self._stop_robot(robot)
         self._emit("policy_stopped", robot=robot, policy=policy.device, reason=reason)
 
-    def offer_policy_action(self, policy: str, robot: str, action: np.ndarray) -> bool:
-        """A policy node's proposal; used (True) only while that node is deployed on that robot."""
+    def offer_policy_action(self, policy: str, robot: str, action: np.ndarray, stamp_ns: int = 0) -> bool:
+        """A policy node's proposal, answering the state stamped `stamp_ns`; used (True) only
+        while that node is deployed on that robot, and never if it answers a world since reset."""
         with self._lock:
             entry = self.policies.get(robot)
-            if entry is None or entry.device != policy:
+            if entry is None or entry.device != policy or stamp_ns < self.reset_ns:
                 return False
-            entry.offer(action, self.clock())
+            entry.offer(action, self.clock(), stamp_ns)
             return True
 
     # ------------------------------------------------------------------ e-stop

@@ -11,6 +11,7 @@ import numpy as np
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus, TypedPublisher
+from server.protocol.lockstep import LockstepParticipant
 
 START_TIMEOUT_S = 60.0
 
@@ -62,6 +63,22 @@ class OperatorClient:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"console {self.console!r} never had robots {', '.join(robots)} ready")
             time.sleep(0.1)
+
+    def join_lockstep(self, seen_ns: int, timeout_s: float = 10.0) -> LockstepParticipant:
+        """Become a lockstep participant named after this client, acking the newest tick output
+        it has seen (stamped `seen_ns`), and return once the console says it waits for it: from
+        then on no tick passes that this client has not acked (at most the one already under way
+        completes)."""
+        participant = LockstepParticipant(self.bus, self.client)
+        participant.ack(seen_ns)
+        deadline = time.monotonic() + timeout_s
+        while self.client not in self.call("status").status.lockstep:
+            if time.monotonic() > deadline:
+                participant.close()
+                raise TimeoutError(f"console {self.console!r} never waited for {self.client!r}: is it --lockstep?")
+            participant.ack(seen_ns)  # again: the first may have gone before the console saw the token
+            time.sleep(0.02)
+        return participant
 
     def close(self) -> None:
         """Withdraw the liveliness token (the console releases whatever this client held) and

@@ -66,6 +66,9 @@ class EvalConfig:
     """A rollout that has not reached its last checkpoint by then is a failure."""
     settle_s: float = 1.0
     """Kept recording after the last checkpoint."""
+    lockstep: bool = False
+    """Against a --lockstep console and backend: this runner is a lockstep participant (each tick
+    waits until it has read the scene), and timeout and settle count simulated time."""
     console: str = "console"
     backend: str = "sim"
     client: str = "eval"

@@ -4,6 +4,12 @@ partner at chosen checkpoints, and end with the outcome (success: every checkpoi
 
 The checkpoints go on the bus as `phase_checkpoint` events, so the console records them in the
 episode beside its own pause events; the review issue's metrics read them from there.
+
+With `lockstep` the runner is a lockstep participant: it acks each environment state once it has
+marked its checkpoints and made its pause calls, and between rollouts it acks nothing, so the
+world stands still while it resets and deploys. It deploys before it resets there (no tick runs
+in between), so each policy node's first observation is the reset scene; and it counts time on
+the simulated clock. Then a rollout repeats exactly for its seed.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from server.console.operator_client import OperatorClient
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus, BusError
+from server.protocol.lockstep import LockstepParticipant
 
 from .checkpoints import CheckpointTracker, Reached, checkpoints
 from .config import EvalConfig, PausePlan
@@ -76,12 +83,15 @@ class EvalRunner:
         self.pauses: list[PausePlan] = []
         self.results: list[RolloutResult] = []
         self.current: RolloutResult | None = None  # the rollout under way
+        self._participant: LockstepParticipant | None = None
 
     def cancel(self) -> None:
         self._cancelled.set()
 
     def close(self) -> None:
         """Undeclare what this runner put on the bus (a long-lived session outlives it)."""
+        if self._participant is not None:
+            self._participant.close()
         self.bus.undeclare(self._env_sub)
         self.bus.undeclare(self._events)
         self.operator.close()
@@ -117,12 +127,18 @@ class EvalRunner:
         config = self.config
         robots = tuple(r for r, p in zip(ROBOTS, (config.policy_a, config.policy_b), strict=True) if p)
         self.operator.wait_console(robots=robots)
-        self.task = self._next_env(ENV_WAIT_S).task
+        env = self._next_env(ENV_WAIT_S)
+        self.task = env.task
         self.pauses = [PausePlan.parse(text, self.task) for text in config.pause]
         for plan in self.pauses:
             if plan.robot not in robots:
                 raise EvalError(f"pause of {plan.robot}: no policy runs on it (the compliant partner cannot be paused)")
         self._call("set_stage", stage="eval")
+        if config.lockstep:
+            try:
+                self._participant = self.operator.join_lockstep(env.header.stamp_ns)
+            except TimeoutError as error:
+                raise EvalError(str(error)) from None
 
     def run(self) -> list[RolloutResult]:
         self.prepare()
@@ -144,34 +160,38 @@ class EvalRunner:
         config = self.config
         seed = config.first_seed + i
         self._stop_policies()
+        if config.lockstep:
+            self._deploy(seed)
         reset_ns = reset_scene(self.bus, config.backend, seed, config.perturbation)
-        self._drain()
-        for robot, policy in zip(ROBOTS, (config.policy_a, config.policy_b), strict=True):
-            if not policy:
-                continue  # the compliant partner stands in for this robot
-            variation = draw_variation(seed, robot, config.speed_spread, config.max_delay_ticks, config.noise_std)
-            self._call("run_policy", robot=robot, source=policy, token=config.token, variation=variation)
+        if not config.lockstep:
+            self._drain()  # lockstep: the reset's own state may be in the queue, and must be acked
+            self._deploy(seed)
         notes = f"eval rollout {i + 1}/{config.rollouts}"
         episode = self._call("episode_start", stage="eval", seed=seed, notes=notes).status.episode
         result = self.current = RolloutResult(i, seed, episode)
         tracker = CheckpointTracker(self.task)
-        started = time.monotonic()
+        wall_started = time.monotonic()
         done_at: float | None = None
         interrupted = True  # until the rollout loop ends by itself
         try:
-            while time.monotonic() - started < config.timeout_s and not self._cancelled.is_set():
+            while not self._cancelled.is_set():
                 env = self._next_env(ENV_WAIT_S)
                 if env.header.stamp_ns < reset_ns:
                     continue  # from before the reset
+                now = (env.header.stamp_ns - reset_ns) / 1e9 if config.lockstep else time.monotonic() - wall_started
+                if now >= config.timeout_s:
+                    break
                 for reached in tracker.update(env):
                     self._checkpoint(result, reached)
                 if tracker.done and done_at is None:
-                    done_at = time.monotonic()
-                if done_at is not None and time.monotonic() - done_at >= config.settle_s:
+                    done_at = now
+                if done_at is not None and now - done_at >= config.settle_s:
                     break
+                if self._participant is not None:
+                    self._participant.ack(env.header.stamp_ns)
             interrupted = self._cancelled.is_set()
         finally:
-            result.duration_s = time.monotonic() - started
+            result.duration_s = time.monotonic() - wall_started
             # An eval stopped by an error or Ctrl-C is no rollout of the policies: aborted.
             result.outcome = "aborted" if interrupted else "success" if tracker.done else "failure"
             total = len(checkpoints(self.task))
@@ -185,6 +205,14 @@ class EvalRunner:
             f"{len(result.reached)}/{total} checkpoints, {result.outcome}"
         )
         return result
+
+    def _deploy(self, seed: int) -> None:
+        config = self.config
+        for robot, policy in zip(ROBOTS, (config.policy_a, config.policy_b), strict=True):
+            if not policy:
+                continue  # the compliant partner stands in for this robot
+            variation = draw_variation(seed, robot, config.speed_spread, config.max_delay_ticks, config.noise_std)
+            self._call("run_policy", robot=robot, source=policy, token=config.token, variation=variation)
 
     def _checkpoint(self, result: RolloutResult, reached: Reached) -> None:
         result.reached.append(reached)

@@ -127,6 +127,7 @@ class SimArgs:
     task: str
     human_for: str = ""  # "": both robots; "A"/"B": the compliant partner replaces that robot
     cameras: bool = False
+    lockstep: bool = False
 
     def __call__(self, port: int) -> list[str]:
         argv = ["sim", "--task", self.task, "--bus.listen", f"tcp/127.0.0.1:{port}", "--no-status-line"]
@@ -134,26 +135,28 @@ class SimArgs:
             argv += ["--partner", "human", "--human-for", self.human_for]
         if not self.cameras:
             argv.append("--cameras.no-enabled")
-        return argv
+        return argv + (["--lockstep"] if self.lockstep else [])
 
 
 @dataclass
 class ConsoleArgs:
     endpoint: str
     dataset: Path
+    lockstep: bool = False
 
     def __call__(self, port: int) -> list[str]:
-        return [
-            "serve",
-            "--bus.connect",
-            self.endpoint,
-            "--port",
-            str(port),
-            "--dataset",
-            str(self.dataset),
-        ]
+        argv = ["serve", "--bus.connect", self.endpoint, "--port", str(port), "--dataset", str(self.dataset)]
+        return argv + (["--lockstep"] if self.lockstep else [])
 
 
-def policy_argv(endpoint: str, robot: str, name: str, checkpoint: Path | None = None, scripted: str = "") -> list[str]:
+def policy_argv(
+    endpoint: str,
+    robot: str,
+    name: str,
+    checkpoint: Path | None = None,
+    scripted: str = "",
+    lockstep: bool = False,
+) -> list[str]:
     source = ["--checkpoint", str(checkpoint)] if checkpoint is not None else ["--scripted", scripted]
-    return ["policy", "--robot", robot, "--name", name, *source, "--bus.connect", endpoint]
+    argv = ["policy", "--robot", robot, "--name", name, *source, "--bus.connect", endpoint]
+    return argv + (["--lockstep"] if lockstep else [])

@@ -105,6 +105,12 @@ class RobotState(_Base):
         check_vector("velocity", self.velocity, ACTION_DIM)
 
 
+def first_after_reset(previous: RobotState | None, state: RobotState) -> bool:
+    """`state` is the first a robot published after a scene reset: it holds for the reset and
+    the state before it did not (a robot nobody commands goes on holding for the reset)."""
+    return state.hold_reason == "reset" and (previous is None or previous.hold_reason != "reset")
+
+
 class ArmTorques(_Base):
     """Measured arm joint torques [N m], left arm then right arm (layout.TORQUE_NAMES)."""
 
@@ -344,6 +350,17 @@ class PolicyProposal(_Base):
             raise ValueError("invalid: latency_ms must be finite and >= 0")
 
 
+class LockstepAck(_Base):
+    """A lockstep participant has done its part of one tick: it has read the tick output stamped
+    header.stamp_ns and sent whatever it sends for it (operator API calls before the ack; a
+    proposal or teleop command named in `sent`). A lockstep console steps the backend only once
+    every participant has acked and it has received what the acks name (messages on different
+    keys may arrive in any order)."""
+
+    header: Header
+    sent: dict[str, int] = {}  # key expression -> seq of the message published on it for this tick
+
+
 class InterventionMask(_Base):
     """Per control tick and robot: which of the 17 dims of the command the console sent came
     from a person (True) rather than from a policy or a hold (False). All True while an operator
@@ -382,6 +399,7 @@ class ConsoleStatus(_Base):
     paused: dict[str, float] = {}  # robot -> seconds of pause left (-1: until resumed)
     stage: str = ""  # the collection stage chosen (stage1, stage2, stage3, eval); "" before one is
     override: bool = False  # the holder took a robot the stage does not teleoperate (safety override)
+    lockstep: list[str] = []  # a lockstep console: the participants each tick waits for
 
 
 class OperatorRequest(_Base):

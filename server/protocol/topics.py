@@ -119,9 +119,30 @@ CONSOLE_STATUS = Topic(
     "control lock, e-stop and source, 10 Hz",
 )
 
+LOCKSTEP_ACK = Topic(
+    "lockstep_ack",
+    f"{PREFIX}/lockstep/{{participant}}/ack",
+    m.LockstepAck,
+    Delivery.RELIABLE,
+    "a lockstep participant is done with the tick stamped header.stamp_ns",
+)
+
 TOPICS: dict[str, Topic[msgspec.Struct]] = {
     t.name: t  # type: ignore[misc]
-    for t in (STATE, TORQUES, COMMAND, EXECUTED, CAMERA, ENV_STATE, EVENTS, STATUS, TELEOP, PROPOSAL, CONSOLE_STATUS)
+    for t in (
+        STATE,
+        TORQUES,
+        COMMAND,
+        EXECUTED,
+        CAMERA,
+        ENV_STATE,
+        EVENTS,
+        STATUS,
+        TELEOP,
+        PROPOSAL,
+        CONSOLE_STATUS,
+        LOCKSTEP_ACK,
+    )
 }
 
 RESET = Query(
@@ -208,6 +229,7 @@ class Role(enum.Enum):
     POLICY = "policy"
     TELEOP = "teleop"
     OPERATOR = "operator"  # an operator API client (script, test rig); its loss releases its control
+    LOCKSTEP = "lockstep"  # a lockstep participant: a lockstep console waits for its ack of every tick
 
 
 def liveliness_key(role: Role, name: str) -> str:

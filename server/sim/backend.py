@@ -82,6 +82,7 @@ class SimBackend:
         self.world = load_world(config)
         self.name = config.name
         self.lockstep = config.lockstep
+        self._clock_base_ns = 0  # lockstep: simulated time before the last reset (stamps never rewind)
         self.bus = Bus(config.bus)
         self._tasks: queue.Queue[tuple[Callable[[], Any], Future[Any]]] = queue.Queue()
         self._stop = threading.Event()
@@ -118,7 +119,7 @@ class SimBackend:
     def now(self) -> tuple[float, int]:
         """(seconds for watchdog ages, integer ns for stamps) on this backend's clock."""
         if self.lockstep:
-            sim_ns = self.world.sim_time_ns
+            sim_ns = self._clock_base_ns + self.world.sim_time_ns
             return sim_ns / 1e9, sim_ns
         return time.monotonic(), time.time_ns()
 
@@ -213,12 +214,20 @@ class SimBackend:
         return self._on_loop(do_steps, timeout_s=5.0 + request.ticks * 0.1)
 
     def reset(self, seed: int, perturbation: float) -> None:
+        """Reset the world and publish one tick output of it: every robot holds its reset pose.
+        Lockstep time does not rewind: the reset takes one control tick, so every tick output
+        has its own stamp."""
+        if self.lockstep:
+            self._clock_base_ns += self.world.sim_time_ns + round(self.world.control_dt * 1e9)
         self.world.reset(seed, perturbation)
-        for io in self.robots.values():
+        executed: dict[str, tuple[np.ndarray, int]] = {}
+        for robot, io in self.robots.items():
             io.gate.clear("reset")
-            io.holding, io.hold_reason, io.hold_action = True, "reset", None
+            hold = np.clip(self.world.hold_action(robot), _LOW, _HIGH)
+            io.holding, io.hold_reason, io.hold_action, io.last_executed = True, "reset", hold, hold
+            executed[robot] = (hold, -1)
         self._event("reset", seed=str(seed), perturbation=f"{perturbation:g}")
-        self._publish_tick_outputs(self.now()[1], executed={})
+        self._publish_tick_outputs(self.now()[1], executed)
 
     def status(self, seq: int = 0) -> m.BackendStatus:
         """`seq`: the published status's next number; a query's reply carries 0 (protocol section 2)."""

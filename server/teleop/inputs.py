@@ -26,15 +26,18 @@ class BusDeviceInput:
     timeout_s: float = DEVICE_TIMEOUT_S
     action: np.ndarray | None = None
     received_s: float = -1e9
+    stamp_ns: int = 0  # the source stamp of the latest command (a proposal: the state it answers)
 
-    def offer(self, action: np.ndarray, now_s: float) -> None:
+    def offer(self, action: np.ndarray, now_s: float, stamp_ns: int = 0) -> None:
         self.action = np.asarray(action, dtype=float)
         self.received_s = now_s
+        self.stamp_ns = stamp_ns
 
     def forget(self) -> None:
         """Drop the latest command (an e-stop: nothing sent before it may count after it)."""
         self.action = None
         self.received_s = -1e9
+        self.stamp_ns = 0
 
     def fresh(self, now_s: float) -> bool:
         return self.action is not None and now_s - self.received_s <= self.timeout_s
