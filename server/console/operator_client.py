@@ -89,13 +89,11 @@ class OperatorClient:
         if self.token is not None:
             self.bus.undeclare(self.token)
 
-    def teleop(self, device: str, robot: str, action: np.ndarray) -> None:
+    def teleop(self, device: str, robot: str, action: np.ndarray, stamp_ns: int = 0) -> tuple[str, int]:
+        """Send one command on `device` (stamped `stamp_ns`, default now); returns (key, seq)."""
         pub = self._teleop.get(device)
         if pub is None:
             pub = self._teleop[device] = self.bus.publisher(t.TELEOP, device=device)
-        pub.put(
-            m.TeleopCommand(
-                header=m.Header(stamp_ns=time.time_ns(), seq=pub.seq.next(), robot=robot),
-                action=list(map(float, action)),
-            )
-        )
+        header = m.Header(stamp_ns=stamp_ns or time.time_ns(), seq=pub.seq.next(), robot=robot)
+        pub.put(m.TeleopCommand(header=header, action=list(map(float, action))))
+        return t.TELEOP.key(device=device), header.seq

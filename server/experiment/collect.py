@@ -9,6 +9,8 @@
 
 Each episode: reset with its seed, wait for the world after the reset, hand the robots out,
 record, end with the outcome (success: every phase checkpoint reached), hand everything back.
+With `lockstep` the operator is a lockstep participant: it acts once per tick output and acks
+it, hands the robots out before the reset (no tick runs in between), and counts simulated time.
 Each episode's notes keep what varied (the demonstrator's style, the pause) as JSON; the
 console records the deployed policies with their variation itself.
 """
@@ -26,9 +28,10 @@ from server.eval.checkpoints import CheckpointTracker, checkpoints
 from server.eval.runner import reset_scene
 from server.protocol import messages as m
 from server.protocol.bus import Bus
+from server.protocol.lockstep import LockstepParticipant
 from server.teleop.corrector import Corrector
 from server.teleop.demonstrator import TICK_S, Demonstrator, DemoStyle
-from server.teleop.scripted_operator import ScriptedOperator
+from server.teleop.scripted_operator import OperatorError, ScriptedOperator
 
 SETTLE_S = 0.5  # kept recording after the episode's end condition
 OPERATOR = "scripted-operator"
@@ -47,19 +50,38 @@ class CollectedEpisode:
 class Collector:
     """One scripted operator at the console, collecting episodes of one task."""
 
-    def __init__(self, bus: Bus, task: str, timeout_s: float, perturbation: float, backend: str = "sim") -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        task: str,
+        timeout_s: float,
+        perturbation: float,
+        backend: str = "sim",
+        lockstep: bool = False,
+    ) -> None:
         self.bus = bus
         self.task = task
         self.timeout_s = timeout_s
         self.perturbation = perturbation
         self.backend = backend
         self.operator = ScriptedOperator(bus, OPERATOR)
+        self.lockstep = lockstep
+        self._participant: LockstepParticipant | None = None
 
     def close(self) -> None:
+        if self._participant is not None:
+            self._participant.close()
         self.operator.close()
 
     def wait_console(self, robots: tuple[str, ...]) -> None:
+        """Wait until the console hands out `robots`; in lockstep, join as a participant."""
         self.operator.client.wait_console(robots=robots)
+        if self.lockstep:
+            scene = self.operator.next_scene(robots, -1)
+            try:
+                self._participant = self.operator.client.join_lockstep(scene.header.stamp_ns)
+            except TimeoutError as error:
+                raise OperatorError(str(error)) from None
 
     # ------------------------------------------------------------------ stages
     def stage1(self, robot: str, seed: int) -> CollectedEpisode:
@@ -70,7 +92,7 @@ class Collector:
         def begin() -> None:
             self.operator.take(robot, f"demonstrator-{robot}")
 
-        def step(_env: m.EnvState | None, _tracker: CheckpointTracker) -> bool:
+        def step(_env: m.EnvState | None, _tracker: CheckpointTracker, _now_s: float) -> bool:
             self.operator.tick(robot, demonstrator)
             return demonstrator.done
 
@@ -86,7 +108,7 @@ class Collector:
             self.operator.call("run_policy", robot="A", source=policy_a, variation=variation_a)
             self.operator.take("B", "demonstrator-B")
 
-        def step(_env: m.EnvState | None, _tracker: CheckpointTracker) -> bool:
+        def step(_env: m.EnvState | None, _tracker: CheckpointTracker, _now_s: float) -> bool:
             self.operator.tick("B", demonstrator)
             return demonstrator.done
 
@@ -105,18 +127,19 @@ class Collector:
         pause_at, pause_len = str(rng.choice(phases)), round(float(rng.uniform(*pause_s)), 2)
         corrector = Corrector(self.task)
         self.operator.call("set_stage", stage="stage3")
-        paused_until = [0.0]
+        paused_until: list[float | None] = [None]
 
         def begin() -> None:
             for robot, policy, variation in zip(("A", "B"), policies, variations, strict=True):
                 self.operator.call("run_policy", robot=robot, source=policy, variation=variation)
 
-        def step(_env: m.EnvState | None, tracker: CheckpointTracker) -> bool:
+        def step(_env: m.EnvState | None, tracker: CheckpointTracker, now_s: float) -> bool:
             reached = [r.name for r in tracker.reached]
-            if pause_at in reached and paused_until[0] == 0.0:
+            if pause_at in reached and paused_until[0] is None:
                 self.operator.call("pause", robot="B", duration_s=pause_len)
-                paused_until[0] = time.monotonic() + pause_len
-            self.operator.correct_tick(corrector, "corrector", paused=time.monotonic() < paused_until[0])
+                paused_until[0] = now_s + pause_len
+            until = paused_until[0]
+            self.operator.correct_tick(corrector, "corrector", paused=until is not None and now_s < until)
             return tracker.done
 
         notes = {"corrector": "A", "pause": {"robot": "B", "at": pause_at, "seconds": pause_len}}
@@ -132,12 +155,15 @@ class Collector:
         robots: tuple[str, ...],
         notes: dict[str, object],
         begin: Callable[[], None],
-        step: Callable[[m.EnvState | None, CheckpointTracker], bool],
+        step: Callable[[m.EnvState | None, CheckpointTracker, float], bool],
     ) -> CollectedEpisode:
         self._hand_back()
+        if self.lockstep:
+            begin()  # before the reset: the world stands still until this operator acks
         reset_ns = reset_scene(self.bus, self.backend, seed, self.perturbation)
         self.operator.wait_fresh(robots, reset_ns)
-        begin()
+        if not self.lockstep:
+            begin()
         notes_text = json.dumps(notes, sort_keys=True)
         index = self.operator.call("episode_start", stage=stage, seed=seed, notes=notes_text).status.episode
         tracker = CheckpointTracker(self.task)
@@ -146,15 +172,26 @@ class Collector:
         ended_at: float | None = None
         outcome = "aborted"  # until the loop ends by itself
         try:
-            while time.monotonic() - started < self.timeout_s:
-                env = self.operator.scene()
+            while True:
+                if self._participant is not None:  # lockstep: one tick output at a time, on its clock
+                    env: m.EnvState | None = self.operator.next_scene(robots, max(last_env_ns, reset_ns - 1))
+                    assert env is not None
+                    now_s = (env.header.stamp_ns - reset_ns) / 1e9
+                else:
+                    env, now_s = self.operator.scene(), time.monotonic() - started
+                if now_s >= self.timeout_s:
+                    break
                 if env is not None and env.header.stamp_ns != last_env_ns and env.header.stamp_ns >= reset_ns:
                     last_env_ns = env.header.stamp_ns
                     tracker.update(env)
-                if step(env, tracker) and ended_at is None:
-                    ended_at = time.monotonic()
-                if ended_at is not None and time.monotonic() - ended_at >= SETTLE_S:
+                if step(env, tracker, now_s) and ended_at is None:
+                    ended_at = now_s
+                if ended_at is not None and now_s - ended_at >= SETTLE_S:
                     break
+                if self._participant is not None:
+                    assert env is not None
+                    self._participant.ack(env.header.stamp_ns, self.operator.sent())
+                    continue
                 next_tick += TICK_S
                 time.sleep(max(0.0, next_tick - time.monotonic()))
             outcome = "success" if tracker.done else "failure"

@@ -83,6 +83,10 @@ class ExperimentConfig:
     variation: Variation = field(default_factory=Variation)
     scripted_reference: bool = True
     """Also evaluate the scripted pair (the demonstrators' policies) as a reference row."""
+    lockstep: bool = False
+    """Run every step in lockstep (docs/protocol.md section 10): the simulator advances tick by
+    tick once the console, policy nodes and scripted operators have all answered, on simulated
+    time; as fast as they allow, and each step repeats exactly for its seeds."""
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -84,10 +84,12 @@ class Experiment:
             "backbone": self.config.backbone,
             "preset": asdict(self.settings),
             "variation": asdict(self.config.variation),
+            "lockstep": self.config.lockstep,
         }
         if not path.exists():
             return {**record, "steps": {}}
         state = json.loads(path.read_text())
+        state.setdefault("lockstep", False)  # written before lockstep existed
         mismatched = [key for key, value in record.items() if json.loads(json.dumps(value)) != state.get(key)]
         if mismatched:
             raise ValueError(
@@ -142,9 +144,12 @@ class Experiment:
         rig = ProcessRig(self.root / "logs")
         bus: Bus | None = None
         try:
-            _, port = rig.spawn_on_port(f"{name}-sim", SimArgs(self.config.task, human_for), "sim: task")
+            lockstep = self.config.lockstep
+            sim = SimArgs(self.config.task, human_for, lockstep=lockstep)
+            _, port = rig.spawn_on_port(f"{name}-sim", sim, "sim: task")
             endpoint = f"tcp/127.0.0.1:{port}"
-            _, console_port = rig.spawn_on_port(f"{name}-console", ConsoleArgs(endpoint, self.dataset), "console: open")
+            console = ConsoleArgs(endpoint, self.dataset, lockstep=lockstep)
+            _, console_port = rig.spawn_on_port(f"{name}-console", console, "console: open")
             self.out.print(f"{name}: console at http://127.0.0.1:{console_port} (logs in {rig.logs})")
             bus = Bus(BusConfig(connect=[endpoint]))
             yield rig, endpoint, bus
@@ -155,7 +160,8 @@ class Experiment:
 
     def _start_policy(self, rig: ProcessRig, endpoint: str, robot: str, name: str, model: str = "") -> None:
         checkpoint = self.checkpoints / f"{model}.pt" if model else None
-        argv = policy_argv(endpoint, robot, name, checkpoint, scripted="" if model else self.config.task)
+        scripted = "" if model else self.config.task
+        argv = policy_argv(endpoint, robot, name, checkpoint, scripted, lockstep=self.config.lockstep)
         rig.spawn(f"policy-{name}", argv, "policy: ")
 
     # ------------------------------------------------------------------ collection
@@ -190,7 +196,8 @@ class Experiment:
         return {"episodes": len(kept), "successes": sum(i.outcome == "success" for i in kept)}
 
     def _collector(self, bus: Bus, robots: tuple[str, ...]) -> Collector:
-        collector = Collector(bus, self.config.task, self.settings.timeout_s, self.config.perturbation)
+        c = self.config
+        collector = Collector(bus, c.task, self.settings.timeout_s, c.perturbation, lockstep=c.lockstep)
         collector.wait_console(robots)
         return collector
 
@@ -288,6 +295,7 @@ class Experiment:
                 max_delay_ticks=v.max_delay_ticks,
                 noise_std=v.noise_std,
                 timeout_s=self.settings.timeout_s,
+                lockstep=self.config.lockstep,
             )
             runner = EvalRunner(config, bus, self.out)
             try:
@@ -315,6 +323,8 @@ class Experiment:
             f"Python {platform.python_version()}",
             f"- Wall time: {self.state.get('wall_s', 0.0) / 60:.1f} min over all sessions of this run",
             f"- Settings: {json.dumps(asdict(s))}",
+            "- Pacing: "
+            + ("lockstep (simulated time; every tick waits for every node)" if c.lockstep else "real time"),
             f"- Eval: {s.rollouts} rollouts per pipeline, seeds {c.eval_seed}..{c.eval_seed + s.rollouts - 1}, "
             f"perturbation {c.perturbation:g}, pauses {', '.join(c.eval_pauses())}, each policy's speed "
             f"1 +- {self.variation.speed_spread:g}, start 0..{self.variation.max_delay_ticks} ticks late, "

@@ -4,7 +4,8 @@ It declares its operator-API liveliness token, takes control of a robot under an
 name, selects its own bus teleop device as the source and streams TeleopCommand targets from a
 Demonstrator, fed with the robot's published state and (as a person watching the scene would
 see it) the simulator's EnvState. `tick()` sends one target, so a real-time loop (`run`) and a
-lockstep driver use the same code.
+lockstep driver use the same code: in lockstep the driver waits for each tick output
+(`next_scene`), acts on it, and acks it naming what `sent()` says this operator published.
 """
 
 from __future__ import annotations
@@ -34,8 +35,9 @@ class ScriptedOperator:
         self.device = f"{name}-rig"
         self.token = token
         self.client = OperatorClient(bus, name, console)
-        self._lock = threading.Lock()
+        self._lock = threading.Condition()
         self._states: dict[str, m.RobotState] = {}
+        self._sent: dict[str, int] = {}  # teleop key -> seq, since the last sent()
         self._env: m.EnvState | None = None
         self._intervening = False  # correct_tick holds control
         self._subscriptions = [
@@ -46,10 +48,12 @@ class ScriptedOperator:
     def _on_state(self, state: m.RobotState, _key: str) -> None:
         with self._lock:
             self._states[state.header.robot] = state
+            self._lock.notify_all()
 
     def _on_env(self, env: m.EnvState, _key: str) -> None:
         with self._lock:
             self._env = env
+            self._lock.notify_all()
 
     def call(self, action: str, **request: object) -> m.OperatorReply:
         reply = self.client.call(action, token=self.token, **request)  # type: ignore[arg-type]
@@ -77,18 +81,47 @@ class ScriptedOperator:
             time.sleep(0.01)
         raise OperatorError(f"no state from robot {robot} within {timeout_s:.0f} s")
 
-    def wait_fresh(self, robots: tuple[str, ...], after_ns: int, timeout_s: float = 10.0) -> None:
+    def wait_fresh(self, robots: tuple[str, ...], after_ns: int, timeout_s: float = 10.0) -> m.EnvState:
         """Wait until the robots' states and the scene are stamped at or after `after_ns` (on
-        the backend's clock): after a reset, nothing from the world before it is acted on."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            with self._lock:
-                stamps = [s.header.stamp_ns for r in robots if (s := self._states.get(r)) is not None]
-                env = self._env
-            if len(stamps) == len(robots) and min(stamps) >= after_ns and env and env.header.stamp_ns >= after_ns:
-                return
-            time.sleep(0.01)
-        raise OperatorError(f"no state of robots {', '.join(robots)} since the reset within {timeout_s:.0f} s")
+        the backend's clock): after a reset, nothing from the world before it is acted on.
+        Returns the scene."""
+        with self._lock:
+            if not self._lock.wait_for(lambda: self._fresh(robots, after_ns), timeout=timeout_s):
+                raise OperatorError(
+                    f"no state of robots {', '.join(robots)} since {after_ns} ns within {timeout_s:.0f} s"
+                )
+            assert self._env is not None
+            return self._env
+
+    def _fresh(self, robots: tuple[str, ...], after_ns: int) -> bool:
+        stamps = [s.header.stamp_ns for r in robots if (s := self._states.get(r)) is not None]
+        env = self._env
+        scene_fresh = env is not None and env.header.stamp_ns >= after_ns
+        return len(stamps) == len(robots) and min(stamps) >= after_ns and scene_fresh
+
+    def next_scene(self, robots: tuple[str, ...], after_ns: int, timeout_s: float = 10.0) -> m.EnvState:
+        """Lockstep: the first tick output newer than `after_ns`, once the scene and the robots'
+        states of it are all in (they come on separate keys, in any order)."""
+        with self._lock:
+            if not self._lock.wait_for(lambda: self._scene_after(after_ns), timeout_s):
+                raise OperatorError(f"no tick output after {after_ns} ns within {timeout_s:.0f} s")
+            assert self._env is not None
+            stamp_ns = self._env.header.stamp_ns
+        return self.wait_fresh(robots, stamp_ns, timeout_s)
+
+    def _scene_after(self, after_ns: int) -> bool:
+        return self._env is not None and self._env.header.stamp_ns > after_ns
+
+    def sent(self) -> dict[str, int]:
+        """What this operator published since the last call (teleop key -> seq): a lockstep ack's `sent`."""
+        with self._lock:
+            sent, self._sent = self._sent, {}
+            return sent
+
+    def _teleop(self, robot: str, action: np.ndarray) -> None:
+        key, seq = self.client.teleop(self.device, robot, action)
+        with self._lock:
+            self._sent[key] = seq
 
     def scene(self) -> m.EnvState | None:
         """The latest environment state (privileged: what a person watching the scene sees)."""
@@ -104,7 +137,7 @@ class ScriptedOperator:
         if state is None:
             raise OperatorError(f"no state from robot {robot} yet")
         action = demonstrator.act(np.array(state.position), env, lead)
-        self.client.teleop(self.device, robot, action)
+        self._teleop(robot, action)
         return action
 
     def run(self, robot: str, demonstrator: Demonstrator, timeout_s: float = 60.0) -> bool:
@@ -135,7 +168,7 @@ class ScriptedOperator:
         if correction is not None and not holding:
             self.take(robot, operator, dims=list(correction.dims))
         if correction is not None:
-            self.client.teleop(self.device, robot, corrector.target())
+            self._teleop(robot, corrector.target())
         elif holding:
             self.release()
         self._intervening = correction is not None
