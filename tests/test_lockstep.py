@@ -65,3 +65,62 @@ def test_a_lockstep_rollout_repeated_with_the_same_seed_records_the_same_actions
         np.testing.assert_array_equal(a.mask, b.mask)
         # Stamped on the simulated clock: one control tick apart, every tick.
         assert set(np.diff(a.stamp_ns).tolist()) == {20_000_000}
+
+
+def _same_recordings(dataset: Path, stage: str) -> None:
+    infos = sorted((i for i in list_episodes(dataset)[0] if i.stage == stage), key=lambda i: i.index)
+    assert len(infos) == 2
+    first, second = (load_episode(info.path) for info in infos)
+    assert first.robots.keys() == second.robots.keys()
+    for robot in first.robots:
+        a, b = first.robots[robot], second.robots[robot]
+        assert len(a.action) == len(b.action) > 100
+        np.testing.assert_array_equal(a.action, b.action)
+        np.testing.assert_array_equal(a.mask, b.mask)
+
+
+def test_lockstep_collection_by_the_scripted_operators_repeats_exactly(tmp_path: Path) -> None:
+    """Stage 1 (the demonstrator teleoperating A through the operator API, the compliant partner
+    for B) and Stage 2 (a policy node deployed on A with a variation, the demonstrator
+    teleoperating B and following A's progress) collected twice with the same seed in lockstep
+    record the same actions and masks. (Stage 3 is not exact yet: a policy node learns of a
+    hand-back from the 10 Hz ConsoleStatus, so its ensembler restarts a tick earlier or later.)"""
+    from server.eval.variation import draw_variation
+    from server.experiment.collect import Collector
+
+    for stage, human_for in (("stage1", "B"), ("stage2", "")):
+        dataset = tmp_path / stage
+        rig = ProcessRig(tmp_path / f"logs-{stage}")
+        bus: Bus | None = None
+        try:
+            _, port = rig.spawn_on_port("sim", SimArgs("painting", human_for, lockstep=True), "sim: task")
+            endpoint = f"tcp/127.0.0.1:{port}"
+            rig.spawn_on_port("console", ConsoleArgs(endpoint, dataset, lockstep=True), "console: open")
+            policies: tuple[str, ...] = ()
+            if stage == "stage2":
+                policies = ("scripted-A",)
+                for robot, name in zip(("A",), policies, strict=True):
+                    rig.spawn(
+                        f"policy-{robot}",
+                        policy_argv(endpoint, robot, name, scripted="painting", lockstep=True),
+                        "policy: ",
+                    )
+            bus = Bus(BusConfig(connect=[endpoint]))
+            collector = Collector(bus, "painting", 30.0, 1.0, lockstep=True)
+            try:
+                collector.wait_console(("A",) if stage == "stage1" else ("A", "B"), policies)
+                for _ in range(2):
+                    if stage == "stage1":
+                        episode = collector.stage1("A", seed=5)
+                    else:
+                        episode = collector.stage2(5, "scripted-A", draw_variation(5, "A", 0.15, 10, 0.0))
+                    # The scripted A and the following demonstrator carry the board together (in
+                    # Stage 2 they do not always set it down in time: not what this test is about).
+                    assert episode.reached[:3] == ["grasp", "lift", "enter_path"], episode
+            finally:
+                collector.close()
+        finally:
+            if bus is not None:
+                bus.close()
+            rig.close()
+        _same_recordings(dataset, stage)

@@ -64,6 +64,16 @@ class OperatorClient:
                 raise TimeoutError(f"console {self.console!r} never had robots {', '.join(robots)} ready")
             time.sleep(0.1)
 
+    def wait_lockstep(self, names: tuple[str, ...], timeout_s: float = 30.0) -> None:
+        """Wait until the console waits each tick for all of `names` (lockstep policy nodes join
+        with their first tick): a rollout that starts before would run its first ticks without
+        them, and not repeat."""
+        deadline = time.monotonic() + timeout_s
+        while not set(names) <= set(self.call("status").status.lockstep):
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{', '.join(names)} never joined the lockstep of console {self.console!r}")
+            time.sleep(0.05)
+
     def join_lockstep(self, seen_ns: int, timeout_s: float = 10.0) -> LockstepParticipant:
         """Become a lockstep participant named after this client, acking the newest tick output
         it has seen (stamped `seen_ns`), and return once the console says it waits for it: from

@@ -127,6 +127,11 @@ class EvalRunner:
         config = self.config
         robots = tuple(r for r, p in zip(ROBOTS, (config.policy_a, config.policy_b), strict=True) if p)
         self.operator.wait_console(robots=robots)
+        if config.lockstep:  # the policy nodes first: once this runner joins, ticks wait for it
+            try:
+                self.operator.wait_lockstep(tuple(p for p in (config.policy_a, config.policy_b) if p))
+            except TimeoutError as error:
+                raise EvalError(str(error)) from None
         env = self._next_env(ENV_WAIT_S)
         self.task = env.task
         self.pauses = [PausePlan.parse(text, self.task) for text in config.pause]

@@ -73,13 +73,16 @@ class Collector:
             self._participant.close()
         self.operator.close()
 
-    def wait_console(self, robots: tuple[str, ...]) -> None:
-        """Wait until the console hands out `robots`; in lockstep, join as a participant."""
-        self.operator.client.wait_console(robots=robots)
+    def wait_console(self, robots: tuple[str, ...], policies: tuple[str, ...] = ()) -> None:
+        """Wait until the console hands out `robots`; in lockstep, until the `policies` this
+        collection deploys have joined, and then join as a participant."""
+        client = self.operator.client
+        client.wait_console(robots=robots)
         if self.lockstep:
-            scene = self.operator.next_scene(robots, -1)
             try:
-                self._participant = self.operator.client.join_lockstep(scene.header.stamp_ns)
+                client.wait_lockstep(policies)
+                scene = self.operator.next_scene(robots, -1)
+                self._participant = client.join_lockstep(scene.header.stamp_ns)
             except TimeoutError as error:
                 raise OperatorError(str(error)) from None
 

@@ -195,10 +195,10 @@ class Experiment:
         kept = self._finished(key)
         return {"episodes": len(kept), "successes": sum(i.outcome == "success" for i in kept)}
 
-    def _collector(self, bus: Bus, robots: tuple[str, ...]) -> Collector:
+    def _collector(self, bus: Bus, robots: tuple[str, ...], policies: tuple[str, ...] = ()) -> Collector:
         c = self.config
         collector = Collector(bus, c.task, self.settings.timeout_s, c.perturbation, lockstep=c.lockstep)
-        collector.wait_console(robots)
+        collector.wait_console(robots, policies)
         return collector
 
     def _collect_stage1(self, robot: str, total: int) -> dict[str, Any]:
@@ -216,7 +216,7 @@ class Experiment:
             self._start_policy(rig, endpoint, "A", "pi-A1", "pi_A1")
             if stage == "stage3":
                 self._start_policy(rig, endpoint, "B", "pi-B2", "pi_B2")
-            collector = self._collector(bus, ("A", "B"))
+            collector = self._collector(bus, ("A", "B"), ("pi-A1", "pi-B2") if stage == "stage3" else ("pi-A1",))
 
             def collect(seed: int) -> CollectedEpisode:
                 vary_a = draw_variation(seed, "A", v.speed_spread, v.max_delay_ticks, v.noise_std)
