@@ -1,9 +1,10 @@
 """The console's side of lockstep (protocol section 10): it drives a --lockstep backend tick by
-tick. For each tick output the backend publishes, it waits until every lockstep participant on
-the bus (policy nodes, scripted operators, eval runners: whoever holds a
-sai/v1/alive/lockstep/<name> token) has acked that output's stamp, then ticks the core on the
-simulated clock, sends the commands, and steps the backend once they have arrived. Nothing
-runs on the wall clock, so a rollout repeated with the same seed and inputs repeats exactly."""
+tick. For each tick output the backend publishes, it waits until the robots' messages of that
+output are in, every joined lockstep participant (policy nodes, scripted operators, eval
+runners: whoever holds a sai/v1/alive/lockstep/<name> token and has acked once) has acked its
+stamp, and the messages those acks name have arrived; then it ticks the core on the simulated
+clock, sends the commands, and steps the backend once they have arrived. Nothing runs on the
+wall clock, so a rollout repeated with the same seed and inputs repeats exactly."""
 
 from __future__ import annotations
 
@@ -38,7 +39,8 @@ class LockstepClock:
 
 
 class LockstepBarrier:
-    """Tick outputs seen, participants alive and their acks; wait() blocks until all acked one."""
+    """Tick outputs seen, participants alive and their acks; next_output() blocks until an
+    output is fully answered."""
 
     def __init__(self, bus: Bus, wait_s: float) -> None:
         self.bus = bus
@@ -90,6 +92,11 @@ class LockstepBarrier:
         first ack, and from then on no tick passes without it."""
         with self._cond:
             return sorted(p for p in self.participants if p in self._acked)
+
+    def output_after(self, seq: int | None) -> bool:
+        """A tick output newer than the one with env seq `seq` has come."""
+        with self._cond:
+            return self._output is not None and self._output[0] != seq
 
     def missing(self, stamp_ns: int) -> list[str]:
         """Joined participants that have not acked `stamp_ns`, or whose ack names a message not

@@ -272,8 +272,10 @@ class ConsoleNode:
             if self.tick_recorder is not None:
                 self.tick_recorder.tick(self.clock.stamp_ns)
             sent = self._control_tick()
-            while not self._step(sent) and not self._stop.wait(0.2):
-                pass  # the backend did not step (gone, or busy): ask again, never tick twice
+            # A failed step (backend gone, busy, or a lost reply) is asked again until the next
+            # tick output shows up: the core never ticks twice on one output.
+            while not self._step(sent) and not self._stop.wait(0.2) and not self.barrier.output_after(seen):
+                pass
 
     def _step(self, after_seq: dict[str, int]) -> bool:
         request = m.StepRequest(
