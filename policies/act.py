@@ -11,6 +11,11 @@
 - The cascaded head: a base MLP predicts (vx, vy, omega); an arm MLP predicts the 14 arm and
   gripper dims from the query and the predicted base action.
 - An optional CVAE latent over the target chunk (training only; zero at inference).
+- The loss: L1 on the arm dims (ACT's), half the squared error on the base dims. Base commands
+  are velocities that are exactly zero most of the time; under L1 that point mass pins the base
+  output at its median (zero), so a base motion in a few percent of the samples (backing away to
+  spread a cloth) is never learned. The squared error's pull at the target vanishes, so the rare
+  moving samples steer (docs/experiments/tablecloth-act-small/findings.md).
 Everything works in normalized units; the normalization statistics live in the model's buffers
 so a checkpoint carries them.
 """
@@ -18,6 +23,7 @@ so a checkpoint carries them.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import nn
@@ -36,6 +42,8 @@ class ActConfig(BackboneConfig):
     use_cvae: bool = True
     latent: int = 16
     kl_weight: float = 10.0
+    base_loss: Literal["l2", "l1"] = "l2"
+    """The base dims' loss: half the squared error (default), or L1 like the arm dims."""
 
     @classmethod
     def presets(cls) -> dict[str, dict[str, object]]:
@@ -103,7 +111,8 @@ class ActPolicyModel(nn.Module):
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """(the training objective, the masked action loss alone for reporting)."""
         prediction, kl = self(batch)
-        action_loss = masked_l1(prediction, self.norm_action(batch["target"]), batch["loss_mask"], batch["weight"])
+        error = action_error(prediction, self.norm_action(batch["target"]), self.config.base_loss)
+        action_loss = masked_mean(error, batch["loss_mask"], batch["weight"])
         total = action_loss + self.config.kl_weight * kl if self.config.use_cvae else action_loss
         return total, action_loss
 
@@ -145,7 +154,9 @@ def sinusoid_2d(maps: torch.Tensor) -> torch.Tensor:
     return code.unsqueeze(0)
 
 
-def masked_l1(prediction: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """Mean |prediction - target| over the supervised entries, each sample counted `weight` times.
-    Unsupervised dims (mask 0) contribute exactly nothing, gradient included."""
-    return masked_mean((prediction - target).abs(), mask, weight)
+def action_error(prediction: torch.Tensor, target: torch.Tensor, base_loss: str) -> torch.Tensor:
+    """Per entry: |error| on the arm dims; on the base dims the same, or half its square."""
+    error = prediction - target
+    if base_loss == "l1":
+        return error.abs()
+    return torch.cat([0.5 * error[..., :BASE_DIMS].square(), error[..., BASE_DIMS:].abs()], dim=-1)

@@ -40,6 +40,9 @@ class TrainConfig:
     val_fraction: float = 0.1
     """Episodes held out (chosen by seed) for a held-out loss: floor(episodes x fraction) of
     them, so none below 10 episodes at 0.1; 0 holds out none."""
+    patience: int = 0
+    """Early stop: end once the held-out loss has not improved for this many reports in a row,
+    and keep the weights of its best report; 0 trains all `steps`. Needs held-out episodes."""
     report_every: int = 0
     """Steps between progress lines (running loss, held-out loss, time left); 0: 20 per run."""
     d_model: int | None = None

@@ -36,6 +36,8 @@ class TrainResult:
     samples: int  # training samples (held-out ones excluded)
     history: list[dict[str, float]]  # per report: step, running loss, held-out loss (NaN without held-out episodes)
     heldout_episodes: list[int]
+    steps_run: int  # fewer than asked when the held-out loss stopped improving (patience)
+    best_step: int  # the report whose weights were kept (the last one without patience)
 
 
 HELDOUT_SAMPLES = 512  # at most this many held-out samples are scored per report (fixed, seeded)
@@ -116,6 +118,8 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
             partner_masks=config.partner_masking,
         ),
     )
+    if config.patience < 0:
+        raise ValueError(f"patience {config.patience} is negative (0 trains all steps)")
     if len(reader) == 0:
         raise ValueError(
             f"no supervised samples of robot {config.robot} in stages {', '.join(config.stages)} of {config.dataset}"
@@ -123,6 +127,11 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
     data = {key: torch.from_numpy(value) for key, value in reader.arrays(images=True).items() if key != "robot"}
     with_samples = sorted({int(i) for i in data["episode"].unique()})
     heldout = heldout_episodes(with_samples, config.val_fraction, config.seed)
+    if config.patience and not heldout:
+        raise ValueError(
+            f"patience needs held-out episodes: {len(with_samples)} episodes at val_fraction"
+            f" {config.val_fraction} hold out none"
+        )
     is_heldout = torch.isin(data["episode"], torch.tensor(heldout, dtype=data["episode"].dtype))
     train_index = torch.nonzero(~is_heldout).squeeze(1)
     heldout_index = torch.nonzero(is_heldout).squeeze(1)
@@ -141,6 +150,8 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
     history: list[dict[str, float]] = []
     model.train()
     every = config.report_every or max(1, config.steps // 20)
+    stopper = EarlyStop(config.patience)
+    steps_run = 0
     with ProgressReport(config.steps, every, progress) as report:
         for step in range(config.steps):
             pick = train_index[
@@ -153,12 +164,17 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
             optimizer.zero_grad()
             total.backward()
             optimizer.step()
+            steps_run = step + 1
             losses.append(float(action_loss.detach()))
             if report.due(step):
                 running = float(np.mean(losses[-every:]))
-                held = _heldout_loss(model, data, heldout_index, config.batch)
+                held = heldout_loss(model, data, heldout_index, config.batch)
                 history.append({"step": step + 1, "loss": running, "heldout_loss": held})
                 report.report(step, running, held)
+                if stopper.should_stop(step + 1, held, model):
+                    log.info("held-out loss has not improved for %d reports: stopped", config.patience)
+                    break
+    best_step = stopper.restore(model) or steps_run
     manifest = [
         {
             "index": info.index,
@@ -182,13 +198,44 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
             "manifest": manifest,
             "init": None if config.init is None else {"path": str(config.init), "sha256": file_sha256(config.init)},
             "loss_history": history,
+            "steps_run": steps_run,
+            "best_step": best_step,
             "created_ns": time.time_ns(),
         },
         partial,
     )
     partial.replace(config.out)
     log.info("wrote %s (%d samples from %d episodes)", config.out, len(train_index), len(manifest))
-    return TrainResult(config.out, losses, len(train_index), history, heldout)
+    return TrainResult(config.out, losses, len(train_index), history, heldout, steps_run, best_step)
+
+
+class EarlyStop:
+    """Keeps the weights of the report with the lowest held-out loss; says stop once `patience`
+    reports in a row have not beaten it. Patience 0 never stops and keeps nothing."""
+
+    def __init__(self, patience: int) -> None:
+        self.patience = patience
+        self.best_loss = float("inf")
+        self.best_step = 0
+        self.best_state: dict[str, torch.Tensor] | None = None
+        self.since_best = 0
+
+    def should_stop(self, step: int, heldout_loss: float, model: torch.nn.Module) -> bool:
+        if not self.patience:
+            return False
+        if heldout_loss < self.best_loss:
+            self.best_loss, self.best_step, self.since_best = heldout_loss, step, 0
+            self.best_state = {key: value.detach().clone() for key, value in model.state_dict().items()}
+            return False
+        self.since_best += 1
+        return self.since_best >= self.patience
+
+    def restore(self, model: torch.nn.Module) -> int:
+        """Load the best report's weights into `model`; its step, or 0 with nothing kept."""
+        if self.best_state is None:
+            return 0
+        model.load_state_dict(self.best_state)
+        return self.best_step
 
 
 def init_record(config: TrainConfig, model_config: Any) -> dict | None:
@@ -208,7 +255,7 @@ def init_record(config: TrainConfig, model_config: Any) -> dict | None:
 
 
 @torch.no_grad()
-def _heldout_loss(model: Any, data: dict[str, torch.Tensor], index: torch.Tensor, batch: int) -> float:
+def heldout_loss(model: Any, data: dict[str, torch.Tensor], index: torch.Tensor, batch: int) -> float:
     """The masked action loss on held-out samples, as at inference (eval mode: no dropout, ACT's
     latent at zero); NaN when no episode is held out."""
     if len(index) == 0:

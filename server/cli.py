@@ -85,6 +85,13 @@ def run_train(config: TrainConfig) -> None:
     last = result.history[-1]
     held = "none held out" if not result.heldout_episodes else f"held-out {last['heldout_loss']:.4f}"
     print(f"train: {result.samples} samples, final loss {last['loss']:.4f}, {held}", flush=True)
+    if config.patience:
+        best = next(h for h in result.history if h["step"] == result.best_step)
+        print(
+            f"train: ran {result.steps_run} of {config.steps} steps; kept step {result.best_step}"
+            f" (held-out {best['heldout_loss']:.4f}, the best)",
+            flush=True,
+        )
     print(f"train: wrote {result.path}")
 
 

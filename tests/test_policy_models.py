@@ -12,11 +12,12 @@ import pytest
 import torch
 
 from datastore.reader import DatasetReader, ReaderConfig
-from policies.act import ActConfig, ActPolicyModel, masked_l1
+from policies.act import ActConfig, ActPolicyModel, action_error
 from policies.checkpoint_policy import CheckpointPolicy
 from policies.diffusion import DiffusionConfig, DiffusionPolicyModel, squared_cosine_alphas_cumprod
+from policies.encoders import masked_mean
 from policies.history import HistoryBuffer
-from policies.training import TrainConfig, load_model, train
+from policies.training import TrainConfig, heldout_loss, load_model, train
 from server.protocol.layout import BASE
 from tests.support import read_log, spawn_cli
 from tests.test_reader import record_demo
@@ -43,7 +44,8 @@ def test_masked_dims_get_exactly_zero_gradient() -> None:
     batch["loss_mask"][:, :, list(BASE)] = False  # the operator corrected only the arms
     prediction, _ = model(batch)
     prediction.retain_grad()
-    masked_l1(prediction, batch["target"], batch["loss_mask"], batch["weight"]).backward()
+    error = action_error(prediction, batch["target"], model.config.base_loss)
+    masked_mean(error, batch["loss_mask"], batch["weight"]).backward()
     assert prediction.grad is not None
     assert (prediction.grad[:, :, list(BASE)] == 0).all(), "a masked dim got gradient"
     assert (prediction.grad[:, :, 3:] != 0).all()
@@ -54,10 +56,42 @@ def test_intervention_weights_scale_each_samples_share_of_the_loss() -> None:
     target = torch.zeros(2, 1, 17)
     target[0] = 1.0  # sample 0 is off by 1 on every dim, sample 1 is exact
     mask = torch.ones(2, 1, 17, dtype=torch.bool)
-    assert float(masked_l1(prediction, target, mask, torch.tensor([1.0, 1.0]))) == pytest.approx(0.5)
-    assert float(masked_l1(prediction, target, mask, torch.tensor([3.0, 1.0]))) == pytest.approx(0.75)
+    error = action_error(prediction, target, "l1")
+    assert float(masked_mean(error, mask, torch.tensor([1.0, 1.0]))) == pytest.approx(0.5)
+    assert float(masked_mean(error, mask, torch.tensor([3.0, 1.0]))) == pytest.approx(0.75)
     mask[0, 0, :9] = False  # 8 of sample 0's dims supervised, all 17 of sample 1's
-    assert float(masked_l1(prediction, target, mask, torch.tensor([3.0, 1.0]))) == pytest.approx(24 / (24 + 17))
+    assert float(masked_mean(error, mask, torch.tensor([3.0, 1.0]))) == pytest.approx(24 / (24 + 17))
+
+
+def test_the_base_dims_lose_half_the_squared_error_and_the_arm_dims_l1() -> None:
+    prediction = torch.zeros(1, 1, 17)
+    target = torch.full((1, 1, 17), 2.0)
+    error = action_error(prediction, target, "l2")
+    assert error[0, 0, list(BASE)].tolist() == [2.0, 2.0, 2.0]  # 0.5 * 2^2
+    assert error[0, 0, 3:].tolist() == [2.0] * 14
+
+
+def test_a_base_motion_in_a_few_percent_of_the_samples_is_learned() -> None:
+    """The tablecloth finding: the base moves in ~6% of the samples and is still otherwise.
+    Under L1 that point mass at zero pins the base output at zero; the default base loss learns
+    to move where the inputs say so (here a state flag in 1 of 16 samples)."""
+    torch.manual_seed(0)
+    model = ActPolicyModel(ActConfig(chunk=K, use_cvae=False, dropout=0.0))
+    data = fake_batch(256)
+    moving = torch.arange(256) % 16 == 0
+    data["state"][:, :, 17] = torch.where(moving, 3.0, 0.0)[:, None]  # the base's measured vx
+    data["target"][:, :, list(BASE)] = 0.0
+    data["target"][moving, :, 0] = -0.06  # backing away, as the tablecloth demonstrator does
+    model.fit_normalization(data)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    for _ in range(300):
+        loss, _ = model.loss(data)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    vx = model.predict_actions(data)[:, :, 0]
+    assert float(vx[moving].mean()) < -0.045, "the rare base motion was learned"
+    assert float(vx[~moving].abs().mean()) < 0.01, "and the still samples stay still"
 
 
 @pytest.fixture(scope="module")
@@ -119,6 +153,34 @@ def test_sai_console_train_writes_a_checkpoint_and_refuses_an_empty_selection(
     assert refused.wait(timeout=300) != 0
     assert "no supervised samples of robot A in stages stage3" in read_log(log_path)
     assert "Traceback" not in read_log(log_path)
+
+
+def test_early_stopping_keeps_the_weights_of_the_best_heldout_report(tiny_dataset: Path, tmp_path: Path) -> None:
+    """Two episodes, one held out: a model that overfits the other one stops improving on it."""
+    out = tmp_path / "early.pt"
+    log_path = str(tmp_path / "early.log")
+    args = ["train", "--dataset", str(tiny_dataset), "--out", str(out), "--chunk", "10", "--val-fraction", "0.5"]
+    args += ["--steps", "3000", "--lr", "3e-3", "--report-every", "10", "--patience", "3"]
+    assert spawn_cli(args, log_path).wait(timeout=300) == 0, read_log(log_path)
+    model, record = load_model(out)
+    history = record["loss_history"]
+    best = min(history, key=lambda h: h["heldout_loss"])
+    assert record["steps_run"] < 3000, "it stopped early"
+    assert record["steps_run"] == history[-1]["step"] == best["step"] + 30, "three reports after its best"
+    assert record["best_step"] == best["step"]
+    # The checkpoint holds the best report's weights: its held-out loss is that report's.
+    reader = DatasetReader(tiny_dataset, ReaderConfig(chunk=10, history_frames=model.config.history_frames))
+    heldout = [e["index"] for e in record["manifest"] if e["split"] == "heldout"]
+    data = {k: torch.from_numpy(v) for k, v in reader.arrays(images=True).items() if k != "robot"}
+    keep = torch.isin(data["episode"], torch.tensor(heldout, dtype=data["episode"].dtype))
+    loss = heldout_loss(model, data, torch.nonzero(keep).squeeze(1), 32)  # as training scores it
+    assert loss == pytest.approx(best["heldout_loss"], rel=1e-5)
+    assert loss < history[-1]["heldout_loss"], "not the last report's weights"
+    log = read_log(log_path)
+    assert f"ran {record['steps_run']} of 3000 steps; kept step {best['step']}" in log
+    refused = spawn_cli([*args[:-6], "--val-fraction", "0", "--patience", "3"], log_path)
+    assert refused.wait(timeout=300) != 0
+    assert "patience needs held-out episodes" in read_log(log_path) and "Traceback" not in read_log(log_path)
 
 
 def test_the_diffusion_recipe_squared_cosine_schedule_and_ten_ddim_steps() -> None:

@@ -22,13 +22,14 @@ class Preset:
     d_model: int | None  # transformer width (None: the backbone's cpu preset)
     rollouts: int  # per pipeline
     timeout_s: float  # per rollout and per collected episode
+    patience: int  # early stop after this many reports without a better held-out loss; 0: off
 
 
 # Stage 3 collects about 30% as many episodes as Stage 1 gave robot A (the paper's ratio).
 PRESETS: dict[str, Preset] = {
-    "tiny": Preset(2, 2, 1, 30, 20, 20, 32, 2, 16.0),
-    "small": Preset(10, 10, 3, 3000, 1500, 100, None, 10, 30.0),
-    "paper": Preset(20, 20, 6, 8000, 4000, 100, None, 30, 30.0),
+    "tiny": Preset(2, 2, 1, 30, 20, 20, 32, 2, 16.0, 0),
+    "small": Preset(10, 10, 3, 3000, 1500, 100, None, 10, 30.0, 0),
+    "paper": Preset(20, 20, 6, 8000, 4000, 100, None, 30, 30.0, 4),
 }
 
 # Eval: partner pauses at fixed checkpoints (the Yield/Wait opportunities), the same in every
@@ -66,6 +67,9 @@ class ExperimentConfig:
     stage3_episodes: int | None = None
     train_steps: int | None = None
     finetune_steps: int | None = None
+    patience: int | None = None
+    """Override the preset's early stop: reports (every 5% of the steps) without a better
+    held-out loss before a training step ends, keeping its best weights; 0 trains every step."""
     rollouts: int | None = None
     """Override the preset's rollouts per pipeline."""
     collect_seed: int = 0
@@ -94,6 +98,8 @@ class ExperimentConfig:
                 value = getattr(self, f.name)
                 if value is not None and value < 1:
                     raise ValueError(f"{f.name} must be at least 1")
+        if self.patience is not None and self.patience < 0:
+            raise ValueError("patience must be 0 (off) or more")
         low, high = self.stage3_pause_s
         if not (math.isfinite(low) and math.isfinite(high) and 0 < low <= high <= 60):
             raise ValueError("stage3_pause_s must be two seconds 0 < low <= high <= 60")
@@ -109,6 +115,8 @@ class ExperimentConfig:
         }
         if self.rollouts is not None:
             overrides["rollouts"] = self.rollouts
+        if self.patience is not None:
+            overrides["patience"] = self.patience
         return replace(PRESETS[self.preset], **overrides)
 
     def eval_pauses(self) -> list[str]:

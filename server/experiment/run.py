@@ -247,6 +247,7 @@ class Experiment:
             backbone=self.config.backbone,
             chunk=self.settings.chunk,
             steps=steps,
+            patience=self.settings.patience,
             d_model=self.settings.d_model,
             init=None if init is None else self.checkpoints / f"{init}.pt",
         )
@@ -254,13 +255,15 @@ class Experiment:
         result = train(config)
         last = result.history[-1]
         self.out.print(
-            f"{model}: {result.samples} samples, loss {last['loss']:.4f}, held-out {last['heldout_loss']:.4f}, "
-            f"{time.monotonic() - started:.0f} s"
+            f"{model}: {result.samples} samples, {result.steps_run}/{steps} steps (kept {result.best_step}), "
+            f"loss {last['loss']:.4f}, held-out {last['heldout_loss']:.4f}, {time.monotonic() - started:.0f} s"
         )
         return {
             "checkpoint": str(out),
             "samples": result.samples,
             "steps": steps,
+            "steps_run": result.steps_run,
+            "best_step": result.best_step,
             "loss": last["loss"],
             "heldout_loss": None if last["heldout_loss"] != last["heldout_loss"] else last["heldout_loss"],
             "heldout_episodes": result.heldout_episodes,
@@ -323,6 +326,7 @@ class Experiment:
             f"Python {platform.python_version()}",
             f"- Wall time: {self.state.get('wall_s', 0.0) / 60:.1f} min over all sessions of this run",
             f"- Settings: {json.dumps(asdict(s))}",
+            "- Training: " + self._training_summary(),
             "- Pacing: "
             + ("lockstep (simulated time; every tick waits for every node)" if c.lockstep else "real time"),
             f"- Eval: {s.rollouts} rollouts per pipeline, seeds {c.eval_seed}..{c.eval_seed + s.rollouts - 1}, "
@@ -330,6 +334,16 @@ class Experiment:
             f"1 +- {self.variation.speed_spread:g}, start 0..{self.variation.max_delay_ticks} ticks late, "
             f"noise {self.variation.noise_std:g} (drawn per seed: the same for every pipeline)",
         ]
+
+    def _training_summary(self) -> str:
+        """Per model: steps run of those asked and the step whose weights were kept."""
+        parts = []
+        for model in MODELS:
+            step = self.state["steps"].get(f"train {model}", {})
+            if step.get("done"):
+                ran = step.get("steps_run", step["steps"])  # runs from before early stopping ran all
+                parts.append(f"{model} {ran}/{step['steps']} steps (kept {step.get('best_step', ran)})")
+        return ", ".join(parts) or "none yet"
 
     def _solo_table(self, rows: list[MetricRow]) -> list[str]:
         """Each Stage-1 policy with the compliant partner next to its demonstrator's success."""
