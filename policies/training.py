@@ -23,6 +23,7 @@ from datastore.reader import DatasetReader, ReaderConfig
 
 from .augment import PartnerMasking, mask_partner_in_batch
 from .backbones import build_model, config_from_record, config_record
+from .distributed import Workers, agree, join, leave, objective, weights_digest
 from .train_config import TrainConfig
 
 log = logging.getLogger("sai.train")
@@ -38,6 +39,7 @@ class TrainResult:
     heldout_episodes: list[int]
     steps_run: int  # fewer than asked when the held-out loss stopped improving (patience)
     best_step: int  # the report whose weights were kept (the last one without patience)
+    wrote: bool  # this process wrote the checkpoint (under torchrun only the main worker does)
 
 
 HELDOUT_SAMPLES = 512  # at most this many held-out samples are scored per report (fixed, seeded)
@@ -101,6 +103,16 @@ class ProgressReport:
 
 
 def train(config: TrainConfig, progress: bool = True) -> TrainResult:
+    """Train and write the checkpoint. Under torchrun, every worker calls this: each draws its own
+    batches, gradients are averaged, and the main worker reports and writes the checkpoint."""
+    workers = join()
+    try:
+        return _train(config, progress, workers)
+    finally:
+        leave(workers)
+
+
+def _train(config: TrainConfig, progress: bool, workers: Workers) -> TrainResult:
     torch.manual_seed(config.seed)
     model_config = config.model_config()
     init = init_record(config, model_config)
@@ -143,16 +155,19 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
         model.load_state_dict(init["state_dict"])  # with the normalization the weights were trained with
     else:
         model.fit_normalization({key: value[train_index] for key, value in data.items()})
+    loss_of = objective(model, workers)  # the same initial weights on every worker from here
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    generator = torch.Generator().manual_seed(config.seed)
-    rng = np.random.default_rng(config.seed)
+    seed = config.seed + workers.rank  # each worker its own batches, dropout and masking
+    torch.manual_seed(seed)
+    generator = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng(seed)
     losses: list[float] = []
     history: list[dict[str, float]] = []
     model.train()
     every = config.report_every or max(1, config.steps // 20)
     stopper = EarlyStop(config.patience)
     steps_run = 0
-    with ProgressReport(config.steps, every, progress) as report:
+    with ProgressReport(config.steps, every, progress and workers.main) as report:
         for step in range(config.steps):
             pick = train_index[
                 torch.randint(0, len(train_index), (min(config.batch, len(train_index)),), generator=generator)
@@ -160,7 +175,7 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
             batch = {key: value[pick] for key, value in data.items()}
             if config.partner_masking:
                 batch = _masked(batch, config.cameras, rng)
-            total, action_loss = model.loss(batch)
+            total, action_loss = loss_of(batch)
             optimizer.zero_grad()
             total.backward()
             optimizer.step()
@@ -171,10 +186,15 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
                 held = heldout_loss(model, data, heldout_index, config.batch)
                 history.append({"step": step + 1, "loss": running, "heldout_loss": held})
                 report.report(step, running, held)
-                if stopper.should_stop(step + 1, held, model):
+                if agree(stopper.should_stop(step + 1, held, model), workers):
                     log.info("held-out loss has not improved for %d reports: stopped", config.patience)
                     break
     best_step = stopper.restore(model) or steps_run
+    result = TrainResult(config.out, losses, len(train_index), history, heldout, steps_run, best_step, workers.main)
+    if workers.world > 1:
+        print(f"train: worker {workers.rank} of {workers.world}: weights {weights_digest(model)}", flush=True)
+    if not workers.main:
+        return result
     manifest = [
         {
             "index": info.index,
@@ -200,13 +220,14 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
             "loss_history": history,
             "steps_run": steps_run,
             "best_step": best_step,
+            "workers": workers.world,
             "created_ns": time.time_ns(),
         },
         partial,
     )
     partial.replace(config.out)
     log.info("wrote %s (%d samples from %d episodes)", config.out, len(train_index), len(manifest))
-    return TrainResult(config.out, losses, len(train_index), history, heldout, steps_run, best_step)
+    return result
 
 
 class EarlyStop:

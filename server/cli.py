@@ -82,6 +82,8 @@ def run_train(config: TrainConfig) -> None:
     from policies.training import train
 
     result = train(config)
+    if not result.wrote:
+        return  # another torchrun worker: the main one reports
     last = result.history[-1]
     held = "none held out" if not result.heldout_episodes else f"held-out {last['heldout_loss']:.4f}"
     print(f"train: {result.samples} samples, final loss {last['loss']:.4f}, {held}", flush=True)

@@ -61,6 +61,13 @@ def test_a_run_folder_refuses_other_options_and_the_command_line_repeats_the_run
         Experiment(ExperimentConfig(out=tmp_path, preset="tiny", rollouts=5))
     with pytest.raises(ValueError, match="other variation"):
         Experiment(ExperimentConfig(out=tmp_path, preset="tiny", variation=Variation(noise_std=0.01)))
+    with pytest.raises(ValueError, match="other preset"):
+        Experiment(ExperimentConfig(out=tmp_path, preset="tiny", patience=2))
+    # A run begun before early stopping (its preset has no patience: every step trained) resumes.
+    state = json.loads((tmp_path / "experiment.json").read_text())
+    del state["preset"]["patience"]
+    (tmp_path / "experiment.json").write_text(json.dumps(state))
+    Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
     config = ExperimentConfig(out=tmp_path, task="tablecloth", preset="tiny", rollouts=3, pause=["grasp:A:0.5"])
     line = command_line(config)
     assert line.startswith(f"sai-console experiment --out {tmp_path} ")

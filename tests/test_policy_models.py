@@ -4,6 +4,8 @@ recipe, and each overfitting a tiny recorded dataset; `sai-console train`."""
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -15,6 +17,7 @@ from datastore.reader import DatasetReader, ReaderConfig
 from policies.act import ActConfig, ActPolicyModel, action_error
 from policies.checkpoint_policy import CheckpointPolicy
 from policies.diffusion import DiffusionConfig, DiffusionPolicyModel, squared_cosine_alphas_cumprod
+from policies.distributed import weights_digest
 from policies.encoders import masked_mean
 from policies.history import HistoryBuffer
 from policies.training import TrainConfig, heldout_loss, load_model, train
@@ -181,6 +184,28 @@ def test_early_stopping_keeps_the_weights_of_the_best_heldout_report(tiny_datase
     refused = spawn_cli([*args[:-6], "--val-fraction", "0", "--patience", "3"], log_path)
     assert refused.wait(timeout=300) != 0
     assert "patience needs held-out episodes" in read_log(log_path) and "Traceback" not in read_log(log_path)
+
+
+def test_sai_console_train_runs_data_parallel_under_torchrun(tiny_dataset: Path, tmp_path: Path) -> None:
+    """Two CPU workers (gloo), each drawing its own batches: the averaged gradients keep their
+    weights equal, and those weights are not what one worker alone would have learned."""
+    args = ["train", "--dataset", str(tiny_dataset), "--chunk", "10", "--steps", "30", "--lr", "1e-3"]
+    log_path = str(tmp_path / "ddp.log")
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    with open(log_path, "wb") as log:
+        command = [*torchrun, "-m", "server.cli", *args, "--out", str(tmp_path / "ddp.pt")]
+        assert subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, timeout=300).returncode == 0, read_log(
+            log_path
+        )
+    text = read_log(log_path)
+    digests = dict(re.findall(r"train: worker (\d) of 2: weights ([0-9a-f]{16})", text))
+    assert sorted(digests) == ["0", "1"] and digests["0"] == digests["1"], text
+    assert len(re.findall(r"^train: wrote", text, re.MULTILINE)) == 1, "only the main worker writes and reports"
+    model, record = load_model(tmp_path / "ddp.pt")
+    assert record["workers"] == 2 and weights_digest(model) == digests["0"]
+    alone = spawn_cli([*args, "--out", str(tmp_path / "alone.pt")], str(tmp_path / "alone.log"))
+    assert alone.wait(timeout=300) == 0, read_log(str(tmp_path / "alone.log"))
+    assert weights_digest(load_model(tmp_path / "alone.pt")[0]) != digests["0"], "worker 1's gradients counted"
 
 
 def test_the_diffusion_recipe_squared_cosine_schedule_and_ten_ddim_steps() -> None:

@@ -90,6 +90,7 @@ class Experiment:
             return {**record, "steps": {}}
         state = json.loads(path.read_text())
         state.setdefault("lockstep", False)  # written before lockstep existed
+        state.get("preset", {}).setdefault("patience", 0)  # before early stopping: every step trained
         mismatched = [key for key, value in record.items() if json.loads(json.dumps(value)) != state.get(key)]
         if mismatched:
             raise ValueError(
