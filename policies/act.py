@@ -44,6 +44,11 @@ class ActConfig(BackboneConfig):
     kl_weight: float = 10.0
     base_loss: Literal["l2", "l1"] = "l2"
     """The base dims' loss: half the squared error (default), or L1 like the arm dims."""
+    history_token: bool = True
+    """The GRU's history token among the encoder's inputs (off: the paper's ablation, only the
+    current state and images are seen)."""
+    cascaded_head: bool = True
+    """Base-then-arm head; off: one flat MLP predicts all 17 dims (the paper's ablation)."""
 
     @classmethod
     def presets(cls) -> dict[str, dict[str, object]]:
@@ -70,8 +75,11 @@ class ActPolicyModel(nn.Module):
         dec = nn.TransformerDecoderLayer(d, config.heads, config.feedforward, config.dropout, batch_first=True)
         self.decoder = nn.TransformerDecoder(dec, config.decoder_layers)
         self.queries = nn.Parameter(torch.randn(config.chunk, d) * 0.02)
-        self.base_head = mlp(d, d, BASE_DIMS)
-        self.arm_head = mlp(d + BASE_DIMS, d, ACTION_DIM - BASE_DIMS)
+        if config.cascaded_head:
+            self.base_head = mlp(d, d, BASE_DIMS)
+            self.arm_head = mlp(d + BASE_DIMS, d, ACTION_DIM - BASE_DIMS)
+        else:
+            self.flat_head = mlp(d, d, ACTION_DIM)
         # The CVAE encoder (used in training only, and only with use_cvae).
         self.cvae_action = nn.Linear(ACTION_DIM, d)
         self.cvae_cls = nn.Parameter(torch.zeros(1, 1, d))
@@ -102,8 +110,12 @@ class ActPolicyModel(nn.Module):
         current_token = self.current_proj(encoded.current)
         z, kl = self._latent(batch, current_token)
         head = torch.stack([self.latent_proj(z), encoded.history, current_token], dim=1) + self.token_pos
+        if not self.config.history_token:
+            head = head[:, [0, 2]]
         memory = self.encoder(torch.cat([head, *tokens], dim=1))
         decoded = self.decoder(self.queries.expand(b, -1, -1), memory)
+        if not self.config.cascaded_head:
+            return self.flat_head(decoded), kl
         base = self.base_head(decoded)
         arm = self.arm_head(torch.cat([decoded, base], dim=-1))  # conditioned on the predicted base
         return torch.cat([base, arm], dim=-1), kl

@@ -86,7 +86,7 @@ class ScriptedPolicy:
             raise ValueError(f"speed {speed} outside [0.2, 3]")
         self.task, self.robot, self.chunk = task, robot, chunk
         self.speed, self.delay_s, self.ignore_partner = speed, delay_s, ignore_partner
-        self.phases = PHASES[task]
+        self.phases: tuple[Phase, ...] = PHASES[task]
         self.reset()
 
     def reset(self) -> None:

@@ -49,6 +49,10 @@ class TrainConfig:
     """Transformer width; default: the preset's."""
     use_cvae: bool = True
     """Train with ACT's CVAE latent (zero at inference)."""
+    history_token: bool = True
+    """ACT: the history token among the encoder's inputs (--no-history-token: the ablation)."""
+    cascaded_head: bool = True
+    """ACT: the base-then-arm head (--no-cascaded-head: one flat head, the ablation)."""
     init: Path | None = None
     """Fine-tune: start from this checkpoint's weights and normalization (pi_A(3) from pi_A(1));
     its backbone and model settings must be the ones given here."""
@@ -58,7 +62,10 @@ class TrainConfig:
 
         overrides: dict[str, object] = {"chunk": self.chunk, "cameras": self.cameras}
         if self.backbone == "act":
-            overrides["use_cvae"] = self.use_cvae
+            overrides |= {"use_cvae": self.use_cvae, "history_token": self.history_token}
+            overrides["cascaded_head"] = self.cascaded_head
+        elif not (self.history_token and self.cascaded_head):
+            raise ValueError("--no-history-token and --no-cascaded-head are ACT ablations (--backbone act)")
         if self.d_model is not None:
             overrides["d_model"] = self.d_model
         return model_config(self.backbone, self.preset, **overrides)

@@ -54,6 +54,24 @@ def test_masked_dims_get_exactly_zero_gradient() -> None:
     assert (prediction.grad[:, :, 3:] != 0).all()
 
 
+def test_the_ablations_drop_the_history_token_or_the_cascade() -> None:
+    """The paper's Table 2 variants: without the history token only the newest slot matters;
+    the flat head predicts all 17 dims at once, with no base head for the arms to read."""
+    batch = fake_batch(3)
+    older = {**batch, "state": batch["state"].clone()}
+    older["state"][:, :-1] += 1.0  # every slot but the newest changed
+    for history_token in (True, False):
+        torch.manual_seed(0)
+        model = ActPolicyModel(ActConfig(chunk=K, use_cvae=False, history_token=history_token)).eval()
+        same = torch.allclose(model(batch)[0], model(older)[0])
+        assert same == (not history_token), "the history token carries the older slots, and only it"
+    flat = ActPolicyModel(ActConfig(chunk=K, use_cvae=False, cascaded_head=False))
+    assert flat(batch)[0].shape == (3, K, 17)
+    assert not hasattr(flat, "base_head") and not hasattr(flat, "arm_head")
+    with pytest.raises(ValueError, match="ACT ablations"):
+        TrainConfig(dataset=Path("d"), out=Path("o"), backbone="diffusion", cascaded_head=False).model_config()
+
+
 def test_intervention_weights_scale_each_samples_share_of_the_loss() -> None:
     prediction = torch.zeros(2, 1, 17)
     target = torch.zeros(2, 1, 17)

@@ -58,7 +58,7 @@ def board_tilt(object_pose: list[float]) -> float:
     return float(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0)))
 
 
-class _Scene:
+class Scene:
     """What the conditions read from one EnvState, against the rest state."""
 
     def __init__(self, env: m.EnvState, rest: m.EnvState) -> None:
@@ -99,7 +99,7 @@ class _Scene:
         return float((np.ptp(now[:, :2], axis=0) / np.ptp(rest[:, :2], axis=0)).min())
 
 
-Condition = Callable[[_Scene], bool]
+Condition = Callable[[Scene], bool]
 
 TASK_CHECKPOINTS: dict[str, tuple[tuple[Checkpoint, Condition], ...]] = {
     "painting": (
@@ -168,7 +168,7 @@ class CheckpointTracker:
         if self._rest is None:
             self._rest = env
             return []
-        scene = _Scene(env, self._rest)
+        scene = Scene(env, self._rest)
         new: list[Reached] = []
         while not self.done:
             checkpoint, condition = self._steps[len(self.reached)]
