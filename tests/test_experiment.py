@@ -12,9 +12,12 @@ from pathlib import Path
 import pytest
 
 from datastore.catalog import list_episodes
+from policies.training import load_model
+from server.eval.execution_failures import execution_failures
+from server.eval.proposals import method_of
 from server.eval.variation import draw_variation
 from server.experiment.config import ExperimentConfig, Variation
-from server.experiment.report import PIPELINES, SCRIPTED, SOLO, ordering, wilson
+from server.experiment.report import ABLATED, ABLATIONS, PIPELINES, SCRIPTED, SOLO, ordering, wilson
 from server.experiment.run import Experiment, command_line
 
 TINY_TIMEOUT_S = 900
@@ -95,17 +98,36 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
     same seeds, and the report; the report's counts are `sai-console metrics`' counts, and a
     second run reuses everything."""
     out = tmp_path / "run"
-    argv = [sys.executable, "-m", "server.cli", "experiment", "--out", str(out), "--preset", "tiny"]
+    argv = [sys.executable, "-m", "server.cli", "experiment", "--out", str(out), "--preset", "tiny", "--ablations"]
     first = subprocess.run(argv, capture_output=True, text=True, timeout=TINY_TIMEOUT_S)
     assert first.returncode == 0, first.stderr[-4000:]
     record = json.loads((out / "report.json").read_text())
-    assert set(record["pipelines"]) == {p.key for p in (*PIPELINES, SCRIPTED, *SOLO)}
+    assert set(record["pipelines"]) == {p.key for p in (*PIPELINES, SCRIPTED, *SOLO, *ABLATED)}
     assert all(row["success"]["total"] == 2 for row in record["pipelines"].values())
     assert record["pipelines"]["scripted"]["success"]["count"] >= 1, "the scripted reference completes the task"
     for name in ("report.md", "metrics.csv", "success.svg", "phase_sync.svg", "yield_wait.svg"):
         assert (out / name).stat().st_size > 0
     for model in ("pi_A1", "pi_B1", "pi_B2", "pi_A3"):
         assert (out / "checkpoints" / f"{model}.pt").is_file()
+    for model, off in ABLATIONS.items():
+        record_model = load_model(out / "checkpoints" / f"{model}.pt")[1]["model"]
+        assert all(record_model[key] is False for key in off), model
+
+    # The ablation table counts each rollout's execution failures as judged from its env states.
+    report = (out / "report.md").read_text()
+    table = report.split("## Policy ablations (the paper's Table 2)")[1].split("##")[0]
+    for pipeline in (SOLO[0], *ABLATED):
+        judged = [
+            execution_failures(i.path, "painting")
+            for i in list_episodes(out / "dataset")[0]
+            if i.stage == "eval" and method_of(i) == pipeline.method
+        ]
+        assert len(judged) == 2
+        released = sum("A" in f.premature_release for f in judged), sum("A" in f.held_lifted for f in judged)
+        lowered = sum(f.premature_lowering for f in judged), sum(f.lifted for f in judged)
+        row = next(line for line in table.splitlines() if line.startswith(f"| {pipeline.title} |"))
+        for part, whole in (released, lowered):
+            assert f"({part}/{whole})" in row, (row, released, lowered)
 
     # The report's counts are what `sai-console metrics` computes from the recorded rollouts.
     metrics_csv = tmp_path / "metrics.csv"
@@ -155,14 +177,14 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
             variations.setdefault(int(info.meta["seed"]), set()).add(info.meta["variation"])
         else:  # a Stage-1 policy alone: the compliant partner in the other robot's place
             assert {info.channels.get(f"/robot/{r}/state", 0) > 0 for r in "AB"} == {True, False}
-    assert len(seeds) == 6 and all(sorted(s) == [1000, 1001] for s in seeds.values()), seeds
+    assert len(seeds) == 8 and all(sorted(s) == [1000, 1001] for s in seeds.values()), seeds
     assert all(len(v) == 1 for v in variations.values()), "every pipeline met the same variation per seed"
 
     # Run again: every step is reused, nothing is collected, trained or evaluated twice.
     files = sorted(p.name for p in (out / "dataset").rglob("*.mcap"))
     again = subprocess.run(argv, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr[-4000:]
-    assert again.stderr.count("done before, reused") == 14
+    assert again.stderr.count("done before, reused") == 18
     assert sorted(p.name for p in (out / "dataset").rglob("*.mcap")) == files
     assert json.loads((out / "report.json").read_text()) == record
 

@@ -87,6 +87,10 @@ class ExperimentConfig:
     variation: Variation = field(default_factory=Variation)
     scripted_reference: bool = True
     """Also evaluate the scripted pair (the demonstrators' policies) as a reference row."""
+    ablations: bool = False
+    """Also the paper's policy ablations (its Table 2): pi_A(1) trained again without the history
+    token and with a flat head, each evaluated with the compliant partner on the eval seeds, with
+    premature release and premature lowering judged from the simulator's state."""
     lockstep: bool = False
     """Run every step in lockstep (docs/protocol.md section 10): the simulator advances tick by
     tick once the console, policy nodes and scripted operators have all answered, on simulated

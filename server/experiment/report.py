@@ -45,6 +45,15 @@ SOLO = (
     Pipeline("solo-A", "pi_A(1) with the compliant partner", "pi_A1.pt", ""),
     Pipeline("solo-B", "pi_B(1) with the compliant partner", "", "pi_B1.pt"),
 )
+# The paper's policy ablations (its Table 2): pi_A(1) retrained with one component off, solo.
+ABLATIONS = {
+    "pi_A1_no_history": {"history_token": False},
+    "pi_A1_flat_head": {"cascaded_head": False},
+}
+ABLATED = (
+    Pipeline("ablation-no-history", "pi_A(1) without the history token", "pi_A1_no_history.pt", ""),
+    Pipeline("ablation-flat-head", "pi_A(1) with a flat head", "pi_A1_flat_head.pt", ""),
+)
 METRICS = (("success", "Success"), ("phase_sync", "Phase Sync."), ("yield_wait", "Yield/Wait"))
 
 
@@ -70,7 +79,11 @@ def counts(row: MetricRow, metric: str) -> tuple[int, int]:
 def cell(row: MetricRow | None, metric: str) -> str:
     if row is None:
         return "-"
-    part, whole = counts(row, metric)
+    return fraction_cell(*counts(row, metric))
+
+
+def fraction_cell(part: int, whole: int) -> str:
+    """A percentage with its count and 95% Wilson interval."""
     interval = wilson(part, whole)
     if interval is None:
         return "- (0/0)"

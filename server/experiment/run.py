@@ -35,6 +35,7 @@ from datastore.catalog import EpisodeInfo, list_episodes
 from datastore.labels import EpisodeLabels
 from server.eval.checkpoints import checkpoints
 from server.eval.config import EvalConfig, MetricsConfig
+from server.eval.execution_failures import ExecutionFailures, execution_failures
 from server.eval.metrics import DECIDED, MetricRow, compute
 from server.eval.metrics_cli import dataset_episodes
 from server.eval.proposals import method_of
@@ -47,7 +48,18 @@ from server.teleop.scripted_operator import OperatorError
 from .collect import CollectedEpisode, Collector
 from .config import ExperimentConfig, Preset
 from .processes import ConsoleArgs, ProcessError, ProcessRig, SimArgs, policy_argv
-from .report import PIPELINES, SCRIPTED, SOLO, Pipeline, by_pipeline, cell, write_report
+from .report import (
+    ABLATED,
+    ABLATIONS,
+    PIPELINES,
+    SCRIPTED,
+    SOLO,
+    Pipeline,
+    by_pipeline,
+    cell,
+    fraction_cell,
+    write_report,
+)
 
 STATE_FILE = "experiment.json"
 SEED_OFFSET = {"stage1-A": 0, "stage1-B": 100, "stage2": 200, "stage3": 300}
@@ -127,6 +139,8 @@ class Experiment:
         self._step("train pi_B2", lambda: self._train("pi_B2", s.train_steps))
         self._step("stage3", lambda: self._collect_policy_stage("stage3", s.stage3_episodes))
         self._step("train pi_A3", lambda: self._train("pi_A3", s.finetune_steps))
+        for model in ABLATIONS if self.config.ablations else ():
+            self._step(f"train {model}", lambda m=model: self._train(m, s.train_steps))
         for pipeline in self.evaluated():
             self._step(f"eval {pipeline.key}", lambda p=pipeline: self._evaluate(p))
         self.state["wall_s"] = round(self.state.get("wall_s", 0.0) + time.monotonic() - started, 1)
@@ -135,7 +149,12 @@ class Experiment:
 
     def evaluated(self) -> list[Pipeline]:
         """The three pipelines, the scripted pair (unless turned off) and each Stage-1 policy alone."""
-        return [*PIPELINES, *([SCRIPTED] if self.config.scripted_reference else []), *SOLO]
+        return [
+            *PIPELINES,
+            *([SCRIPTED] if self.config.scripted_reference else []),
+            *SOLO,
+            *(ABLATED if self.config.ablations else ()),
+        ]
 
     # ------------------------------------------------------------------ processes
     @contextmanager
@@ -236,7 +255,8 @@ class Experiment:
         from policies.train_config import TrainConfig
         from policies.training import train
 
-        robot, stages, outcomes, init = MODELS[model]
+        robot, stages, outcomes, init = MODELS["pi_A1" if model in ABLATIONS else model]
+        ablation = ABLATIONS.get(model, {})
         out = self.checkpoints / f"{model}.pt"
         config = TrainConfig(
             dataset=self.dataset,
@@ -250,6 +270,8 @@ class Experiment:
             steps=steps,
             patience=self.settings.patience,
             d_model=self.settings.d_model,
+            history_token=ablation.get("history_token", True),
+            cascaded_head=ablation.get("cascaded_head", True),
             init=None if init is None else self.checkpoints / f"{init}.pt",
         )
         started = time.monotonic()
@@ -339,7 +361,7 @@ class Experiment:
     def _training_summary(self) -> str:
         """Per model: steps run of those asked and the step whose weights were kept."""
         parts = []
-        for model in MODELS:
+        for model in [*MODELS, *ABLATIONS]:
             step = self.state["steps"].get(f"train {model}", {})
             if step.get("done"):
                 ran = step.get("steps_run", step["steps"])  # runs from before early stopping ran all
@@ -385,21 +407,55 @@ class Experiment:
             "| Policy | Trained on | Samples | Steps | Loss | Held-out loss | Minutes |",
             "|---|---|---|---|---|---|---|",
         ]
-        for model, (robot, stages, _, init) in MODELS.items():
+        for model in [*MODELS, *ABLATIONS]:
+            robot, stages, _, init = MODELS["pi_A1" if model in ABLATIONS else model]
             step = steps.get(f"train {model}", {})
             if not step:
                 continue
             held = step.get("heldout_loss")
             source = f"{robot}: {' + '.join(stages)}" + (f" (from {init})" if init else "")
+            source += "".join(f", {key} off" for key in ABLATIONS.get(model, {}))
             training.append(
                 f"| {model} | {source} | {step['samples']} | {step['steps']} | {step['loss']:.4f} "
                 f"| {'-' if held is None else f'{held:.4f}'} | {step['seconds'] / 60:.1f} |"
             )
+        ablations = [("Policy ablations (the paper's Table 2)", self._ablation_table(rows, episodes))]
         return [
             ("Each Stage-1 policy alone, with the compliant partner", self._solo_table(rows)),
+            *(ablations if self.config.ablations else []),
             ("Where the rollouts stopped", self._phase_table(episodes)),
             ("Data collected through the console", data),
             ("Training", training),
+        ]
+
+    def _ablation_table(
+        self, rows: list[MetricRow], episodes: list[tuple[EpisodeInfo, EpisodeLabels, str]]
+    ) -> list[str]:
+        """pi_A(1) and its ablations with the compliant partner: success, and each execution
+        failure over the rollouts whose phase occurred (premature release: robot A's)."""
+        keyed = by_pipeline(rows, self.config.task, [SOLO[0], *ABLATED])
+        lines = [
+            "| Policy | Success | Premature release | Premature lowering |",
+            "|---|---|---|---|",
+        ]
+        for pipeline in (SOLO[0], *ABLATED):
+            found = self.execution_failures(pipeline, episodes)
+            released = sum("A" in f.premature_release for f in found), sum("A" in f.held_lifted for f in found)
+            lowered = sum(f.premature_lowering for f in found), sum(f.lifted for f in found)
+            lines.append(
+                f"| {pipeline.title} | {cell(keyed.get(pipeline.key), 'success')} | {fraction_cell(*released)} "
+                f"| {fraction_cell(*lowered)} |"
+            )
+        return lines
+
+    def execution_failures(
+        self, pipeline: Pipeline, episodes: list[tuple[EpisodeInfo, EpisodeLabels, str]]
+    ) -> list[ExecutionFailures]:
+        """Each finished eval rollout of `pipeline`, judged for premature release and lowering."""
+        return [
+            execution_failures(info.path, self.config.task)
+            for info, _, _ in episodes
+            if info.stage == "eval" and info.outcome in DECIDED and method_of(info) == pipeline.method
         ]
 
     def _phase_table(self, episodes: list[tuple[EpisodeInfo, EpisodeLabels, str]]) -> list[str]:
