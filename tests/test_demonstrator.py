@@ -110,9 +110,11 @@ def test_a_scripted_operator_demonstrates_through_the_console_and_it_is_recorded
     assert len(reader) > 300 and reader.sample(len(reader) // 2)["loss_mask"].all()
 
 
-def rollout_against_scripted_a(task: str, speed: float, delay_s: float, lead: str) -> list[str]:
+def rollout_against_scripted_a(
+    task: str, speed: float, delay_s: float, lead: str, b_path: list[float] | None = None
+) -> list[str]:
     """Scripted A (the stand-in for a deployed pi_A(1), varied in speed and start) with a
-    demonstrator driving B: the checkpoints the pair reaches."""
+    demonstrator driving B: the checkpoints the pair reaches (and B's base x per tick)."""
     build = build_scene(task)
     world = SimWorld(build.xml, build.spec)
     world.reset(0)
@@ -131,6 +133,8 @@ def rollout_against_scripted_a(task: str, speed: float, delay_s: float, lead: st
         header = m.Header(stamp_ns=tick, seq=tick, robot="A")
         seen = m.RobotState(header=header, position=position.tolist(), velocity=velocity.tolist(), holding=False)
         world.apply("B", demonstrator.act(world.robot_state("B")[0], env, seen))
+        if b_path is not None:
+            b_path.append(float(world.robot_state("B")[0][0]))
         world.step()
         if tracker.done and demonstrator.done:
             break
@@ -144,3 +148,14 @@ def test_the_stage2_operator_follows_a_lagging_or_on_time_partner(speed: float, 
     demonstrator, against the same A, loses the board during the carry."""
     assert rollout_against_scripted_a("painting", speed, delay_s, lead="A") == [c.name for c in checkpoints("painting")]
     assert rollout_against_scripted_a("painting", speed, delay_s, lead="") == ["grasp", "lift", "enter_path"]
+
+
+def test_the_stage2_operator_backs_away_with_a_on_the_tablecloth() -> None:
+    """Spreading, the pair moves apart: while A backs away (world -x), B following it backs
+    away too (world +x), as far as A does; it never walks into the cloth towards A."""
+    path: list[float] = []
+    assert rollout_against_scripted_a("tablecloth", 1.0, 0.0, lead="A", b_path=path) == [
+        c.name for c in checkpoints("tablecloth")
+    ]
+    assert min(path) > path[0] - 0.005, "B moved towards A"
+    assert max(path) - path[0] > 0.025, "B backed away with A (A backs away 3.6 cm)"

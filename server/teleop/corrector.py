@@ -28,7 +28,7 @@ from server.eval.checkpoints import board_tilt, holding_sides
 from server.protocol import messages as m
 from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, RIGHT_ARM
 
-from .demonstrator import OBJECT_PREFIX, TICK_S, base_velocity_in_frame, object_height
+from .demonstrator import OBJECT_PREFIX, TICK_S, object_height, partner_base_command
 
 ARMS = (*LEFT_ARM, *RIGHT_ARM)
 MOVING = 0.03  # m/s of base speed
@@ -110,7 +110,7 @@ class Corrector:
         """The correction to apply this tick (None: the policy drives alone). `paused`: the
         partner is paused by the console (a person knows: they pressed Pause)."""
         self._tick += 1
-        self._follow = base_velocity_in_frame(own.position, partner)
+        self._follow = partner_base_command(self.task, own.position, partner)
         if self.active is None:
             found = self._failure(own, partner, env, paused)
             if found is not None:

@@ -14,7 +14,8 @@ then at a step. Pure logic: the bus client that sends its targets is ScriptedOpe
 Stage 2 (teleoperating B against A's deployed policy): given the lead robot's state, the
 demonstrator follows the lead's actual progress instead of its own clock. It lifts once the
 object has risen on the lead's side, carries at the lead's measured base velocity (so it
-waits while the lead lags and keeps up when it leads), lowers once the object starts down, and
+waits while the lead lags and keeps up when it leads; mirrored on the tablecloth, where both
+back away), lowers once the object starts down, and
 releases once it is back on the table.
 """
 
@@ -62,12 +63,20 @@ def object_height(env: m.EnvState) -> float:
     return 0.0
 
 
-def base_velocity_in_frame(position: np.ndarray | list[float], other: m.RobotState) -> np.ndarray:
-    """`other`'s base velocity (in its own frame) expressed in the frame of a robot at
-    `position` (base x, y, yaw first): the base command that moves along with it."""
+# How a robot moves with its partner while both hold the object: painting, the same way (they
+# carry it together); tablecloth, mirrored across the table's centre line (both back away from
+# the table to spread the cloth, world x of opposite sign, the same world y).
+MIRROR_X = {"painting": False, "tablecloth": True}
+
+
+def partner_base_command(task: str, position: np.ndarray | list[float], other: m.RobotState) -> np.ndarray:
+    """The base command, in the frame of a robot at `position` (base x, y, yaw first), that
+    moves with `other` (its base velocity is in its own frame) as the task asks."""
     other_yaw, vx, vy = other.position[2], other.velocity[0], other.velocity[1]
     wx = np.cos(other_yaw) * vx - np.sin(other_yaw) * vy
     wy = np.sin(other_yaw) * vx + np.cos(other_yaw) * vy
+    if MIRROR_X[task]:
+        wx = -wx
     yaw = position[2]
     return np.array([np.cos(yaw) * wx + np.sin(yaw) * wy, -np.sin(yaw) * wx + np.cos(yaw) * wy, 0.0])
 
@@ -251,7 +260,7 @@ class Demonstrator:
         if step in ("carry", "settle"):
             action = self._arms(LIFT_RAD, 1.0)
             if step == "carry" and self._lead is not None:
-                action[list(BASE)] = base_velocity_in_frame(self._position, self._lead)
+                action[list(BASE)] = partner_base_command(self.task, self._position, self._lead)
             elif step == "carry":
                 action[list(BASE)] = np.array(CARRY[self.task][self.robot]) * self.style.speed
             return action
