@@ -304,7 +304,11 @@ def robot_pixels(image: np.ndarray) -> tuple[int, int]:
 
 
 def test_a_frozen_tab_cannot_keep_its_robot_moving(stack: Stack, browser) -> None:
-    page = open_page(browser, stack.url)
+    # Its own browser process: the tab's endless loop would keep a renderer busy on one of the
+    # two cores after page.close(), and starve the later tests' console; closing the browser
+    # kills it.
+    own = browser.browser_type.launch(executable_path=CHROMIUM, args=FLAGS)
+    page = open_page(own, stack.url)
     try:
         take_control_in(page, stack, "Frozen")
         executed = stack.robots.rx.executed["A"]
@@ -330,7 +334,7 @@ def test_a_frozen_tab_cannot_keep_its_robot_moving(stack: Stack, browser) -> Non
         assert stack.operator.call("take_control", robot="A", operator="Rescuer").ok, "no force needed now"
     finally:
         stack.operator.call("release")
-        page.close()
+        own.close()
 
 
 def test_a_correction_mask_and_a_partner_pause_chosen_in_the_page(stack: Stack, browser) -> None:
