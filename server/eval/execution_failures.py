@@ -22,6 +22,7 @@ from mcap.reader import make_reader
 
 from datastore import channels as ch
 from server.protocol import messages as m
+from server.protocol.layout import ROBOT_IDS
 
 from .checkpoints import (
     CARRYING_M,
@@ -33,9 +34,7 @@ from .checkpoints import (
     Scene,
     checkpoints,
 )
-
-OBJECT_PREFIX = {"painting": "board", "tablecloth": "cloth"}
-ROBOTS = ("A", "B")
+from .proposals import OBJECT_PREFIX
 
 
 @dataclass
@@ -76,7 +75,7 @@ class ExecutionFailureTracker:
         rise, lifted_m, lowered_m = self._heights(scene)
         down_m = SET_DOWN_M if self.task == "painting" else CLOTH_DOWN_M
         transported = any(r.name == self.transported for r in self.tracker.reached)
-        holding = scene.robots_holding(self.prefix) & set(ROBOTS)
+        holding = scene.robots_holding(self.prefix) & set(ROBOT_IDS)
         result = self.result
         if rise > lifted_m:
             result.lifted = True
