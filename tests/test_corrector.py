@@ -3,18 +3,21 @@ mid-carry and robot A's policy moves on regardless, and intervenes on A's base a
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
 
 from policies.history import HistoryBuffer
 from policies.scripted import ScriptedPolicy
 from server.eval.checkpoints import CheckpointTracker, checkpoints
+from server.eval.execution_failures import ExecutionFailures, ExecutionFailureTracker
 from server.protocol import messages as m
-from server.protocol.layout import ACTION_DIM, BASE
+from server.protocol.layout import ACTION_DIM, BASE, LEFT_ARM
 from server.sim.backend import env_state_of
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from server.teleop.corrector import Corrector
+from server.teleop.corrector import ARMS, GRIPPERS, Corrector
 from server.teleop.demonstrator import TICK_S
 
 # Paused 0.6-1.3 s, the uncorrected pair fails and the corrected one succeeds. At 1.5 s both fail:
@@ -28,29 +31,45 @@ def observed(world: SimWorld, robot: str, tick: int) -> m.RobotState:
     return m.RobotState(header=header, position=position.tolist(), velocity=velocity.tolist(), holding=False)
 
 
-def rollout(task: str, correct: bool) -> tuple[list[str], Corrector, np.ndarray]:
-    """A ignores its partner (it carries on whatever B does); B is paused for PAUSE_S shortly
-    after A starts carrying. Returns the checkpoints reached, the corrector and the per-tick
-    mask of the dims it drove."""
+@dataclass
+class Rollout:
+    reached: list[str]
+    corrector: Corrector
+    masks: np.ndarray  # per tick, the dims the corrector drove
+    failures: ExecutionFailures
+    shoulder_a: np.ndarray  # per tick, A's measured left shoulder
+    paused: np.ndarray  # per tick, B paused
+
+
+def rollout(
+    task: str,
+    correct: bool,
+    pause_phase: str | None = "carry",
+    pause_s: float = PAUSE_S,
+    speed_b: float = 1.0,
+) -> Rollout:
+    """A ignores its partner (it goes on whatever B does); B is paused for `pause_s` shortly
+    after A's phase `pause_phase` begins (None: never). B's script runs at `speed_b`."""
     build = build_scene(task)
     world = SimWorld(build.xml, build.spec)
     world.reset(0)
-    policies = {"A": ScriptedPolicy(task, "A", ignore_partner=True), "B": ScriptedPolicy(task, "B")}
+    policies = {"A": ScriptedPolicy(task, "A", ignore_partner=True), "B": ScriptedPolicy(task, "B", speed=speed_b)}
     history = {robot: HistoryBuffer() for robot in "AB"}
     last = {robot: np.zeros(ACTION_DIM) for robot in "AB"}
-    corrector, tracker = Corrector(task), CheckpointTracker(task)
+    corrector, tracker, failures = Corrector(task), CheckpointTracker(task), ExecutionFailureTracker(task)
     reached: list[str] = []
-    masks = []
+    masks, shoulder, paused_ticks = [], [], []
     pause: tuple[int, int] | None = None
     for tick in range(int(25.0 / TICK_S)):
         env = env_state_of(world, tick, tick)
         reached += [r.name for r in tracker.update(env)]
+        failures.update(env)
         for robot in "AB":
             position, velocity = world.robot_state(robot)
             history[robot].push(tick, position, velocity, last[robot], world.arm_torques(robot))
         action = {robot: policies[robot].predict(history[robot].observation())[0] for robot in "AB"}
-        if pause is None and policies["A"].phase_at(policies["A"]._clock_s)[0] == "carry":
-            pause = (tick + 10, tick + 10 + int(PAUSE_S / TICK_S))
+        if pause is None and policies["A"].phase_at(policies["A"]._clock_s)[0] == pause_phase:
+            pause = (tick + 10, tick + 10 + int(pause_s / TICK_S))
         paused = pause is not None and pause[0] <= tick < pause[1]
         if paused:  # the console holds B: base stopped, arms where they were
             action["B"] = last["B"].copy()
@@ -63,30 +82,79 @@ def rollout(task: str, correct: bool) -> tuple[list[str], Corrector, np.ndarray]
                 action["A"][dims] = corrector.target()[dims]
                 mask[dims] = True
         masks.append(mask)
+        shoulder.append(world.robot_state("A")[0][LEFT_ARM[1]])
+        paused_ticks.append(paused)
         for robot in "AB":
             last[robot] = action[robot]
             world.apply(robot, action[robot])
         world.step()
-    return reached, corrector, np.array(masks)
+    return Rollout(reached, corrector, np.array(masks), failures.result, np.array(shoulder), np.array(paused_ticks))
 
 
 def test_a_base_correction_during_the_partners_pause_saves_the_carry() -> None:
-    uncorrected, _, _ = rollout("painting", correct=False)
+    uncorrected = rollout("painting", correct=False).reached
     assert uncorrected == ["grasp", "lift", "enter_path"], "A carrying on alone loses the board"
-    reached, corrector, masks = rollout("painting", correct=True)
+    corrected = rollout("painting", correct=True)
+    reached, corrector, masks = corrected.reached, corrected.corrector, corrected.masks
     assert reached == [c.name for c in checkpoints("painting")]
-    assert [(c.reason, c.dims) for c, _ in corrector.corrections] == [("partner_stalled", BASE)]
-    corrected = masks.any(axis=1)
-    assert 0.05 < corrected.mean() < 0.3, f"sparse: {corrected.mean():.2f} of the ticks"
-    assert (masks[corrected] == np.isin(np.arange(ACTION_DIM), BASE)).all(), "exactly the base dims"
+    # B's scripted clock ran on through its pause, so it lowers late: A, on time, would then let go
+    # of a board still up on B's side (a premature release, judged so with the gripper rule off).
+    assert [(c.reason, c.dims) for c, _ in corrector.corrections] == [
+        ("partner_stalled", BASE),
+        ("release_early", tuple(sorted((*ARMS, *GRIPPERS)))),
+    ]
+    assert not corrected.failures.premature_release
+    corrected_ticks = masks.any(axis=1)
+    assert 0.05 < corrected_ticks.mean() < 0.3, f"sparse: {corrected_ticks.mean():.2f} of the ticks"
+    released_at = corrector.corrections[1][1]
+    before = masks[: released_at - 1]
+    driven = np.isin(np.arange(ACTION_DIM), BASE)
+    assert (before[before.any(axis=1)] == driven).all(), "exactly the base dims"
 
 
 @pytest.mark.parametrize("task", ["painting", "tablecloth"])
 def test_the_corrector_hands_back_and_stays_out_of_a_pair_in_phase(task: str) -> None:
-    reached, corrector, masks = rollout(task, correct=True)
-    assert reached == [c.name for c in checkpoints(task)]
-    assert corrector.active is None, "handed back by the end"
-    assert masks.any(axis=1).mean() < 0.3
+    result = rollout(task, correct=True)
+    assert result.reached == [c.name for c in checkpoints(task)]
+    assert result.corrector.active is None, "handed back by the end"
+    assert result.masks.any(axis=1).mean() < 0.3
+
+
+@pytest.mark.parametrize("task", ["painting", "tablecloth"])
+def test_a_premature_release_is_held_on_the_arms_and_grippers_until_the_partner_has_lowered(task: str) -> None:
+    """B runs slower, so A (ignoring it) has lowered and lets go while B's side is still up."""
+    uncorrected = rollout(task, correct=False, pause_phase=None, speed_b=0.85)
+    assert uncorrected.failures.premature_release == {"A"}, "A let go with the object still up"
+    result = rollout(task, correct=True, pause_phase=None, speed_b=0.85)
+    corrections = [(c.reason, c.dims) for c, _ in result.corrector.corrections]
+    assert ("release_early", tuple(sorted((*ARMS, *GRIPPERS)))) in corrections, corrections
+    assert not result.failures.premature_release, "held closed until the object was down"
+    assert result.reached == [c.name for c in checkpoints(task)]
+    corrected = result.masks.any(axis=1)
+    allowed = {tuple(np.isin(np.arange(ACTION_DIM), dims)) for _, dims in corrections}
+    assert {tuple(row) for row in result.masks[corrected]} <= allowed, "exactly the dims corrected"
+    assert not result.masks[:, list(BASE)].any(), "the base was never needed"
+    # On the painting A waits ~7 s with its side held down for B, which lags its carry by ~5 s.
+    assert result.masks.mean() < 0.3, f"mask density {result.masks.mean():.3f}"
+    assert result.corrector.active is None, "handed back once it was put down"
+
+
+def test_lowering_the_cloth_while_the_partner_holds_it_up_is_held_on_the_arms() -> None:
+    """B is paused holding the cloth up while A (ignoring it) lowers its side and lets go."""
+    uncorrected = rollout("tablecloth", correct=False, pause_phase="settle", pause_s=2.0)
+    assert np.ptp(uncorrected.shoulder_a[uncorrected.paused]) > 0.2, "A lowers its side during the pause"
+    assert uncorrected.failures.premature_release == {"A"}
+    result = rollout("tablecloth", correct=True, pause_phase="settle", pause_s=2.0)
+    began = {c.reason: tick for c, tick in result.corrector.corrections}
+    assert ("lower_alone", ARMS) in {(c.reason, c.dims) for c, _ in result.corrector.corrections}
+    assert result.paused[began["lower_alone"] - 1], "it began while B was paused"
+    held = result.paused.copy()
+    held[: began["lower_alone"]] = False
+    assert np.ptp(result.shoulder_a[held]) < 0.05, "A's side held up for the rest of the pause"
+    assert not result.failures.premature_release
+    assert result.reached == [c.name for c in checkpoints("tablecloth")]
+    assert result.masks.mean() < 0.3, f"mask density {result.masks.mean():.3f}"
+    assert result.corrector.active is None, "handed back by the end"
 
 
 def test_a_stage3_session_through_the_console_records_exactly_the_corrected_dims(tmp_path) -> None:
@@ -146,9 +214,12 @@ def test_a_stage3_session_through_the_console_records_exactly_the_corrected_dims
     episode = load_episode(path, ("A", "B"))
     masks_a = episode.robots["A"].mask
     corrected = masks_a.any(axis=1)
+    # After the pause B lags, and A, on its own clock, would let go early: the grippers' rule.
+    assert {c.reason for c, _ in corrector.corrections} <= {"partner_stalled", "release_early"}
     # Sparse: the base alone (3 of 17 dims), while B stands and then until its carry is over.
-    assert 0.02 < corrected.mean() < 0.3, f"{corrected.mean():.2f} of A's ticks corrected"
-    assert masks_a.mean() < 0.1, f"mask density {masks_a.mean():.3f}"
+    base_alone = (masks_a == np.isin(np.arange(ACTION_DIM), BASE)).all(axis=1)
+    assert 0.02 < base_alone.mean() < 0.3, f"{base_alone.mean():.2f} of A's ticks corrected on the base"
+    assert masks_a.mean() < 0.3, f"mask density {masks_a.mean():.3f}"
     recorded = {tuple(np.flatnonzero(row)) for row in masks_a[corrected]}
     assert recorded == {c.dims for c, _ in corrector.corrections}, "the masks are exactly the dims corrected"
     assert not episode.robots["B"].mask.any(), "nobody drove B"

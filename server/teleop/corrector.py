@@ -9,6 +9,17 @@ intervenes on one robot only near a coordination failure, on only the dims that 
 - The object tilts past TILT_RAD while both robots hold it off the table (painting, LIFTED_M
   above its rest height): hold the watched robot's arms where they were until the partner has
   caught up (tilt back under half of it).
+- The watched robot opens its grippers while the object is still off the table and the partner
+  holds its side (premature release, the paper's failure at place; typically the partner is
+  late and its side still up): hold the grippers closed and the arms where they were, lowering
+  them as the partner lowers, until the object is down and the partner has stopped lowering,
+  the partner has let go, or the partner stands still, unpaused, for GIVE_UP_S (it will not
+  lower: hand back). Once it is down it lets go itself, arms still, then hands back. An
+  arms-only correction under way takes the grippers on too.
+- The watched robot lowers its side while the object is lifted and the partner, still holding,
+  is stalled or paused (a phase mismatch at place; on the tablecloth, one side lowering while the
+  other holds the cloth up): hold its arms up with the partner's and lower them as it lowers,
+  until the same.
 - Before the pair has first lifted together, the watched robot lifts while the partner does
   not hold its side yet: hold its arms down until it does (or the robot lets go).
 
@@ -24,13 +35,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from server.eval.checkpoints import board_tilt, holding_sides
+from server.eval.checkpoints import CLOTH_DOWN_M, SET_DOWN_M, board_tilt, holding_sides
 from server.protocol import messages as m
-from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, RIGHT_ARM
+from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
 
 from .demonstrator import OBJECT_PREFIX, TICK_S, object_height, partner_base_command
 
 ARMS = (*LEFT_ARM, *RIGHT_ARM)
+GRIPPERS = (LEFT_GRIPPER, RIGHT_GRIPPER)
+SHOULDERS = (LEFT_ARM[1], RIGHT_ARM[1])  # the shoulder lift: negative velocity raises the hands
 MOVING = 0.03  # m/s of base speed
 STILL_JOINTS = 0.02  # rad/s of the fastest arm joint: the arms are still
 TILT_RAD = 0.12
@@ -40,12 +53,21 @@ GIVE_UP_S = 1.0  # unpaused and still this long: the partner will not move on, h
 CARRYING_S = 0.1  # the watched robot's base moving this long: it is carrying on (not a jolt)
 LIFTING = 0.05  # rad/s of shoulder lift
 LIFTED_M = 0.02  # the board this far above where it rested: off the table
+# The object back on the table: the phase checkpoints' own threshold (a release below it is no
+# premature release in server.eval.execution_failures either).
+DOWN_M = {"painting": SET_DOWN_M, "tablecloth": CLOTH_DOWN_M}
+OPENING = 0.5  # /s of gripper closure falling: opening (it lets go below 0.4, ~0.25 s later)
+LOWERING_S = 0.1  # the watched robot's shoulders lowering this long: it is lowering (not a jolt)
 
 
 @dataclass(frozen=True)
 class Correction:
     dims: tuple[int, ...]
-    reason: str  # partner_stalled, tilt, lift_alone
+    reason: str  # partner_stalled, tilt, release_early, lower_alone, lift_alone
+
+
+RELEASE_EARLY = Correction(tuple(sorted((*ARMS, *GRIPPERS))), "release_early")
+PLACING = ("release_early", "lower_alone")  # corrections that put the object down with the partner
 
 
 class Corrector:
@@ -55,35 +77,49 @@ class Corrector:
         self.corrections: list[tuple[Correction, int]] = []  # what it did, and at which tick it began
         self._frozen: np.ndarray | None = None  # the watched robot's pose when the correction began
         self._calm_s = 0.0
+        self._letting_go = False  # a placing correction opens the grippers before it hands back
         self._tick = 0
         self._partner_still_s = 0.0
         self._partner_resumed = False
         self._base_still_s = 0.0
         self._lifted_together = False
         self._own_moving_s = 0.0
+        self._own_lowering_s = 0.0
         self._rest_z: float | None = None  # the object's height when the corrector started watching
         self._follow = np.zeros(3)  # base velocity that moves with the partner (watched robot's frame)
+        self._partner_shoulders = np.zeros(2)  # the partner's shoulder lifts now
+        self._partner_shoulders_then = np.zeros(2)  # ... when the correction began
 
-    def _failure(self, own: m.RobotState, partner: m.RobotState, env: m.EnvState, paused: bool) -> Correction | None:
+    def _observe(self, own: m.RobotState, partner: m.RobotState) -> None:
+        """Advance the motion timers, every tick whether or not a correction is active."""
         own_speed = float(np.hypot(own.velocity[0], own.velocity[1]))
         self._own_moving_s = self._own_moving_s + TICK_S if own_speed > MOVING else 0.0
+        lowering = min(own.velocity[i] for i in SHOULDERS) > LIFTING
+        self._own_lowering_s = self._own_lowering_s + TICK_S if lowering else 0.0
         partner_base = float(np.hypot(partner.velocity[0], partner.velocity[1]))
         partner_arms = float(np.abs(np.asarray(partner.velocity)[list(ARMS)]).max())
         self._partner_still_s = (
             self._partner_still_s + TICK_S if partner_base < MOVING / 3 and partner_arms < STILL_JOINTS else 0.0
         )
+
+    def _failure(self, own: m.RobotState, partner: m.RobotState, env: m.EnvState, paused: bool) -> Correction | None:
         partner_still = self._partner_still_s >= STALL_S
         holders = self._holders(env)
         height = object_height(env)
         if self._rest_z is None:
             self._rest_z = height
         lifted = height - self._rest_z > LIFTED_M
+        both_hold = {self.robot, self.partner} <= holders
         if lifted and self.robot in holders and (paused or partner_still) and self._own_moving_s >= CARRYING_S:
             return Correction(BASE, "partner_stalled")
-        if lifted and {self.robot, self.partner} <= holders and board_tilt(env.object_pose) > TILT_RAD:
+        if lifted and both_hold and board_tilt(env.object_pose) > TILT_RAD:
             return Correction(ARMS, "tilt")
-        lifting = max(-own.velocity[LEFT_ARM[1]], -own.velocity[RIGHT_ARM[1]]) > LIFTING
-        self._lifted_together |= lifting and {self.robot, self.partner} <= holders
+        if self._releasing(own, env):
+            return RELEASE_EARLY
+        if lifted and both_hold and (paused or partner_still) and self._own_lowering_s >= LOWERING_S:
+            return Correction(ARMS, "lower_alone")
+        lifting = max(-own.velocity[i] for i in SHOULDERS) > LIFTING
+        self._lifted_together |= lifting and both_hold
         if not self._lifted_together and self.robot in holders and self.partner not in holders and lifting:
             return Correction(ARMS, "lift_alone")
         return None
@@ -99,7 +135,23 @@ class Corrector:
         if correction.reason == "tilt":
             return board_tilt(env.object_pose) < TILT_RAD / 2
         holders = self._holders(env)
+        if correction.reason in PLACING:
+            # Down with the partner's lowering over (a board still levered up on its side springs
+            # back when let go), or the partner let go, or it will not lower.
+            settled = self._partner_still_s >= STALL_S
+            stuck = self._partner_still_s >= GIVE_UP_S and not paused
+            return (self._down(object_height(env)) and settled) or self.partner not in holders or stuck
         return self.partner in holders or self.robot not in holders
+
+    def _releasing(self, own: m.RobotState, env: m.EnvState) -> bool:
+        """The watched robot opens its grippers on an object still up that the partner holds."""
+        opening = min(own.velocity[i] for i in GRIPPERS) < -OPENING
+        holders = self._holders(env)
+        return opening and {self.robot, self.partner} <= holders and not self._down(object_height(env))
+
+    def _down(self, height: float) -> bool:
+        assert self._rest_z is not None
+        return height - self._rest_z < DOWN_M[self.task]
 
     def _holders(self, env: m.EnvState) -> set[str]:
         return holding_sides(env, OBJECT_PREFIX[self.task])
@@ -110,20 +162,31 @@ class Corrector:
         """The correction to apply this tick (None: the policy drives alone). `paused`: the
         partner is paused by the console (a person knows: they pressed Pause)."""
         self._tick += 1
+        self._observe(own, partner)
         self._follow = partner_base_command(self.task, own.position, partner)
-        if self.active is None:
-            found = self._failure(own, partner, env, paused)
+        self._partner_shoulders = np.asarray(partner.position, dtype=float)[list(SHOULDERS)]
+        # A correction of the arms alone cannot stop a release: take the grippers too.
+        escalate = self.active is not None and self.active != RELEASE_EARLY and self._releasing(own, env)
+        if self.active is None or escalate:
+            found = RELEASE_EARLY if escalate else self._failure(own, partner, env, paused)
             if found is not None:
                 self.active = found
                 self.corrections.append((found, self._tick))
-                self._frozen = np.asarray(own.position, dtype=float).copy()
+                if not escalate:  # escalated, the arms stay where the first correction held them
+                    self._frozen = np.asarray(own.position, dtype=float).copy()
+                    self._partner_shoulders_then = self._partner_shoulders.copy()
                 self._calm_s = 0.0
+                self._letting_go = False
                 self._partner_resumed = False
                 self._base_still_s = 0.0
             return self.active
         if self._resolved(self.active, partner, env, paused):
             self._calm_s += TICK_S
-            if self._calm_s >= HAND_BACK_S:
+            # Put down together: let go here, arms still, before handing back (a policy that is
+            # ahead would lift its arms while its grippers open and drag the object up).
+            self._letting_go |= self.active.reason in PLACING and self._down(object_height(env))
+            let_go = not self._letting_go or self.robot not in self._holders(env)
+            if self._calm_s >= HAND_BACK_S and let_go:
                 self.active = None
                 self._frozen = None
         else:
@@ -132,9 +195,14 @@ class Corrector:
 
     def target(self) -> np.ndarray:
         """The teleop action while correcting: the base stopped while the partner stands and
-        moving with it once it goes on, the arms held where they were (only the corrected dims
-        count; the policy keeps the others)."""
+        moving with it once it goes on, the arms held where they were (lifting and lowering with
+        the partner's shoulders around a release or a lowering out of phase), the grippers
+        closed (only the corrected dims count; the policy keeps the others)."""
         assert self._frozen is not None, "no correction is active"
         action = self._frozen.copy()
         action[list(BASE)] = self._follow if self.active and self.active.reason == "partner_stalled" else 0.0
+        action[list(GRIPPERS)] = 0.0 if self._letting_go else 1.0
+        if self.active and self.active.reason in PLACING:
+            # Lift or lower with the partner: its shoulders' change since the correction began.
+            action[list(SHOULDERS)] += self._partner_shoulders - self._partner_shoulders_then
         return np.clip(action, ACTION_LOW, ACTION_HIGH)

@@ -164,9 +164,12 @@ class ScriptedOperator:
         if own is None or other is None or env is None:
             return False
         holding = self._intervening
+        before = corrector.active
         correction = corrector.decide(own, other, env, paused)
         if correction is not None and not holding:
             self.take(robot, operator, dims=list(correction.dims))
+        elif correction is not None and before is not None and correction.dims != before.dims:
+            self.call("set_correction", dims=list(correction.dims))  # it took more dims on
         if correction is not None:
             self._teleop(robot, corrector.target())
         elif holding:
