@@ -3,7 +3,9 @@ mid-carry and robot A's policy moves on regardless, and intervenes on A's base a
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -157,29 +159,26 @@ def test_lowering_the_cloth_while_the_partner_holds_it_up_is_held_on_the_arms() 
     assert result.corrector.active is None, "handed back by the end"
 
 
-def test_a_stage3_session_through_the_console_records_exactly_the_corrected_dims(tmp_path) -> None:
-    """Both robots run policy nodes; B is paused mid-carry by the operator API; the corrector,
-    driving the console like a person, takes A on its base alone and hands back. The recorded
-    masks are sparse, cover only the base and only on A, and the reader up-weights those ticks."""
-    import time
-    from pathlib import Path
-
-    from datastore.episode_arrays import load_episode
+def corrected_session(
+    tmp_path: Path, task: str, pause_at: float, pause_s: float, seconds: float
+) -> tuple[Path, Path, Corrector]:
+    """A Stage-3 session through the console: both robots run scripted policy nodes (A ignoring
+    its partner), B is paused by the operator API at `pause_at` s for `pause_s`, and the corrector
+    drives the console like a person. Returns the dataset, the episode and the corrector."""
     from datastore.layout import DatasetLayout
-    from datastore.reader import DatasetReader, ReaderConfig
     from policies.node import PolicyNode
     from server.teleop.scripted_operator import ScriptedOperator
-    from tests.support import client_bus, console_process, recorded_events, sim_process, wait_until
+    from tests.support import client_bus, console_process, sim_process, wait_until
 
     dataset = Path(tmp_path) / "dataset"
     with (
-        sim_process("--cameras.no-enabled", tmp_path=str(tmp_path)) as backend,
+        sim_process("--cameras.no-enabled", "--task", task, tmp_path=str(tmp_path)) as backend,
         console_process(backend, tmp_path=str(tmp_path), dataset=str(dataset)),
     ):
         bus = client_bus(backend.endpoint)
         nodes = [
-            PolicyNode(ScriptedPolicy("painting", "A", ignore_partner=True), "A", bus, name="pi-A"),
-            PolicyNode(ScriptedPolicy("painting", "B"), "B", bus, name="pi-B"),
+            PolicyNode(ScriptedPolicy(task, "A", ignore_partner=True), "A", bus, name="pi-A"),
+            PolicyNode(ScriptedPolicy(task, "B"), "B", bus, name="pi-B"),
         ]
         operator = ScriptedOperator(bus, "corrector")
         try:
@@ -191,16 +190,15 @@ def test_a_stage3_session_through_the_console_records_exactly_the_corrected_dims
             assert wait_until(lambda: operator.client.call("run_policy", robot="A", source="pi-A").ok, 10.0, 0.1)
             operator.call("run_policy", robot="B", source="pi-B")
             index = operator.call("episode_start").status.episode
-            corrector = Corrector("painting")
+            corrector = Corrector(task)
             start = time.monotonic()
-            pause_at, paused_until = 4.3, 4.3 + PAUSE_S  # B's scripted carry starts at 4.0 s
             pause_sent = False
-            while time.monotonic() - start < 13.0:
+            while time.monotonic() - start < seconds:
                 now = time.monotonic() - start
                 if now >= pause_at and not pause_sent:
-                    operator.call("pause", robot="B", duration_s=PAUSE_S)
+                    operator.call("pause", robot="B", duration_s=pause_s)
                     pause_sent = True
-                operator.correct_tick(corrector, "Corrector", paused=pause_at <= now < paused_until)
+                operator.correct_tick(corrector, "Corrector", paused=pause_at <= now < pause_at + pause_s)
                 time.sleep(TICK_S)
             operator.call("episode_stop", outcome="success")
         finally:
@@ -208,7 +206,19 @@ def test_a_stage3_session_through_the_console_records_exactly_the_corrected_dims
             for node in nodes:
                 node.close()
             bus.close()
-    path = DatasetLayout(dataset).episode_path(index)
+    return dataset, DatasetLayout(dataset).episode_path(index), corrector
+
+
+def test_a_stage3_session_through_the_console_records_exactly_the_corrected_dims(tmp_path) -> None:
+    """Both robots run policy nodes; B is paused mid-carry by the operator API; the corrector,
+    driving the console like a person, takes A on its base alone and hands back. The recorded
+    masks are sparse, cover only the base and only on A, and the reader up-weights those ticks."""
+    from datastore.episode_arrays import load_episode
+    from datastore.reader import DatasetReader, ReaderConfig
+    from tests.support import recorded_events
+
+    # B's scripted carry starts at 4.0 s.
+    dataset, path, corrector = corrected_session(tmp_path, "painting", pause_at=4.3, pause_s=PAUSE_S, seconds=13.0)
     first, *_ = corrector.corrections
     assert (first[0].reason, first[0].dims) == ("partner_stalled", BASE), corrector.corrections
     episode = load_episode(path, ("A", "B"))
@@ -231,3 +241,29 @@ def test_a_stage3_session_through_the_console_records_exactly_the_corrected_dims
     assert max(float(s["weight"]) for s in samples) > 1.0, "interventions are up-weighted"
     base_only = [s for s in samples if s["loss_mask"][:, list(BASE)].any() and int(s["tick"]) < 300]
     assert base_only and all(not s["loss_mask"][:, 3:].any() for s in base_only), "the pause: base dims alone"
+
+
+def test_a_correction_that_takes_the_grippers_on_grows_the_recorded_mask(tmp_path) -> None:
+    """Tablecloth: B paused holding the cloth up; A lowers (its arms are held up with B's) and
+    then opens its grippers: the same intervention takes them on (set_correction), and the
+    recording shows the arms' mask growing to the grippers without a hand-back between."""
+    from datastore.episode_arrays import load_episode
+    from tests.support import recorded_events
+
+    # A's settle begins at 4.6 s (reach 2.0, grasp 0.6, lift 1.4, back away 0.6).
+    _, path, corrector = corrected_session(tmp_path, "tablecloth", pause_at=4.8, pause_s=2.0, seconds=10.0)
+    reasons = [c.reason for c, _ in corrector.corrections]
+    assert "lower_alone" in reasons and reasons[reasons.index("lower_alone") + 1] == "release_early", reasons
+    events = [e for e in recorded_events(path) if e["kind"].startswith(("intervention", "correction"))]
+    grown = ",".join(map(str, range(3, 17)))
+    kinds = [(e["kind"], e["detail"].get("dims")) for e in events]
+    arms = ",".join(map(str, ARMS))
+    assert ("intervention_started", arms) in kinds, kinds
+    at = kinds.index(("intervention_started", arms))
+    assert kinds[at + 1] == ("correction_selected", grown), kinds
+    masks = load_episode(path, ("A", "B")).robots["A"].mask
+    rows = [tuple(np.flatnonzero(row)) for row in masks if row.any()]
+    arms_rows = [i for i, row in enumerate(rows) if row == ARMS]
+    grown_rows = [i for i, row in enumerate(rows) if row == tuple(range(3, 17))]
+    assert arms_rows and grown_rows and min(grown_rows) > min(arms_rows), "the arms first, then the grippers too"
+    assert not load_episode(path, ("A", "B")).robots["B"].mask.any()

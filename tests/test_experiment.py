@@ -19,6 +19,7 @@ from server.eval.variation import draw_variation
 from server.experiment.config import ExperimentConfig, Variation
 from server.experiment.report import ABLATED, ABLATIONS, PIPELINES, SCRIPTED, SOLO, ordering, wilson
 from server.experiment.run import Experiment, command_line
+from tests.support import recorded_events
 
 TINY_TIMEOUT_S = 900
 
@@ -168,6 +169,12 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
         assert {r: Path(p["checkpoint"]).name for r, p in info.policies.items()} == {"A": "pi_A1.pt", "B": "pi_B2.pt"}
         assert json.loads(info.meta["notes"])["pause"]["robot"] == "B"
         assert set(json.loads(info.meta["variation"])) == {"A", "B"}
+        # The stop notes list the corrector's corrections: one dims choice recorded for each (at
+        # its takeover, or when a correction under way takes more dims on).
+        closing = info.end["notes"].split("; corrections: ")[1]
+        corrections = [] if closing == "none" else closing.split(", ")
+        chosen = [e for e in recorded_events(info.path) if e["kind"] == "correction_selected"]
+        assert len(corrections) == len(chosen), (closing, chosen)
     seeds: dict[str, list[int]] = {}
     variations: dict[int, set[str]] = {}
     for info in stages["eval"]:

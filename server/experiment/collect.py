@@ -45,6 +45,7 @@ class CollectedEpisode:
     reached: list[str]
     notes: dict[str, object] = field(default_factory=dict)
     interventions: int = 0  # Stage 3: the corrector's takeovers
+    corrections: list[str] = field(default_factory=list)  # Stage 3: "reason@tick" of each, in order
 
 
 class Collector:
@@ -145,9 +146,13 @@ class Collector:
             self.operator.correct_tick(corrector, "corrector", paused=until is not None and now_s < until)
             return tracker.done
 
+        def summary() -> str:
+            return "corrections: " + (", ".join(_corrections(corrector)) or "none")
+
         notes = {"corrector": "A", "pause": {"robot": "B", "at": pause_at, "seconds": pause_len}}
-        episode = self._episode("stage3", seed, ("A", "B"), notes, begin, step)
+        episode = self._episode("stage3", seed, ("A", "B"), notes, begin, step, summary)
         episode.interventions = len(corrector.corrections)
+        episode.corrections = _corrections(corrector)
         return episode
 
     # ------------------------------------------------------------------ one episode
@@ -159,7 +164,10 @@ class Collector:
         notes: dict[str, object],
         begin: Callable[[], None],
         step: Callable[[m.EnvState | None, CheckpointTracker, float], bool],
+        summary: Callable[[], str] | None = None,
     ) -> CollectedEpisode:
+        """One episode recorded through the console; its stop notes say how far it got (and
+        `summary()`, e.g. the Stage-3 corrections)."""
         self._hand_back()
         if self.lockstep:
             begin()  # before the reset: the world stands still until this operator acks
@@ -201,7 +209,8 @@ class Collector:
         finally:
             reached = [r.name for r in tracker.reached]
             total = len(checkpoints(self.task))
-            self.operator.call("episode_stop", outcome=outcome, notes=f"{len(reached)}/{total} checkpoints")
+            closing = f"{len(reached)}/{total} checkpoints" + (f"; {summary()}" if summary else "")
+            self.operator.call("episode_stop", outcome=outcome, notes=closing)
             self._hand_back()
         return CollectedEpisode(index, seed, outcome, reached, notes)
 
@@ -212,3 +221,8 @@ class Collector:
             self.operator.release()
         for robot in status.policies:
             self.operator.call("stop_policy", robot=robot)
+
+
+def _corrections(corrector: Corrector) -> list[str]:
+    """Each correction as reason@tick (the corrector's ticks from the episode's start)."""
+    return [f"{correction.reason}@{tick}" for correction, tick in corrector.corrections]

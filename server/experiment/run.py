@@ -207,7 +207,7 @@ class Experiment:
             seed = self.config.collect_seed + SEED_OFFSET[key] + i
             started = time.monotonic()
             episode = collect(seed)
-            extra = f", {episode.interventions} interventions" if key == "stage3" else ""
+            extra = f", corrections: {', '.join(episode.corrections) or 'none'}" if key == "stage3" else ""
             self.out.print(
                 f"{key}: episode {i + 1}/{total} (#{episode.index}, seed {seed}) {episode.outcome}, "
                 f"{len(episode.reached)} checkpoints{extra}, {time.monotonic() - started:.1f} s"
