@@ -26,6 +26,8 @@ CLOTH_SPREAD = 0.9  # the cloth's extent, as a fraction of its extent at rest (b
 CLOTH_DOWN_M = 0.02
 # Largest gap between the two robots' grasps (or releases) of a synchronized checkpoint.
 SYNC_TOLERANCE_S = {"painting": 1.0, "tablecloth": 1.0}
+# What each task's shared object's grasp targets start with in EnvState.grasps ("board/left").
+OBJECT_PREFIX = {"painting": "board", "tablecloth": "cloth"}
 # The Stage-1 compliant helper's side in EnvState.grasps ("partner/left"): it holds its side from
 # reset to the end, as a person helping would, so "placed" asks only that no robot still holds.
 PARTNER = "partner"

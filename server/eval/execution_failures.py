@@ -29,12 +29,12 @@ from .checkpoints import (
     CLOTH_DOWN_M,
     CLOTH_LIFTED_M,
     LIFTED_M,
+    OBJECT_PREFIX,
     SET_DOWN_M,
     CheckpointTracker,
     Scene,
     checkpoints,
 )
-from .proposals import OBJECT_PREFIX
 
 
 @dataclass

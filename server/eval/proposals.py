@@ -25,9 +25,8 @@ from datastore.labels import AUTO, CheckpointLabel, EpisodeLabels, YieldLabel
 from server.protocol import messages as m
 from server.protocol.layout import ACTION_DIM, ARM_DOF, BASE, LEFT_ARM, RIGHT_ARM, ROBOT_IDS
 
-from .checkpoints import PARTNER, SYNC_TOLERANCE_S, CheckpointTracker, checkpoints
+from .checkpoints import OBJECT_PREFIX, PARTNER, SYNC_TOLERANCE_S, CheckpointTracker, checkpoints
 
-OBJECT_PREFIX = {"painting": "board", "tablecloth": "cloth"}
 PER_ROBOT_CHECKPOINTS = ("grasp", "place")  # judged by each robot's own grasp / release time
 YIELD_RATIO = 0.5
 STILL = 0.01  # motion (rad/s of arm joints plus m/s, rad/s of base) below which a robot is still

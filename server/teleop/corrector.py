@@ -35,11 +35,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from server.eval.checkpoints import CLOTH_DOWN_M, SET_DOWN_M, board_tilt, holding_sides
+from server.eval.checkpoints import CLOTH_DOWN_M, OBJECT_PREFIX, SET_DOWN_M, board_tilt, holding_sides
 from server.protocol import messages as m
 from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
 
-from .demonstrator import OBJECT_PREFIX, TICK_S, object_height, partner_base_command
+from .demonstrator import TICK_S, object_height, partner_base_command
 
 ARMS = (*LEFT_ARM, *RIGHT_ARM)
 GRIPPERS = (LEFT_GRIPPER, RIGHT_GRIPPER)

@@ -13,7 +13,7 @@ then at a step. Pure logic: the bus client that sends its targets is ScriptedOpe
 
 Stage 2 (teleoperating B against A's deployed policy): given the lead robot's state, the
 demonstrator follows the lead's actual progress instead of its own clock. It lifts once the
-object has risen on the lead's side, carries at the lead's measured base velocity (so it
+lead holds its side (the load is shared), carries at the lead's measured base velocity (so it
 waits while the lead lags and keeps up when it leads; mirrored on the tablecloth, where both
 back away), lowers once the object starts down, and
 releases once it is back on the table.
@@ -25,33 +25,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from server.eval.checkpoints import holding_sides
+from policies.scripted import CARRY, LIFT_RAD, PHASES, SHOULDER, TICK_S
+from server.eval.checkpoints import OBJECT_PREFIX, holding_sides
 from server.protocol import messages as m
 from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
 from server.sim.scenes import GRASP_ARM
 
-TICK_S = 0.02
-SHOULDER = 1  # the shoulder lift within an arm's six joints
-LIFT_RAD = 0.35
-CARRY_SPEED = 0.12  # m/s
 AT_TARGET_RAD = 0.04  # arm joints this close to the reach target: the hands are at the object
 GATE_TIMEOUT_S = 4.0  # a step whose condition never comes goes on anyway (the recording shows it)
 RISEN_M = 0.015  # the object this far above (below) where it was: the lead lifts (lowers) it
 LEAD_MOVING = 0.02  # m/s of lead base speed that counts as carrying
 LEAD_STOPPED_S = 0.5  # the lead still this long after moving: the carry is over
-OBJECT_PREFIX = {"painting": "board", "tablecloth": "cloth"}
-# Base motion while carrying, in the robot's own frame (A faces +x, B faces -x).
-CARRY = {
-    "painting": {"A": (0.0, CARRY_SPEED, 0.0), "B": (0.0, -CARRY_SPEED, 0.0)},
-    "tablecloth": {"A": (-CARRY_SPEED / 2, 0.0, 0.0), "B": (-CARRY_SPEED / 2, 0.0, 0.0)},
-}
-# Nominal seconds of each timed step at speed 1.
-SECONDS = {
-    "painting": {"reach": 2.0, "grasp": 0.6, "lift": 1.4, "carry": 2.2, "settle": 1.0, "lower": 1.4, "release": 0.6},
-    "tablecloth": {"reach": 2.0, "grasp": 0.6, "lift": 1.4, "carry": 0.6, "settle": 0.6, "lower": 1.4, "release": 0.6},
-}
+# Nominal seconds of each timed step at speed 1: the scripted policy's phases (the pair that
+# is the experiment's reference row), so demonstrations and reference move alike.
+SECONDS = {task: {phase.name: phase.seconds for phase in phases} for task, phases in PHASES.items()}
 STEPS = ("wait", "reach", "grasp", "share", "lift", "carry", "settle", "lower", "release", "retreat", "done")
-RETREAT_S = 1.0
 
 
 def object_height(env: m.EnvState) -> float:
@@ -163,7 +151,7 @@ class Demonstrator:
 
     # ------------------------------------------------------------------ steps
     def _duration(self, step: str) -> float:
-        return SECONDS[self.task].get(step, RETREAT_S) / self.style.speed
+        return SECONDS[self.task][step] / self.style.speed
 
     def _advance(self, position: np.ndarray, env: m.EnvState | None) -> None:
         self._time_s += TICK_S
@@ -183,6 +171,8 @@ class Demonstrator:
             return elapsed >= self.style.start_delay_s
         if step == "done":
             return False
+        if step == "share":  # the load is shared: the other side is held too (untimed)
+            return self._other_side_held(env) or elapsed >= GATE_TIMEOUT_S
         timed_out = elapsed >= self._duration(step) + GATE_TIMEOUT_S
         if step == "reach":
             arms = [*LEFT_ARM, *RIGHT_ARM]
@@ -190,19 +180,15 @@ class Demonstrator:
             return elapsed >= self._duration(step) and (there or timed_out)
         if step == "grasp":  # the grippers are closed and the scene shows both hands holding
             return elapsed >= self._duration(step) and (self._my_hands_hold(env) or timed_out)
-        if step == "share":  # the load is shared: the other side is held too
-            return self._other_side_held(env) or elapsed >= GATE_TIMEOUT_S
         if step == "release":
             return elapsed >= self._duration(step) and (not self._my_hands_hold(env) or timed_out)
-        if self.lead and step in ("share", "lift", "carry", "settle", "lower"):
+        if self.lead and step in ("lift", "carry", "settle", "lower"):
             return self._lead_finished(step, elapsed, env)
         return elapsed >= self._duration(step)
 
     def _lead_finished(self, step: str, elapsed: float, env: m.EnvState | None) -> bool:
         """Following the lead: each step ends when the lead has done its part of it."""
         rise = object_height(env) - (self._rest_z or 0.0) if env is not None else 0.0
-        if step == "share":  # lift only once the lead lifts its side
-            return (self._other_side_held(env) and rise > RISEN_M) or elapsed >= 2 * GATE_TIMEOUT_S
         if step == "lift":
             self._carried_z = rise
             return elapsed >= self._duration(step)
