@@ -23,8 +23,16 @@ def mlp(inputs: int, hidden: int, outputs: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(inputs, hidden), nn.ReLU(), nn.Linear(hidden, outputs))
 
 
+# The smallest scale a normalizer gives a feature (the ACT recipe: its qpos and action std are
+# clipped at 1e-2). A dim that barely varies in the demonstrations (a base that never moves
+# sideways: std 0.0006 m) would otherwise turn a 1.7 cm drift at deployment into 17 sigmas, and
+# the policy, far out of its training distribution, carried a board on for a metre.
+MIN_SCALE = 1e-2
+
+
 class Normalizer(nn.Module):
-    """Mean/std per feature, fitted on the training set and saved with the model."""
+    """Mean/std per feature (std at least MIN_SCALE), fitted on the training set and saved with
+    the model."""
 
     mean: torch.Tensor
     std: torch.Tensor
@@ -37,7 +45,7 @@ class Normalizer(nn.Module):
     def fit(self, values: torch.Tensor) -> None:
         flat = values.reshape(-1, values.shape[-1]).double()
         self.mean.copy_(flat.mean(0).float())
-        self.std.copy_(flat.std(0).clamp_min(1e-3).float())
+        self.std.copy_(flat.std(0).clamp_min(MIN_SCALE).float())
 
     def forward(self, values: torch.Tensor) -> torch.Tensor:
         return (values - self.mean) / self.std
@@ -47,7 +55,8 @@ class Normalizer(nn.Module):
 
 
 class MinMaxNormalizer(nn.Module):
-    """Per feature to [-1, 1] over the training set's range (the diffusion recipe)."""
+    """Per feature to [-1, 1] over the training set's range (the diffusion recipe), widened to
+    at least 2 MIN_SCALE around its middle."""
 
     low: torch.Tensor
     high: torch.Tensor
@@ -60,7 +69,7 @@ class MinMaxNormalizer(nn.Module):
     def fit(self, values: torch.Tensor) -> None:
         flat = values.reshape(-1, values.shape[-1]).float()
         low, high = flat.min(0).values, flat.max(0).values
-        pad = ((high - low) < 1e-3).float() * 1e-3  # a constant dim still maps into range
+        pad = (MIN_SCALE - (high - low) / 2).clamp_min(0.0)  # a constant dim still maps into range
         self.low.copy_(low - pad)
         self.high.copy_(high + pad)
 

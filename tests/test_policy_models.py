@@ -18,7 +18,7 @@ from policies.act import ActConfig, ActPolicyModel, action_error
 from policies.checkpoint_policy import CheckpointPolicy
 from policies.diffusion import DiffusionConfig, DiffusionPolicyModel, squared_cosine_alphas_cumprod
 from policies.distributed import weights_digest
-from policies.encoders import masked_mean
+from policies.encoders import MinMaxNormalizer, Normalizer, masked_mean
 from policies.history import HistoryBuffer
 from policies.training import TrainConfig, heldout_loss, load_model, train
 from server.protocol.layout import BASE
@@ -303,3 +303,21 @@ def test_fine_tuning_starts_from_the_given_checkpoint_and_refuses_another_model(
         train(TrainConfig(dataset=tiny_dataset, out=tmp_path / "x.pt", chunk=2 * K, steps=1, init=base.path))
     with pytest.raises(ValueError, match="a policy for robot A, not B"):
         train(TrainConfig(dataset=tiny_dataset, out=tmp_path / "x.pt", robot="B", chunk=K, steps=1, init=base.path))
+
+
+@pytest.mark.parametrize("kind", [Normalizer, MinMaxNormalizer])
+def test_a_dim_that_barely_varies_in_training_is_not_amplified_at_deployment(kind: type) -> None:
+    """The painting's Stage-1 base never moves sideways (x std 0.0006 m). Deployed against a
+    partner that pulls, A's base drifts 1.7 cm: that must stay a small input, not 17 sigmas."""
+    torch.manual_seed(0)
+    scale = torch.tensor([0.0006, 0.1, 1.0])
+    values = torch.randn(4000, 3) * scale
+    normalizer = kind(3)
+    normalizer.fit(values)
+    centre = normalizer(torch.zeros(1, 3))
+    drifted = normalizer(torch.tensor([[0.017, 0.0, 0.0]]))
+    assert float((drifted - centre)[0, 0].abs()) < 2.0, "1.7 cm is under 2 sigmas (the ACT recipe's 1e-2 floor)"
+    varied = normalizer(torch.tensor([[0.0, 0.1, 1.0]])) - centre
+    assert float(varied[0, 1]) > 0.2 and float(varied[0, 2]) > 0.2, "dims that vary keep their own scale"
+    restored = normalizer.inverse(normalizer(values[:5]))
+    assert torch.allclose(restored, values[:5], atol=1e-5)
