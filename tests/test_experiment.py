@@ -85,6 +85,19 @@ def test_a_run_folder_refuses_other_options_and_the_command_line_repeats_the_run
         ExperimentConfig(out=tmp_path, task="tablecloth", pause=["lift:B:1.0"])
 
 
+def test_a_session_that_is_killed_keeps_its_wall_time(tmp_path: Path) -> None:
+    """Each finished step saves the wall time so far; a later session adds its own to it."""
+    import time
+
+    first = Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
+    first._step("a step", lambda: time.sleep(0.3))
+    del first  # killed here: run() never reached its end
+    second = Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
+    assert second.state["wall_s"] >= 0.3
+    second._step("another step", lambda: time.sleep(0.2))
+    assert json.loads((tmp_path / "experiment.json").read_text())["wall_s"] >= 0.5
+
+
 def _episodes_by_stage(dataset: Path) -> dict[str, list]:
     infos, problems = list_episodes(dataset)
     assert not problems

@@ -87,6 +87,10 @@ class Experiment:
         self.variation = config.variation
         self.root.mkdir(parents=True, exist_ok=True)
         self.state = self._load_state()
+        # Wall time: what earlier sessions counted, plus this one's so far at every save, so a
+        # session that is killed keeps the time it ran up to its last finished step.
+        self._wall_before_s = float(self.state.get("wall_s", 0.0))
+        self._session_started = time.monotonic()
 
     # ------------------------------------------------------------------ state (resume)
     def _load_state(self) -> dict[str, Any]:
@@ -112,6 +116,7 @@ class Experiment:
         return state
 
     def _save(self) -> None:
+        self.state["wall_s"] = round(self._wall_before_s + time.monotonic() - self._session_started, 1)
         path = self.root / STATE_FILE
         partial = path.with_suffix(".partial")
         partial.write_text(json.dumps(self.state, indent=2) + "\n")
@@ -129,7 +134,6 @@ class Experiment:
 
     # ------------------------------------------------------------------ the whole run
     def run(self) -> dict[str, object]:
-        started = time.monotonic()
         s = self.settings
         self._step("stage1-A", lambda: self._collect_stage1("A", s.stage1_episodes))
         self._step("stage1-B", lambda: self._collect_stage1("B", s.stage1_episodes))
@@ -143,7 +147,6 @@ class Experiment:
             self._step(f"train {model}", lambda m=model: self._train(m, s.train_steps))
         for pipeline in self.evaluated():
             self._step(f"eval {pipeline.key}", lambda p=pipeline: self._evaluate(p))
-        self.state["wall_s"] = round(self.state.get("wall_s", 0.0) + time.monotonic() - started, 1)
         self._save()
         return self.report()
 
