@@ -49,9 +49,11 @@ def rollout(
     pause_phase: str | None = "carry",
     pause_s: float = PAUSE_S,
     speed_b: float = 1.0,
+    pause_known: bool = True,
 ) -> Rollout:
     """A ignores its partner (it goes on whatever B does); B is paused for `pause_s` shortly
-    after A's phase `pause_phase` begins (None: never). B's script runs at `speed_b`."""
+    after A's phase `pause_phase` begins (None: never). B's script runs at `speed_b`. With
+    `pause_known` False the corrector is not told: to it, B has stalled by itself."""
     build = build_scene(task)
     world = SimWorld(build.xml, build.spec)
     world.reset(0)
@@ -78,7 +80,8 @@ def rollout(
             action["B"][list(BASE)] = 0.0
         mask = np.zeros(ACTION_DIM, dtype=bool)
         if correct:
-            correction = corrector.decide(observed(world, "A", tick), observed(world, "B", tick), env, paused)
+            told = paused and pause_known
+            correction = corrector.decide(observed(world, "A", tick), observed(world, "B", tick), env, told)
             if correction is not None:
                 dims = list(correction.dims)
                 action["A"][dims] = corrector.target()[dims]
@@ -157,6 +160,18 @@ def test_lowering_the_cloth_while_the_partner_holds_it_up_is_held_on_the_arms() 
     assert result.reached == [c.name for c in checkpoints("tablecloth")]
     assert result.masks.mean() < 0.3, f"mask density {result.masks.mean():.3f}"
     assert result.corrector.active is None, "handed back by the end"
+
+
+def test_a_partner_that_will_not_lower_is_given_up_on_once_not_again_and_again() -> None:
+    """B stalls holding the cloth up for 6 s (the corrector is not told of a pause): it holds A's
+    side up with B's for a second, hands back, and stays out until B moves again, instead of
+    recording the same stall as one intervention after another."""
+    result = rollout("tablecloth", correct=True, pause_phase="settle", pause_s=6.0, pause_known=False)
+    stalled = np.flatnonzero(result.paused)
+    during = [(c.reason, tick) for c, tick in result.corrector.corrections if stalled[0] <= tick <= stalled[-1]]
+    assert [reason for reason, _ in during] == ["lower_alone"], during
+    corrected = result.masks[stalled].any(axis=1)
+    assert 0.1 < corrected.mean() < 0.5, f"{corrected.mean():.2f} of the stall corrected: about 1 s of 6"
 
 
 def corrected_session(

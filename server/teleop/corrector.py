@@ -14,8 +14,9 @@ intervenes on one robot only near a coordination failure, on only the dims that 
   late and its side still up): hold the grippers closed and the arms where they were, lowering
   them as the partner lowers, until the object is down and the partner has stopped lowering,
   the partner has let go, or the partner stands still, unpaused, for GIVE_UP_S (it will not
-  lower: hand back). Once it is down it lets go itself, arms still, then hands back. An
-  arms-only correction under way takes the grippers on too.
+  lower: hand back, and step in on it again only once the partner has moved). Once it is
+  down it lets go itself, arms still, then hands back. An arms-only correction under way
+  takes the grippers on too.
 - The watched robot lowers its side while the object is lifted and the partner, still holding,
   is stalled or paused (a phase mismatch at place; on the tablecloth, one side lowering while the
   other holds the cloth up): hold its arms up with the partner's and lower them as it lowers,
@@ -78,6 +79,9 @@ class Corrector:
         self._frozen: np.ndarray | None = None  # the watched robot's pose when the correction began
         self._calm_s = 0.0
         self._letting_go = False  # a placing correction opens the grippers before it hands back
+        # A placing correction handed back because the partner would not lower: not again until the
+        # partner moves (stepping in again would only record the same stall as more interventions).
+        self._partner_wont_lower = False
         self._tick = 0
         self._partner_still_s = 0.0
         self._partner_resumed = False
@@ -101,6 +105,7 @@ class Corrector:
         self._partner_still_s = (
             self._partner_still_s + TICK_S if partner_base < MOVING / 3 and partner_arms < STILL_JOINTS else 0.0
         )
+        self._partner_wont_lower &= self._partner_still_s > 0.0
 
     def _failure(self, own: m.RobotState, partner: m.RobotState, env: m.EnvState, paused: bool) -> Correction | None:
         partner_still = self._partner_still_s >= STALL_S
@@ -116,7 +121,8 @@ class Corrector:
             return Correction(ARMS, "tilt")
         if self._releasing(own, env):
             return RELEASE_EARLY
-        if lifted and both_hold and (paused or partner_still) and self._own_lowering_s >= LOWERING_S:
+        placing_stalled = (paused or partner_still) and not self._partner_wont_lower
+        if lifted and both_hold and placing_stalled and self._own_lowering_s >= LOWERING_S:
             return Correction(ARMS, "lower_alone")
         lifting = max(-own.velocity[i] for i in SHOULDERS) > LIFTING
         self._lifted_together |= lifting and both_hold
@@ -147,7 +153,8 @@ class Corrector:
         """The watched robot opens its grippers on an object still up that the partner holds."""
         opening = min(own.velocity[i] for i in GRIPPERS) < -OPENING
         holders = self._holders(env)
-        return opening and {self.robot, self.partner} <= holders and not self._down(object_height(env))
+        up = not self._down(object_height(env))
+        return opening and {self.robot, self.partner} <= holders and up and not self._partner_wont_lower
 
     def _down(self, height: float) -> bool:
         assert self._rest_z is not None
@@ -187,6 +194,9 @@ class Corrector:
             self._letting_go |= self.active.reason in PLACING and self._down(object_height(env))
             let_go = not self._letting_go or self.robot not in self._holders(env)
             if self._calm_s >= HAND_BACK_S and let_go:
+                self._partner_wont_lower = (
+                    self.active.reason in PLACING and not self._letting_go and self.partner in self._holders(env)
+                )
                 self.active = None
                 self._frozen = None
         else:
