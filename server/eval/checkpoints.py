@@ -24,6 +24,8 @@ TRANSPORTED_M = 0.18  # horizontal travel of a completed transport
 CLOTH_LIFTED_M = 0.05
 CLOTH_SPREAD = 0.9  # the cloth's extent, as a fraction of its extent at rest (both axes)
 CLOTH_DOWN_M = 0.02
+# Each task's object back on the table: below this rise, letting go of it is no premature release.
+DOWN_M = {"painting": SET_DOWN_M, "tablecloth": CLOTH_DOWN_M}
 # Largest gap between the two robots' grasps (or releases) of a synchronized checkpoint.
 SYNC_TOLERANCE_S = {"painting": 1.0, "tablecloth": 1.0}
 # What each task's shared object's grasp targets start with in EnvState.grasps ("board/left").

@@ -28,9 +28,9 @@ from .checkpoints import (
     CARRYING_M,
     CLOTH_DOWN_M,
     CLOTH_LIFTED_M,
+    DOWN_M,
     LIFTED_M,
     OBJECT_PREFIX,
-    SET_DOWN_M,
     CheckpointTracker,
     Scene,
     checkpoints,
@@ -73,7 +73,7 @@ class ExecutionFailureTracker:
             return
         scene = Scene(env, self.rest)
         rise, lifted_m, lowered_m = self._heights(scene)
-        down_m = SET_DOWN_M if self.task == "painting" else CLOTH_DOWN_M
+        down_m = DOWN_M[self.task]
         transported = any(r.name == self.transported for r in self.tracker.reached)
         holding = scene.robots_holding(self.prefix) & set(ROBOT_IDS)
         result = self.result

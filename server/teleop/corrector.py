@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from server.eval.checkpoints import CLOTH_DOWN_M, OBJECT_PREFIX, SET_DOWN_M, board_tilt, holding_sides
+from server.eval.checkpoints import DOWN_M, OBJECT_PREFIX, board_tilt, holding_sides
 from server.protocol import messages as m
 from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
 
@@ -54,9 +54,6 @@ GIVE_UP_S = 1.0  # unpaused and still this long: the partner will not move on, h
 CARRYING_S = 0.1  # the watched robot's base moving this long: it is carrying on (not a jolt)
 LIFTING = 0.05  # rad/s of shoulder lift
 LIFTED_M = 0.02  # the board this far above where it rested: off the table
-# The object back on the table: the phase checkpoints' own threshold (a release below it is no
-# premature release in server.eval.execution_failures either).
-DOWN_M = {"painting": SET_DOWN_M, "tablecloth": CLOTH_DOWN_M}
 OPENING = 0.5  # /s of gripper closure falling: opening (it lets go below 0.4, ~0.25 s later)
 LOWERING_S = 0.1  # the watched robot's shoulders lowering this long: it is lowering (not a jolt)
 
