@@ -17,6 +17,7 @@ from server.eval.execution_failures import execution_failures
 from server.eval.proposals import method_of
 from server.eval.variation import draw_variation
 from server.experiment.config import ExperimentConfig, Variation
+from server.experiment.redo import RedoError, built_on
 from server.experiment.report import ABLATED, ABLATIONS, PIPELINES, SCRIPTED, SOLO, ordering, wilson
 from server.experiment.run import Experiment, command_line
 from tests.support import recorded_events
@@ -96,6 +97,20 @@ def test_a_session_that_is_killed_keeps_its_wall_time(tmp_path: Path) -> None:
     assert second.state["wall_s"] >= 0.3
     second._step("another step", lambda: time.sleep(0.2))
     assert json.loads((tmp_path / "experiment.json").read_text())["wall_s"] >= 0.5
+
+
+def test_a_redo_takes_every_step_built_on_the_asked_one(tmp_path: Path) -> None:
+    """The run's own dependencies: a Stage-1 redo reaches every model of that robot, the ablations
+    (trained on the same demonstrations) and each eval that deploys one; an unknown step is named."""
+    needs = {name: step_needs for name, step_needs, _ in Experiment(ExperimentConfig(out=tmp_path)).plan(True)}
+    assert built_on(["stage3"], needs) == ["stage3", "train pi_A3", "eval sai"]
+    assert built_on(["train pi_B2"], needs) == ["train pi_B2", "stage3", "train pi_A3", "eval partner", "eval sai"]
+    stale = built_on(["stage1-A"], needs)
+    assert "eval scripted" not in stale and not any(step.endswith("pi_B1") or "solo-B" in step for step in stale)
+    assert {"train pi_A1_flat_head", "eval ablation-no-history", "stage2", "eval independent"} <= set(stale)
+    with pytest.raises(RedoError, match=r"no step .train pi_A2.*.stage3."):
+        built_on(["train pi_A2"], needs)
+    assert "--redo" not in command_line(ExperimentConfig(out=tmp_path, redo=["stage3"]))
 
 
 def _episodes_by_stage(dataset: Path) -> dict[str, list]:
@@ -201,12 +216,32 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
     assert all(len(v) == 1 for v in variations.values()), "every pipeline met the same variation per seed"
 
     # Run again: every step is reused, nothing is collected, trained or evaluated twice.
+    steps_before = json.loads((out / "experiment.json").read_text())["steps"]
     files = sorted(p.name for p in (out / "dataset").rglob("*.mcap"))
     again = subprocess.run(argv, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr[-4000:]
     assert again.stderr.count("done before, reused") == 18
     assert sorted(p.name for p in (out / "dataset").rglob("*.mcap")) == files
     assert json.loads((out / "report.json").read_text()) == record
+
+    # Redo Stage 3: it and what was built on it are forgotten and their files moved aside, nothing
+    # else; the report says so, with the code each step ran.
+    redo = Experiment(ExperimentConfig(out=out, preset="tiny", ablations=True, redo=["stage3"]))
+    redo._redo({name: needs for name, needs, _ in redo.plan(True)})
+    stale = {"stage3", "train pi_A3", "eval sai"}
+    left = json.loads((out / "experiment.json").read_text())["steps"]
+    assert set(left) == set(steps_before) - stale and all(left[step] == steps_before[step] for step in left)
+    kept = _episodes_by_stage(out / "dataset")
+    assert "stage3" not in kept and not any(method_of(i) == "pi_A3.pt + pi_B2.pt" for i in kept["eval"])
+    assert not (out / "checkpoints" / "pi_A3.pt").exists()
+    (superseded,) = (out / "superseded").iterdir()
+    moved = [info.stage for info in list_episodes(superseded)[0]]
+    assert sorted(moved) == ["eval", "eval", "stage3"], moved
+    assert (superseded / "checkpoints" / "pi_A3.pt").is_file()
+    assert set(json.loads((superseded / "steps.json").read_text())) == stale
+    header = redo.report() and (out / "report.md").read_text().split("## ")[0]
+    assert "- Redone: stage3, train pi_A3, eval sai (asked: stage3)" in header, header
+    assert "- Code: " in header and "not recorded" not in header
 
 
 def test_a_killed_experiment_leaves_no_child_running(tmp_path: Path) -> None:

@@ -91,6 +91,11 @@ class ExperimentConfig:
     """Also the paper's policy ablations (its Table 2): pi_A(1) trained again without the history
     token and with a flat head, each evaluated with the compliant partner on the eval seeds, with
     premature release and premature lowering judged from the simulator's state."""
+    redo: list[str] = field(default_factory=list)
+    """Steps to do again, as the progress and experiment.json name them ("stage3", "train pi_A3",
+    "eval sai"), after a fix to the code they ran: each is forgotten with every step built on it
+    (redo stage3 also redoes train pi_A3 and eval sai), their episodes and checkpoints move to
+    OUT/superseded/TIME/, and the run goes on as usual. It acts once: resume without it."""
     lockstep: bool = False
     """Run every step in lockstep (docs/protocol.md section 10): the simulator advances tick by
     tick once the console, policy nodes and scripted operators have all answered, on simulated

@@ -24,9 +24,14 @@ class Pipeline:
     policy_b: str
 
     @property
+    def parts(self) -> tuple[str, ...]:
+        """What it deploys: one part for a solo pipeline, two for a pair."""
+        return tuple(part for part in (self.policy_a, self.policy_b) if part)
+
+    @property
     def method(self) -> str:
-        """As `sai-console metrics` names it (a solo pipeline deploys one policy)."""
-        return " + ".join(part for part in (self.policy_a, self.policy_b) if part)
+        """As `sai-console metrics` names it."""
+        return " + ".join(self.parts)
 
     @property
     def partner_for(self) -> str:

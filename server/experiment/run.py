@@ -45,9 +45,11 @@ from server.protocol.bus import Bus, BusError
 from server.protocol.bus_config import BusConfig
 from server.teleop.scripted_operator import OperatorError
 
+from .code_version import code_version
 from .collect import CollectedEpisode, Collector
 from .config import ExperimentConfig, Preset
 from .processes import ConsoleArgs, ProcessError, ProcessRig, SimArgs, policy_argv
+from .redo import built_on, supersede
 from .report import (
     ABLATED,
     ABLATIONS,
@@ -74,6 +76,8 @@ MODELS = {
     "pi_B2": ("B", ("stage2",), ("success", "failure"), None),
     "pi_A3": ("A", ("stage1", "stage3"), ("success", "failure"), "pi_A1"),
 }
+# The policies each later collection stage deploys, per robot.
+DEPLOYED = {"stage2": {"A": "pi_A1"}, "stage3": {"A": "pi_A1", "B": "pi_B2"}}
 
 
 class Experiment:
@@ -127,36 +131,94 @@ class Experiment:
             self.out.print(f"[dim]{name}: done before, reused[/dim]")
             return
         self.out.rule(name)
-        started = time.monotonic()
+        started, code = time.monotonic(), code_version()  # as the step's processes start
         result = run() or {}
-        self.state["steps"][name] = {"done": True, "seconds": round(time.monotonic() - started, 1), **result}
+        seconds = round(time.monotonic() - started, 1)
+        self.state["steps"][name] = {"done": True, "seconds": seconds, "code": code, **result}
         self._save()
 
     # ------------------------------------------------------------------ the whole run
-    def run(self) -> dict[str, object]:
+    def plan(
+        self, ablations: bool | None = None
+    ) -> list[tuple[str, tuple[str, ...], Callable[[], dict[str, Any] | None]]]:
+        """Every step of this run in its order (with the ablations' steps if `ablations`, by
+        default as configured): its name, the steps whose results it uses, and what it does."""
+        ablations = self.config.ablations if ablations is None else ablations
         s = self.settings
-        self._step("stage1-A", lambda: self._collect_stage1("A", s.stage1_episodes))
-        self._step("stage1-B", lambda: self._collect_stage1("B", s.stage1_episodes))
-        self._step("train pi_A1", lambda: self._train("pi_A1", s.train_steps))
-        self._step("train pi_B1", lambda: self._train("pi_B1", s.train_steps))
-        self._step("stage2", lambda: self._collect_policy_stage("stage2", s.stage2_episodes))
-        self._step("train pi_B2", lambda: self._train("pi_B2", s.train_steps))
-        self._step("stage3", lambda: self._collect_policy_stage("stage3", s.stage3_episodes))
-        self._step("train pi_A3", lambda: self._train("pi_A3", s.finetune_steps))
-        for model in ABLATIONS if self.config.ablations else ():
-            self._step(f"train {model}", lambda m=model: self._train(m, s.train_steps))
-        for pipeline in self.evaluated():
-            self._step(f"eval {pipeline.key}", lambda p=pipeline: self._evaluate(p))
+        steps: list[tuple[str, tuple[str, ...], Callable[[], dict[str, Any] | None]]] = []
+        for robot in ("A", "B"):
+            steps.append((f"stage1-{robot}", (), lambda r=robot: self._collect_stage1(r, s.stage1_episodes)))
+
+        def train(model: str, total: int) -> None:
+            robot, stages, _, init = MODELS["pi_A1" if model in ABLATIONS else model]
+            needs = tuple(f"stage1-{robot}" if stage == "stage1" else stage for stage in stages)
+            needs += (f"train {init}",) if init else ()
+            steps.append((f"train {model}", needs, lambda: self._train(model, total)))
+
+        def collect(stage: str, total: int) -> None:
+            needs = tuple(f"train {model}" for model in DEPLOYED[stage].values())
+            steps.append((stage, needs, lambda: self._collect_policy_stage(stage, total)))
+
+        train("pi_A1", s.train_steps)
+        train("pi_B1", s.train_steps)
+        collect("stage2", s.stage2_episodes)
+        train("pi_B2", s.train_steps)
+        collect("stage3", s.stage3_episodes)
+        train("pi_A3", s.finetune_steps)
+        for model in ABLATIONS if ablations else ():
+            train(model, s.train_steps)
+        for pipeline in self.evaluated(ablations):
+            needs = tuple(f"train {part.removesuffix('.pt')}" for part in pipeline.parts if part.endswith(".pt"))
+            steps.append((f"eval {pipeline.key}", needs, lambda p=pipeline: self._evaluate(p)))
+        return steps
+
+    def run(self) -> dict[str, object]:
+        if self.config.redo:  # over every step this folder may hold, ablations included
+            self._redo({name: needs for name, needs, _ in self.plan(ablations=True)})
+        plan = self.plan()
+        for name, _, action in plan:
+            self._step(name, action)
         self._save()
         return self.report()
 
-    def evaluated(self) -> list[Pipeline]:
-        """The three pipelines, the scripted pair (unless turned off) and each Stage-1 policy alone."""
+    def _redo(self, needs: dict[str, tuple[str, ...]]) -> None:
+        """Forget the asked steps and those built on them; their files move aside (redo.py)."""
+        stale = built_on(list(self.config.redo), needs)
+        evals = {pipeline.method: f"eval {pipeline.key}" for pipeline in self.evaluated(ablations=True)}
+
+        def belongs_to(info: EpisodeInfo) -> str | None:
+            if info.stage == "stage1":
+                return f"stage1-{info.teleoperated}"
+            return evals.get(method_of(info)) if info.stage == "eval" else info.stage
+
+        def checkpoint_of(step: str) -> Path | None:
+            return self.checkpoints / f"{step.removeprefix('train ')}.pt" if step.startswith("train ") else None
+
+        moved = supersede(self.root, stale, self.state, self._episodes(), belongs_to, checkpoint_of)
+        self.state.setdefault("redone", []).append(
+            {
+                "asked": list(self.config.redo),
+                "steps": moved.steps,
+                "at": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                "code": code_version(),
+                "superseded": str(moved.folder.relative_to(self.root)),
+            }
+        )
+        self._save()
+        self.out.print(
+            f"redo: {', '.join(moved.steps)} forgotten; {moved.episodes} episodes and {moved.checkpoints} "
+            f"checkpoints moved to {moved.folder}"
+        )
+
+    def evaluated(self, ablations: bool | None = None) -> list[Pipeline]:
+        """The three pipelines, the scripted pair (unless turned off), each Stage-1 policy alone and
+        the ablations (if `ablations`, by default as configured)."""
+        ablations = self.config.ablations if ablations is None else ablations
         return [
             *PIPELINES,
             *([SCRIPTED] if self.config.scripted_reference else []),
             *SOLO,
-            *(ABLATED if self.config.ablations else ()),
+            *(ABLATED if ablations else ()),
         ]
 
     # ------------------------------------------------------------------ processes
@@ -236,17 +298,17 @@ class Experiment:
     def _collect_policy_stage(self, stage: str, total: int) -> dict[str, Any]:
         v = self.variation
         with self._stack(stage) as (rig, endpoint, bus):
-            self._start_policy(rig, endpoint, "A", "pi-A1", "pi_A1")
-            if stage == "stage3":
-                self._start_policy(rig, endpoint, "B", "pi-B2", "pi_B2")
-            collector = self._collector(bus, ("A", "B"), ("pi-A1", "pi-B2") if stage == "stage3" else ("pi-A1",))
+            nodes = {robot: model.replace("_", "-") for robot, model in DEPLOYED[stage].items()}
+            for robot, model in DEPLOYED[stage].items():
+                self._start_policy(rig, endpoint, robot, nodes[robot], model)
+            collector = self._collector(bus, ("A", "B"), tuple(nodes.values()))
 
             def collect(seed: int) -> CollectedEpisode:
                 vary_a = draw_variation(seed, "A", v.speed_spread, v.max_delay_ticks, v.noise_std)
                 if stage == "stage2":
-                    return collector.stage2(seed, "pi-A1", vary_a)
+                    return collector.stage2(seed, nodes["A"], vary_a)
                 vary_b = draw_variation(seed, "B", v.speed_spread, v.max_delay_ticks, v.noise_std)
-                return collector.stage3(seed, ("pi-A1", "pi-B2"), (vary_a, vary_b), self.config.stage3_pause_s)
+                return collector.stage3(seed, (nodes["A"], nodes["B"]), (vary_a, vary_b), self.config.stage3_pause_s)
 
             try:
                 return self._collect(stage, total, collect)
@@ -351,6 +413,12 @@ class Experiment:
             f"- Machine: {platform.machine()}, {os.cpu_count()} CPUs, {platform.system()} {platform.release()}, "
             f"Python {platform.python_version()}",
             f"- Wall time: {self.state.get('wall_s', 0.0) / 60:.1f} min over all sessions of this run",
+            "- Code: " + self._code_summary(),
+            *(
+                f"- Redone: {', '.join(r['steps'])} (asked: {', '.join(r['asked'])}) at {r['at']} with code "
+                f"{r['code']}; the earlier results are in {r['superseded']}/"
+                for r in self.state.get("redone", [])
+            ),
             f"- Settings: {json.dumps(asdict(s))}",
             "- Training: " + self._training_summary(),
             "- Pacing: "
@@ -360,6 +428,13 @@ class Experiment:
             f"1 +- {self.variation.speed_spread:g}, start 0..{self.variation.max_delay_ticks} ticks late, "
             f"noise {self.variation.noise_std:g} (drawn per seed: the same for every pipeline)",
         ]
+
+    def _code_summary(self) -> str:
+        """Each commit the steps ran with, and which steps."""
+        by_code: dict[str, list[str]] = {}
+        for name, step in self.state["steps"].items():
+            by_code.setdefault(step.get("code", "not recorded"), []).append(name)
+        return "; ".join(f"{code} ({', '.join(names)})" for code, names in by_code.items()) or "no step yet"
 
     def _training_summary(self) -> str:
         """Per model: steps run of those asked and the step whose weights were kept."""
@@ -496,7 +571,7 @@ def command_line(config: ExperimentConfig) -> str:
     defaults = ExperimentConfig(out=config.out)
     for f in fields(config):
         value, default = getattr(config, f.name), getattr(defaults, f.name)
-        if f.name == "out" or value == default:
+        if f.name in ("out", "redo") or value == default:  # a redo acts once: resuming does not repeat it
             continue
         flag = "--" + f.name.replace("_", "-")
         if isinstance(value, bool):
