@@ -63,7 +63,7 @@ def test_variations_are_drawn_per_seed_and_robot_within_bounds() -> None:
 def test_a_run_folder_refuses_other_options_and_the_command_line_repeats_the_run(tmp_path: Path) -> None:
     Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))._save()
     with pytest.raises(ValueError, match="other preset"):
-        Experiment(ExperimentConfig(out=tmp_path, preset="tiny", rollouts=5))
+        Experiment(ExperimentConfig(out=tmp_path, preset="tiny", stage1_episodes=5))
     with pytest.raises(ValueError, match="other variation"):
         Experiment(ExperimentConfig(out=tmp_path, preset="tiny", variation=Variation(noise_std=0.01)))
     with pytest.raises(ValueError, match="other preset"):
@@ -84,6 +84,21 @@ def test_a_run_folder_refuses_other_options_and_the_command_line_repeats_the_run
     assert again == config
     with pytest.raises(ValueError, match="checkpoints grasp, spread, place"):
         ExperimentConfig(out=tmp_path, task="tablecloth", pause=["lift:B:1.0"])
+
+
+def test_more_rollouts_extend_the_finished_evals_and_fewer_are_refused(tmp_path: Path) -> None:
+    """A finished eval of 2 rollouts is done for 2 and opens again for 5; the other steps stay."""
+    first = Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
+    first._step("train pi_A1", lambda: {"samples": 1})
+    first._step("eval solo-A", lambda: {"rollouts": 2})
+    ran: list[str] = []
+    more = Experiment(ExperimentConfig(out=tmp_path, preset="tiny", rollouts=5))
+    for name in ("train pi_A1", "eval solo-A"):
+        more._step(name, lambda n=name: ran.append(n) or {"rollouts": 5})
+    assert ran == ["eval solo-A"]
+    assert json.loads((tmp_path / "experiment.json").read_text())["preset"]["rollouts"] == 5
+    with pytest.raises(ValueError, match="holds 5 rollouts per pipeline; --rollouts may grow, not shrink"):
+        Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
 
 
 def test_a_session_that_is_killed_keeps_its_wall_time(tmp_path: Path) -> None:

@@ -111,6 +111,11 @@ class Experiment:
         state = json.loads(path.read_text())
         state.setdefault("lockstep", False)  # written before lockstep existed
         state.get("preset", {}).setdefault("patience", 0)  # before early stopping: every step trained
+        # More rollouts extend the evals of a finished run; fewer would not undo the recorded ones.
+        had = state.get("preset", {}).get("rollouts", self.settings.rollouts)
+        if self.settings.rollouts < had:
+            raise ValueError(f"{self.root} holds {had} rollouts per pipeline; --rollouts may grow, not shrink")
+        state.get("preset", {})["rollouts"] = self.settings.rollouts
         mismatched = [key for key, value in record.items() if json.loads(json.dumps(value)) != state.get(key)]
         if mismatched:
             raise ValueError(
@@ -127,7 +132,8 @@ class Experiment:
         os.replace(partial, path)
 
     def _step(self, name: str, run: Callable[[], dict[str, Any] | None]) -> None:
-        if self.state["steps"].get(name, {}).get("done"):
+        step = self.state["steps"].get(name, {})
+        if step.get("done") and step.get("rollouts", self.settings.rollouts) >= self.settings.rollouts:
             self.out.print(f"[dim]{name}: done before, reused[/dim]")
             return
         self.out.rule(name)
