@@ -38,8 +38,8 @@ class TrainConfig:
     intervention_weight: float = 5.0
     seed: int = 0
     val_fraction: float = 0.1
-    """Episodes held out (chosen by seed) for a held-out loss: floor(episodes x fraction) of
-    them, so none below 10 episodes at 0.1; 0 holds out none."""
+    """Episodes held out (chosen by seed) for a held-out loss: floor(episodes x fraction) of each
+    stage's episodes, so none of a stage below 10 episodes at 0.1; 0 holds out none."""
     patience: int = 0
     """Early stop: end once the held-out loss has not improved for this many reports in a row,
     and keep the weights of its best report; 0 trains all `steps`. Needs held-out episodes."""

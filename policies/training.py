@@ -61,6 +61,15 @@ def heldout_episodes(episodes: list[int], fraction: float, seed: int) -> list[in
     return sorted(int(i) for i in np.random.default_rng(seed).choice(episodes, size=count, replace=False))
 
 
+def heldout_by_stage(stage_of: dict[int, str], fraction: float, seed: int) -> list[int]:
+    """The held-out episodes chosen within each stage (`heldout_episodes` of its own episodes), so
+    a stage of few episodes, like Stage 3's interventions beside Stage 1's demonstrations, is
+    never lost to the held-out set: below 1/fraction episodes a stage holds out none."""
+    stages = sorted(set(stage_of.values()))
+    held = [heldout_episodes(sorted(i for i, s in stage_of.items() if s == stage), fraction, seed) for stage in stages]
+    return sorted(index for chosen in held for index in chosen)
+
+
 class ProgressReport:
     """Progress of a training run: a live bar on a terminal, and plain lines (step, running loss,
     held-out loss, time left) wherever output goes to a file or pipe, as a background run's does."""
@@ -138,11 +147,12 @@ def _train(config: TrainConfig, progress: bool, workers: Workers) -> TrainResult
         )
     data = {key: torch.from_numpy(value) for key, value in reader.arrays(images=True).items() if key != "robot"}
     with_samples = sorted({int(i) for i in data["episode"].unique()})
-    heldout = heldout_episodes(with_samples, config.val_fraction, config.seed)
+    stage_of = {info.index: info.stage for info in reader.episodes if info.index in with_samples}
+    heldout = heldout_by_stage(stage_of, config.val_fraction, config.seed)
     if config.patience and not heldout:
         raise ValueError(
             f"patience needs held-out episodes: {len(with_samples)} episodes at val_fraction"
-            f" {config.val_fraction} hold out none"
+            f" {config.val_fraction} hold out none (a tenth of each stage's, rounded down)"
         )
     is_heldout = torch.isin(data["episode"], torch.tensor(heldout, dtype=data["episode"].dtype))
     train_index = torch.nonzero(~is_heldout).squeeze(1)

@@ -3,6 +3,7 @@ mid-carry and robot A's policy moves on regardless, and intervenes on A's base a
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,8 +20,8 @@ from server.protocol.layout import ACTION_DIM, BASE, LEFT_ARM
 from server.sim.backend import env_state_of
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from server.teleop.corrector import ARMS, GRIPPERS, Corrector
-from server.teleop.demonstrator import TICK_S
+from server.teleop.corrector import ARMS, GRIPPERS, SHOULDERS, Corrector
+from server.teleop.demonstrator import TICK_S, Demonstrator, DemoStyle
 
 # Paused 0.6-1.3 s, the uncorrected pair fails and the corrected one succeeds. At 1.5 s both fail:
 # B's scripted clock runs on through its pause, so it carries too little of the way afterwards.
@@ -50,14 +51,21 @@ def rollout(
     pause_s: float = PAUSE_S,
     speed_b: float = 1.0,
     pause_known: bool = True,
+    a_lowers: bool = True,
+    b_follows: bool = False,
 ) -> Rollout:
     """A ignores its partner (it goes on whatever B does); B is paused for `pause_s` shortly
     after A's phase `pause_phase` begins (None: never). B's script runs at `speed_b`. With
-    `pause_known` False the corrector is not told: to it, B has stalled by itself."""
+    `pause_known` False the corrector is not told: to it, B has stalled by itself. With
+    `a_lowers` False A's arms stay up through its lower and release phases (it lets go of the
+    object up); with `b_follows` B is the Stage-2 demonstrator following A's progress (it lowers
+    once the object starts down), as pi_B(2) learned to."""
     build = build_scene(task)
     world = SimWorld(build.xml, build.spec)
     world.reset(0)
     policies = {"A": ScriptedPolicy(task, "A", ignore_partner=True), "B": ScriptedPolicy(task, "B", speed=speed_b)}
+    follower = Demonstrator(task, "B", DemoStyle(), lead="A") if b_follows else None
+    arms_up = np.zeros(ACTION_DIM)
     history = {robot: HistoryBuffer() for robot in "AB"}
     last = {robot: np.zeros(ACTION_DIM) for robot in "AB"}
     corrector, tracker, failures = Corrector(task), CheckpointTracker(task), ExecutionFailureTracker(task)
@@ -72,6 +80,13 @@ def rollout(
             position, velocity = world.robot_state(robot)
             history[robot].push(tick, position, velocity, last[robot], world.arm_torques(robot))
         action = {robot: policies[robot].predict(history[robot].observation())[0] for robot in "AB"}
+        phase_a = policies["A"].phase_at(policies["A"]._clock_s)[0]
+        if phase_a == "settle":
+            arms_up = action["A"].copy()
+        elif phase_a in ("lower", "release") and not a_lowers:
+            action["A"][list(ARMS)] = arms_up[list(ARMS)]
+        if follower is not None:
+            action["B"] = follower.act(world.robot_state("B")[0], env, observed(world, "A", tick))
         if pause is None and policies["A"].phase_at(policies["A"]._clock_s)[0] == pause_phase:
             pause = (tick + 10, tick + 10 + int(pause_s / TICK_S))
         paused = pause is not None and pause[0] <= tick < pause[1]
@@ -142,6 +157,84 @@ def test_a_premature_release_is_held_on_the_arms_and_grippers_until_the_partner_
     # On the painting A waits ~7 s with its side held down for B, which lags its carry by ~5 s.
     assert result.masks.mean() < 0.3, f"mask density {result.masks.mean():.3f}"
     assert result.corrector.active is None, "handed back once it was put down"
+
+
+def test_a_release_with_the_board_up_is_led_down_with_a_partner_that_waits_for_it() -> None:
+    """A lets go with the board still up; B, like pi_B(2), lowers only once the board starts
+    down. Holding A's arms still would leave each robot waiting on the other until the corrector
+    gave up and A dropped the board; the corrector leads A's side down instead, B follows, and A
+    lets go with the board on the table."""
+    uncorrected = rollout("painting", correct=False, pause_phase=None, a_lowers=False, b_follows=True)
+    assert uncorrected.failures.premature_release == {"A"}, "A let go with the board up"
+    result = rollout("painting", correct=True, pause_phase=None, a_lowers=False, b_follows=True)
+    reasons = [c.reason for c, _ in result.corrector.corrections]
+    assert reasons == ["release_early"], reasons
+    assert not result.failures.premature_release, "the board was down before A let go"
+    assert result.reached == [c.name for c in checkpoints("painting")]
+    began = result.corrector.corrections[0][1]
+    assert result.shoulder_a[began:].max() - result.shoulder_a[began] > 0.25, "A's side was led down"
+    assert result.corrector.active is None, "handed back once it was put down"
+
+
+def test_a_release_escalated_from_a_base_correction_holds_the_arms_where_they_are_then() -> None:
+    """A's base is corrected while B is paused; A then lowers and opens its grippers: the arms
+    are held where they are then, not pulled back up to where they were when the base was taken."""
+    corrector = Corrector("painting")
+    board = ("A_left", "A_right", "B_left", "B_right")
+    grasps = [m.Grasp(gripper=f"{side[0]}/{side[2:]}", target=f"board/{side}") for side in board]
+
+    def env(z: float) -> m.EnvState:
+        header = m.Header(stamp_ns=0, seq=0, robot="env")
+        return m.EnvState(
+            header=header,
+            task="painting",
+            object_pose=[0, 0, z, 1, 0, 0, 0],
+            cloth_vertices=[],
+            cloth_shape=[],
+            grasps=grasps,
+        )
+
+    def state(robot: str, position: np.ndarray, velocity: np.ndarray) -> m.RobotState:
+        header = m.Header(stamp_ns=0, seq=0, robot=robot)
+        return m.RobotState(header=header, position=position.tolist(), velocity=velocity.tolist(), holding=True)
+
+    lifted = np.zeros(ACTION_DIM)
+    lifted[list(SHOULDERS)] = -0.5
+    still, carrying = np.zeros(ACTION_DIM), np.zeros(ACTION_DIM)
+    carrying[1] = 0.1
+    corrector.decide(state("A", lifted, still), state("B", lifted, still), env(0.62), paused=True)  # at rest
+    found = None
+    for _ in range(10):
+        found = corrector.decide(state("A", lifted, carrying), state("B", lifted, still), env(0.72), paused=True)
+    assert found is not None and found.reason == "partner_stalled"
+    lowered = lifted.copy()
+    lowered[list(SHOULDERS)] = -0.3
+    opening = still.copy()
+    opening[list(GRIPPERS)] = -1.0
+    found = corrector.decide(state("A", lowered, opening), state("B", lifted, still), env(0.70), paused=True)
+    assert found is not None and found.reason == "release_early"
+    target = corrector.target()
+    assert np.allclose(target[list(SHOULDERS)], -0.3), target[list(SHOULDERS)]
+    assert np.allclose(target[list(GRIPPERS)], 1.0)
+
+
+def test_a_base_correction_takes_the_arms_on_when_a_lowers_alone_during_the_pause() -> None:
+    """Tablecloth: B is paused as A backs away (its base is corrected), and A goes on to lower its
+    side while B still holds the cloth up: the correction grows to hold A's arms up with B's for
+    the rest of the pause, then takes the grippers on when A lets go, without handing back."""
+    result = rollout("tablecloth", correct=True, pause_phase="carry", pause_s=2.0)
+    corrections = result.corrector.corrections
+    assert [c.reason for c, _ in corrections] == ["partner_stalled", "lower_alone", "release_early"], corrections
+    dims = [set(c.dims) for c, _ in corrections]
+    assert dims[0] == set(BASE) and dims[1] == {*BASE, *ARMS} and dims[2] == set(range(ACTION_DIM)), dims
+    held = result.paused.copy()
+    held[: corrections[1][1]] = False
+    assert held.any() and np.ptp(result.shoulder_a[held]) < 0.05, "A's side held up for the rest of the pause"
+    corrected = np.flatnonzero(result.masks.any(axis=1))
+    assert np.all(np.diff(corrected) == 1), "one intervention: no hand-back between"
+    assert not result.failures.premature_release
+    assert result.reached == [c.name for c in checkpoints("tablecloth")]
+    assert result.corrector.active is None, "handed back by the end"
 
 
 def test_lowering_the_cloth_while_the_partner_holds_it_up_is_held_on_the_arms() -> None:
@@ -261,7 +354,9 @@ def test_a_stage3_session_through_the_console_records_exactly_the_corrected_dims
 def test_a_correction_that_takes_the_grippers_on_grows_the_recorded_mask(tmp_path) -> None:
     """Tablecloth: B paused holding the cloth up; A lowers (its arms are held up with B's) and
     then opens its grippers: the same intervention takes them on (set_correction), and the
-    recording shows the arms' mask growing to the grippers without a hand-back between."""
+    recording shows the mask growing to the grippers without a hand-back between. (On a loaded
+    machine A may still be backing away when the pause begins: the intervention then starts on
+    the base and grows to the arms first.)"""
     from datastore.episode_arrays import load_episode
     from tests.support import recorded_events
 
@@ -270,15 +365,19 @@ def test_a_correction_that_takes_the_grippers_on_grows_the_recorded_mask(tmp_pat
     reasons = [c.reason for c, _ in corrector.corrections]
     assert "lower_alone" in reasons and reasons[reasons.index("lower_alone") + 1] == "release_early", reasons
     events = [e for e in recorded_events(path) if e["kind"].startswith(("intervention", "correction"))]
-    grown = ",".join(map(str, range(3, 17)))
     kinds = [(e["kind"], e["detail"].get("dims")) for e in events]
-    arms = ",".join(map(str, ARMS))
-    assert ("intervention_started", arms) in kinds, kinds
-    at = kinds.index(("intervention_started", arms))
-    assert kinds[at + 1] == ("correction_selected", grown), kinds
+    started = next(i for i, (kind, _) in enumerate(kinds) if kind == "intervention_started")
+    ended = next(i for i, (kind, _) in enumerate(kinds) if kind == "intervention_ended")
+    chosen = [set(map(int, kinds[started][1].split(",")))]
+    chosen += [
+        set(map(int, dims.split(","))) for kind, dims in kinds[started + 1 : ended] if kind == "correction_selected"
+    ]
+    assert all(a < b for a, b in itertools.pairwise(chosen)), f"each choice takes more dims on: {kinds}"
+    assert set(ARMS) <= chosen[-2] and {*ARMS, *GRIPPERS} <= chosen[-1] and not set(GRIPPERS) & chosen[-2], kinds
     masks = load_episode(path, ("A", "B")).robots["A"].mask
-    rows = [tuple(np.flatnonzero(row)) for row in masks if row.any()]
-    arms_rows = [i for i, row in enumerate(rows) if row == ARMS]
-    grown_rows = [i for i, row in enumerate(rows) if row == tuple(range(3, 17))]
+    rows = [set(np.flatnonzero(row)) for row in masks if row.any()]
+    assert all(a <= b for a, b in itertools.pairwise(rows)), "the recorded mask only grows"
+    arms_rows = [i for i, row in enumerate(rows) if set(ARMS) <= row and not set(GRIPPERS) & row]
+    grown_rows = [i for i, row in enumerate(rows) if {*ARMS, *GRIPPERS} <= row]
     assert arms_rows and grown_rows and min(grown_rows) > min(arms_rows), "the arms first, then the grippers too"
     assert not load_episode(path, ("A", "B")).robots["B"].mask.any()

@@ -20,7 +20,7 @@ from policies.diffusion import DiffusionConfig, DiffusionPolicyModel, squared_co
 from policies.distributed import weights_digest
 from policies.encoders import MinMaxNormalizer, Normalizer, masked_mean
 from policies.history import HistoryBuffer
-from policies.training import TrainConfig, heldout_loss, load_model, train
+from policies.training import TrainConfig, heldout_by_stage, heldout_episodes, heldout_loss, load_model, train
 from server.protocol.layout import BASE
 from tests.support import read_log, spawn_cli
 from tests.test_reader import record_demo
@@ -148,6 +148,16 @@ def test_a_small_act_model_overfits_a_tiny_recorded_dataset(tiny_dataset: Path, 
     policy = CheckpointPolicy(result.path)
     assert len(policy.sha256) == 64
     np.testing.assert_allclose(policy.predict(live.observation()), predicted, atol=1e-5)
+
+
+def test_the_heldout_episodes_are_chosen_within_each_stage() -> None:
+    """Ten demonstrations and three interventions: one demonstration is held out and every
+    intervention is trained on; a single stage is split as before, by the same seed."""
+    stage_of = {**{i: "stage1" for i in range(1, 11)}, **{i: "stage3" for i in range(31, 34)}}
+    held = heldout_by_stage(stage_of, 0.1, seed=0)
+    assert len(held) == 1 and stage_of[held[0]] == "stage1"
+    assert heldout_by_stage({i: "stage1" for i in range(1, 11)}, 0.1, 0) == heldout_episodes([*range(1, 11)], 0.1, 0)
+    assert len(heldout_by_stage({**stage_of, **{i: "stage3" for i in range(31, 51)}}, 0.1, 0)) == 3
 
 
 def test_sai_console_train_writes_a_checkpoint_and_refuses_an_empty_selection(

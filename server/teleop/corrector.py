@@ -12,17 +12,23 @@ intervenes on one robot only near a coordination failure, on only the dims that 
 - The watched robot opens its grippers while the object is still off the table and the partner
   holds its side (premature release, the paper's failure at place; typically the partner is
   late and its side still up): hold the grippers closed and the arms where they were, lowering
-  them as the partner lowers, until the object is down and the partner has stopped lowering,
-  the partner has let go, or the partner stands still, unpaused, for GIVE_UP_S (it will not
-  lower: hand back, and step in on it again only once the partner has moved). Once it is
-  down it lets go itself, arms still, then hands back. An arms-only correction under way
-  takes the grippers on too.
+  them as the partner lowers; while the partner is not paused and its base stands, also lead the lowering at the
+  demonstrators' rate down to the placing pose (a learned partner lowers with the load it
+  feels, and waits while it does not: held still, the pair would wait on each other). Until
+  the object is down and the partner has stopped lowering, the partner has let go, or the
+  partner stands still, unpaused, for GIVE_UP_S after the lead is done (it will not lower:
+  hand back, and step in on it again only once the partner has moved). Once it is down it lets
+  go itself, arms still, then hands back.
 - The watched robot lowers its side while the object is lifted and the partner, still holding,
   is stalled or paused (a phase mismatch at place; on the tablecloth, one side lowering while the
   other holds the cloth up): hold its arms up with the partner's and lower them as it lowers,
   until the same.
 - Before the pair has first lifted together, the watched robot lifts while the partner does
   not hold its side yet: hold its arms down until it does (or the robot lets go).
+
+A correction under way grows when a failure of dims it does not hold yet begins: a release takes
+the grippers on (and the arms), a lowering alone during a base correction takes the arms on.
+Dims it held keep their targets; the dims it takes on are held from where they are then.
 
 It hands back once the pair is in phase again and has stayed so for HAND_BACK_S. Like a person
 watching, it reads the robots' published states and the simulator's privileged EnvState; the
@@ -36,9 +42,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from policies.scripted import LIFT_RAD, PHASES
 from server.eval.checkpoints import DOWN_M, OBJECT_PREFIX, board_tilt, holding_sides
 from server.protocol import messages as m
 from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
+from server.sim.scenes import GRASP_ARM
 
 from .demonstrator import TICK_S, object_height, partner_base_command
 
@@ -56,6 +64,7 @@ LIFTING = 0.05  # rad/s of shoulder lift
 LIFTED_M = 0.02  # the board this far above where it rested: off the table
 OPENING = 0.5  # /s of gripper closure falling: opening (it lets go below 0.4, ~0.25 s later)
 LOWERING_S = 0.1  # the watched robot's shoulders lowering this long: it is lowering (not a jolt)
+PLACED_SHOULDER = GRASP_ARM[1]  # the shoulder lift with the hands at the table: the object put down
 
 
 @dataclass(frozen=True)
@@ -90,6 +99,10 @@ class Corrector:
         self._follow = np.zeros(3)  # base velocity that moves with the partner (watched robot's frame)
         self._partner_shoulders = np.zeros(2)  # the partner's shoulder lifts now
         self._partner_shoulders_then = np.zeros(2)  # ... when the correction began
+        lower_s = next(phase.seconds for phase in PHASES[task] if phase.name == "lower")
+        self._lead_step = LIFT_RAD / lower_s * TICK_S  # rad per tick: the demonstrators' lowering
+        self._lead = 0.0  # rad the correction has lowered the shoulders by, leading the partner
+        self._lead_idle_s = 0.0  # time since the lead reached the placing pose (or could not go on)
 
     def _observe(self, own: m.RobotState, partner: m.RobotState) -> None:
         """Advance the motion timers, every tick whether or not a correction is active."""
@@ -118,8 +131,7 @@ class Corrector:
             return Correction(ARMS, "tilt")
         if self._releasing(own, env):
             return RELEASE_EARLY
-        placing_stalled = (paused or partner_still) and not self._partner_wont_lower
-        if lifted and both_hold and placing_stalled and self._own_lowering_s >= LOWERING_S:
+        if self._lowering_alone(env, paused):
             return Correction(ARMS, "lower_alone")
         lifting = max(-own.velocity[i] for i in SHOULDERS) > LIFTING
         self._lifted_together |= lifting and both_hold
@@ -142,9 +154,32 @@ class Corrector:
             # Down with the partner's lowering over (a board still levered up on its side springs
             # back when let go), or the partner let go, or it will not lower.
             settled = self._partner_still_s >= STALL_S
-            stuck = self._partner_still_s >= GIVE_UP_S and not paused
+            led = correction.reason != "release_early" or self._lead_idle_s >= GIVE_UP_S  # a lead waits for B
+            stuck = self._partner_still_s >= GIVE_UP_S and not paused and led
             return (self._down(object_height(env)) and settled) or self.partner not in holders or stuck
         return self.partner in holders or self.robot not in holders
+
+    def _lowering_alone(self, env: m.EnvState, paused: bool) -> bool:
+        """The watched robot lowers the lifted object while the partner, holding it, is stalled
+        or paused."""
+        assert self._rest_z is not None
+        lifted = object_height(env) - self._rest_z > LIFTED_M
+        both_hold = {self.robot, self.partner} <= self._holders(env)
+        placing_stalled = (paused or self._partner_still_s >= STALL_S) and not self._partner_wont_lower
+        return lifted and both_hold and placing_stalled and self._own_lowering_s >= LOWERING_S
+
+    def _escalation(self, env: m.EnvState, own: m.RobotState, paused: bool) -> Correction | None:
+        """A failure of dims the correction under way does not hold yet: it grows to take them on
+        (a person adds them to the same intervention rather than handing back first)."""
+        assert self.active is not None
+        found = None
+        if self.active.reason != "release_early" and self._releasing(own, env):
+            found = RELEASE_EARLY
+        elif not set(ARMS) <= set(self.active.dims) and self._lowering_alone(env, paused):
+            found = Correction(ARMS, "lower_alone")
+        if found is None:
+            return None
+        return Correction(tuple(sorted({*self.active.dims, *found.dims})), found.reason)
 
     def _releasing(self, own: m.RobotState, env: m.EnvState) -> bool:
         """The watched robot opens its grippers on an object still up that the partner holds."""
@@ -169,21 +204,13 @@ class Corrector:
         self._observe(own, partner)
         self._follow = partner_base_command(self.task, own.position, partner)
         self._partner_shoulders = np.asarray(partner.position, dtype=float)[list(SHOULDERS)]
-        # A correction of the arms alone cannot stop a release: take the grippers too.
-        escalate = self.active is not None and self.active != RELEASE_EARLY and self._releasing(own, env)
-        if self.active is None or escalate:
-            found = RELEASE_EARLY if escalate else self._failure(own, partner, env, paused)
+        grown = self._escalation(env, own, paused) if self.active is not None else None
+        if self.active is None or grown is not None:
+            found = grown or self._failure(own, partner, env, paused)
             if found is not None:
-                self.active = found
-                self.corrections.append((found, self._tick))
-                if not escalate:  # escalated, the arms stay where the first correction held them
-                    self._frozen = np.asarray(own.position, dtype=float).copy()
-                    self._partner_shoulders_then = self._partner_shoulders.copy()
-                self._calm_s = 0.0
-                self._letting_go = False
-                self._partner_resumed = False
-                self._base_still_s = 0.0
+                self._take(found, np.asarray(own.position, dtype=float))
             return self.active
+        self._lead_down(partner, paused)
         if self._resolved(self.active, partner, env, paused):
             self._calm_s += TICK_S
             # Put down together: let go here, arms still, before handing back (a policy that is
@@ -200,6 +227,41 @@ class Corrector:
             self._calm_s = 0.0
         return self.active
 
+    def _take(self, found: Correction, position: np.ndarray) -> None:
+        """Begin a correction, or grow the one under way: the dims it held keep their targets,
+        the others are held from where they are now (escalated from a base correction, the arms
+        are held here, not where they were when the base was taken)."""
+        held = set(self.active.dims) if self.active is not None and self._frozen is not None else set()
+        if not held:
+            self._frozen = position.copy()
+        assert self._frozen is not None
+        taken = [dim for dim in found.dims if dim not in held]
+        self._frozen[taken] = position[taken]
+        if not held.intersection(SHOULDERS):
+            self._partner_shoulders_then = self._partner_shoulders.copy()
+            self._lead = 0.0
+        self.active = found
+        self.corrections.append((found, self._tick))
+        self._calm_s = 0.0
+        self._lead_idle_s = 0.0
+        self._letting_go = False
+        self._partner_resumed = False
+        self._base_still_s = 0.0
+
+    def _lead_down(self, partner: m.RobotState, paused: bool) -> None:
+        """Lead a held release down to the placing pose while the partner is free to follow (not
+        paused, its base not carrying on)."""
+        carrying = float(np.hypot(partner.velocity[0], partner.velocity[1])) > MOVING / 3
+        if self.active is None or self.active.reason != "release_early" or paused or carrying or self._letting_go:
+            self._lead_idle_s += TICK_S  # not leading
+            return
+        assert self._frozen is not None
+        shoulders = self._frozen[list(SHOULDERS)] + self._partner_shoulders - self._partner_shoulders_then
+        room = float((PLACED_SHOULDER - (shoulders + self._lead)).min())  # lowering raises the angle
+        step = min(self._lead_step, max(room, 0.0))
+        self._lead += step
+        self._lead_idle_s = 0.0 if step > 0 else self._lead_idle_s + TICK_S
+
     def target(self) -> np.ndarray:
         """The teleop action while correcting: the base stopped while the partner stands and
         moving with it once it goes on, the arms held where they were (lifting and lowering with
@@ -210,6 +272,7 @@ class Corrector:
         action[list(BASE)] = self._follow if self.active and self.active.reason == "partner_stalled" else 0.0
         action[list(GRIPPERS)] = 0.0 if self._letting_go else 1.0
         if self.active and self.active.reason in PLACING:
-            # Lift or lower with the partner: its shoulders' change since the correction began.
-            action[list(SHOULDERS)] += self._partner_shoulders - self._partner_shoulders_then
+            # Lift or lower with the partner (its shoulders' change since the correction began),
+            # and lower further where this correction leads.
+            action[list(SHOULDERS)] += self._partner_shoulders - self._partner_shoulders_then + self._lead
         return np.clip(action, ACTION_LOW, ACTION_HIGH)
