@@ -142,7 +142,10 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
     same seeds, and the report; the report's counts are `sai-console metrics`' counts, and a
     second run reuses everything."""
     out = tmp_path / "run"
+    # In lockstep, as the committed runs are made (the real-time paths of each stage have their own
+    # tests): deterministic, and about 2 minutes faster.
     argv = [sys.executable, "-m", "server.cli", "experiment", "--out", str(out), "--preset", "tiny", "--ablations"]
+    argv.append("--lockstep")
     first = subprocess.run(argv, capture_output=True, text=True, timeout=TINY_TIMEOUT_S)
     assert first.returncode == 0, first.stderr[-4000:]
     record = json.loads((out / "report.json").read_text())
@@ -241,7 +244,7 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
 
     # Redo Stage 3: it and what was built on it are forgotten and their files moved aside, nothing
     # else; the report says so, with the code each step ran.
-    redo = Experiment(ExperimentConfig(out=out, preset="tiny", ablations=True, redo=["stage3"]))
+    redo = Experiment(ExperimentConfig(out=out, preset="tiny", ablations=True, lockstep=True, redo=["stage3"]))
     redo._redo({name: needs for name, needs, _ in redo.plan(True)})
     stale = {"stage3", "train pi_A3", "eval sai"}
     left = json.loads((out / "experiment.json").read_text())["steps"]
