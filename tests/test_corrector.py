@@ -176,6 +176,16 @@ def test_a_release_with_the_board_up_is_led_down_with_a_partner_that_waits_for_i
     assert result.corrector.active is None, "handed back once it was put down"
 
 
+def test_on_the_tablecloth_a_held_release_is_not_led_down() -> None:
+    """The cloth's weight hardly reaches the partner's arms, so a learned partner cannot follow a
+    lead down (the tablecloth's Stage 3: A led down, pi_B(2) held its side up for 20 s): there
+    the corrector holds A's side up with B's instead."""
+    result = rollout("tablecloth", correct=True, pause_phase=None, a_lowers=False, b_follows=True)
+    assert [c.reason for c, _ in result.corrector.corrections] == ["release_early"]
+    corrected = result.masks.any(axis=1)
+    assert np.ptp(result.shoulder_a[corrected]) < 0.02, "A's side held where it was"
+
+
 def test_a_release_escalated_from_a_base_correction_holds_the_arms_where_they_are_then() -> None:
     """A's base is corrected while B is paused; A then lowers and opens its grippers: the arms
     are held where they are then, not pulled back up to where they were when the base was taken."""

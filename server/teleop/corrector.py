@@ -12,9 +12,10 @@ intervenes on one robot only near a coordination failure, on only the dims that 
 - The watched robot opens its grippers while the object is still off the table and the partner
   holds its side (premature release, the paper's failure at place; typically the partner is
   late and its side still up): hold the grippers closed and the arms where they were, lowering
-  them as the partner lowers; while the partner is not paused and its base stands, also lead the lowering at the
-  demonstrators' rate down to the placing pose (a learned partner lowers with the load it
-  feels, and waits while it does not: held still, the pair would wait on each other). Until
+  them as the partner lowers; on the painting, while the partner is not paused and its base
+  stands, also lead the lowering at the demonstrators' rate down to the placing pose (a learned
+  partner lowers with the load it feels, and waits while it does not: held still, the pair
+  would wait on each other; LEADS_LOWERING). Until
   the object is down and the partner has stopped lowering, the partner has let go, or the
   partner stands still, unpaused, for GIVE_UP_S after the lead is done (it will not lower:
   hand back, and step in on it again only once the partner has moved). Once it is down it lets
@@ -65,6 +66,11 @@ LIFTED_M = 0.02  # the board this far above where it rested: off the table
 OPENING = 0.5  # /s of gripper closure falling: opening (it lets go below 0.4, ~0.25 s later)
 LOWERING_S = 0.1  # the watched robot's shoulders lowering this long: it is lowering (not a jolt)
 PLACED_SHOULDER = GRASP_ARM[1]  # the shoulder lift with the hands at the table: the object put down
+# Whether a held release leads the lowering: the board's weight reaches the partner's arm
+# torques, so a learned partner can follow it down; the cloth's hardly does, and leading only
+# lowers one side alone (the tablecloth's Stage 3 showed A led down while pi_B(2) held its side
+# up for 20 s).
+LEADS_LOWERING = {"painting": True, "tablecloth": False}
 
 
 @dataclass(frozen=True)
@@ -252,7 +258,8 @@ class Corrector:
         """Lead a held release down to the placing pose while the partner is free to follow (not
         paused, its base not carrying on)."""
         carrying = float(np.hypot(partner.velocity[0], partner.velocity[1])) > MOVING / 3
-        if self.active is None or self.active.reason != "release_early" or paused or carrying or self._letting_go:
+        leading = LEADS_LOWERING[self.task] and self.active is not None and self.active.reason == "release_early"
+        if not leading or paused or carrying or self._letting_go:
             self._lead_idle_s += TICK_S  # not leading
             return
         assert self._frozen is not None
