@@ -12,10 +12,11 @@ from datastore.catalog import read_info
 from datastore.layout import DatasetLayout
 from datastore.reader import DatasetReader, ReaderConfig
 from policies.history import HistoryBuffer
-from policies.scripted import ScriptedPolicy
+from policies.scripted import PHASES, ScriptedPolicy
 from server.eval.checkpoints import CheckpointTracker, checkpoints
 from server.eval.proposals import propose
 from server.protocol import messages as m
+from server.protocol.layout import LEFT_ARM
 from server.sim.backend import env_state_of
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
@@ -111,10 +112,16 @@ def test_a_scripted_operator_demonstrates_through_the_console_and_it_is_recorded
 
 
 def rollout_against_scripted_a(
-    task: str, speed: float, delay_s: float, lead: str, b_path: list[float] | None = None
+    task: str,
+    speed: float,
+    delay_s: float,
+    lead: str,
+    b_path: list[float] | None = None,
+    shoulders: list[tuple[float, float]] | None = None,
 ) -> list[str]:
     """Scripted A (the stand-in for a deployed pi_A(1), varied in speed and start) with a
-    demonstrator driving B: the checkpoints the pair reaches (and B's base x per tick)."""
+    demonstrator driving B: the checkpoints the pair reaches (and B's base x, and A's and B's
+    left shoulder lift, per tick)."""
     build = build_scene(task)
     world = SimWorld(build.xml, build.spec)
     world.reset(0)
@@ -135,6 +142,8 @@ def rollout_against_scripted_a(
         world.apply("B", demonstrator.act(world.robot_state("B")[0], env, seen))
         if b_path is not None:
             b_path.append(float(world.robot_state("B")[0][0]))
+        if shoulders is not None:
+            shoulders.append((float(position[LEFT_ARM[1]]), float(world.robot_state("B")[0][LEFT_ARM[1]])))
         world.step()
         if tracker.done and demonstrator.done:
             break
@@ -159,3 +168,20 @@ def test_the_stage2_operator_backs_away_with_a_on_the_tablecloth() -> None:
     ]
     assert min(path) > path[0] - 0.005, "B moved towards A"
     assert max(path) - path[0] > 0.025, "B backed away with A (A backs away 3.6 cm)"
+
+
+PHASE_NAMES = [p.name for p in PHASES["tablecloth"]]
+
+
+def test_the_stage2_operator_lowers_the_cloth_when_a_lowers_its_side() -> None:
+    """The cloth's highest point is B's own corners, so it does not drop while only A lowers: B
+    follows A's arms down instead of holding its side up until the 8 s gate gives out (A's
+    shoulders take about 0.3 s to come down 0.03 rad from their lower phase's start, and B's
+    as long again at its own pace: B begins within 2 s; 8.7 s before)."""
+    shoulders: list[tuple[float, float]] = []
+    reached = rollout_against_scripted_a("tablecloth", 1.0, 0.0, lead="A", shoulders=shoulders)
+    assert reached == [c.name for c in checkpoints("tablecloth")]
+    _, b = (np.array(series) for series in zip(*shoulders, strict=True))
+    a_lowers = int(sum(p.seconds for p in PHASES["tablecloth"][: PHASE_NAMES.index("lower")]) / TICK_S)
+    down = np.flatnonzero(b[a_lowers:] > b[a_lowers] + 0.03)
+    assert len(down) and down[0] * TICK_S < 2.0, f"B began to lower {down[:1] * TICK_S} s after A"

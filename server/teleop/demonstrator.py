@@ -15,7 +15,7 @@ Stage 2 (teleoperating B against A's deployed policy): given the lead robot's st
 demonstrator follows the lead's actual progress instead of its own clock. It lifts once the
 lead holds its side (the load is shared), carries at the lead's measured base velocity (so it
 waits while the lead lags and keeps up when it leads; mirrored on the tablecloth, where both
-back away), lowers once the object starts down, and
+back away), lowers once the object starts down or the lead's arms come down, and
 releases once it is back on the table.
 """
 
@@ -36,6 +36,7 @@ GATE_TIMEOUT_S = 4.0  # a step whose condition never comes goes on anyway (the r
 RISEN_M = 0.015  # the object this far above (below) where it was: the lead lifts (lowers) it
 LEAD_MOVING = 0.02  # m/s of lead base speed that counts as carrying
 LEAD_STOPPED_S = 0.5  # the lead still this long after moving: the carry is over
+LEAD_LOWERED_RAD = 0.03  # the lead's shoulders this far down from their highest: it lowers
 # Nominal seconds of each timed step at speed 1: the scripted policy's phases (the pair that
 # is the experiment's reference row), so demonstrations and reference move alike.
 SECONDS = {task: {phase.name: phase.seconds for phase in phases} for task, phases in PHASES.items()}
@@ -115,6 +116,7 @@ class Demonstrator:
         self._lead: m.RobotState | None = None  # the lead's latest published state
         self._rest_z: float | None = None  # the object's height when this demonstration began
         self._carried_z = 0.0
+        self._lead_top = np.inf  # the lead's highest shoulder lift since its lift (most negative)
         self._lead_moved = False
         self._lead_still_s = 0.0
 
@@ -189,6 +191,8 @@ class Demonstrator:
     def _lead_finished(self, step: str, elapsed: float, env: m.EnvState | None) -> bool:
         """Following the lead: each step ends when the lead has done its part of it."""
         rise = object_height(env) - (self._rest_z or 0.0) if env is not None else 0.0
+        lead_shoulder = self._lead_shoulder()
+        self._lead_top = min(self._lead_top, lead_shoulder)
         if step == "lift":
             self._carried_z = rise
             return elapsed >= self._duration(step)
@@ -197,9 +201,18 @@ class Demonstrator:
             self._lead_moved |= moving
             self._lead_still_s = 0.0 if moving else self._lead_still_s + TICK_S
             return (self._lead_moved and self._lead_still_s >= LEAD_STOPPED_S) or elapsed >= 3 * GATE_TIMEOUT_S
-        if step == "settle":  # lower once the object starts down
-            return rise < self._carried_z - RISEN_M or elapsed >= 2 * GATE_TIMEOUT_S
+        if step == "settle":  # lower once the object starts down, or the lead's arms do
+            # (the cloth's highest point is this robot's own corners: it does not drop while only
+            # the lead lowers, and the demonstrator held its side up until the timeout)
+            lead_lowered = lead_shoulder > self._lead_top + LEAD_LOWERED_RAD
+            return rise < self._carried_z - RISEN_M or lead_lowered or elapsed >= 2 * GATE_TIMEOUT_S
         return elapsed >= self._duration(step)
+
+    def _lead_shoulder(self) -> float:
+        """The lead's mean shoulder lift (rises as its hands come down); inf before it is seen."""
+        if self._lead is None:
+            return np.inf
+        return float(np.mean([self._lead.position[arm[SHOULDER]] for arm in (LEFT_ARM, RIGHT_ARM)]))
 
     def _lead_speed(self) -> float:
         return float(np.hypot(self._lead.velocity[0], self._lead.velocity[1])) if self._lead is not None else 0.0
