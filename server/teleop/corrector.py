@@ -15,10 +15,10 @@ intervenes on one robot only near a coordination failure, on only the dims that 
   them as the partner lowers; on the painting, while the partner is not paused and its base
   stands, also lead the lowering at the demonstrators' rate down to the placing pose (a learned
   partner lowers with the load it feels, and waits while it does not: held still, the pair
-  would wait on each other; LEADS_LOWERING). Until
-  the object is down and the partner has stopped lowering, the partner has let go, or the
-  partner stands still, unpaused, for GIVE_UP_S after the lead is done (it will not lower:
-  hand back, and step in on it again only once the partner has moved). Once it is down it lets
+  would wait on each other; LEADS_LOWERING). Until the object is down and the partner has
+  stopped lowering, the partner has let go, or the partner stands still, unpaused, for
+  GIVE_UP_S after the lead is done (it will not lower: hand back, and step in on it again only
+  once the partner has moved). Once it is down it lets
   go itself, arms still, then hands back.
 - The watched robot lowers its side while the object is lifted and the partner, still holding,
   is stalled or paused (a phase mismatch at place; on the tablecloth, one side lowering while the
