@@ -86,6 +86,16 @@ def test_a_run_folder_refuses_other_options_and_the_command_line_repeats_the_run
         ExperimentConfig(out=tmp_path, task="tablecloth", pause=["lift:B:1.0"])
 
 
+def test_stage3_pauses_b_after_each_checkpoint_in_turn_from_the_one_the_eval_tests(tmp_path: Path) -> None:
+    painting = ExperimentConfig(out=tmp_path)
+    assert painting.stage3_pause_checkpoints() == ["enter_path", "transport", "grasp", "lift"]
+    assert ExperimentConfig(out=tmp_path, task="tablecloth").stage3_pause_checkpoints() == ["grasp", "spread"]
+    # Only a pause of B counts (Stage 3 pauses B); with none, from the first checkpoint.
+    moved = ExperimentConfig(out=tmp_path, pause=["lift:A:1.0", "transport:B:0.5"])
+    assert moved.stage3_pause_checkpoints() == ["transport", "grasp", "lift", "enter_path"]
+    assert ExperimentConfig(out=tmp_path, pause=["lift:A:1.0"]).stage3_pause_checkpoints()[0] == "grasp"
+
+
 def test_more_rollouts_extend_the_finished_evals_and_fewer_are_refused(tmp_path: Path) -> None:
     """A finished eval of 2 rollouts is done for 2 and opens again for 5; the other steps stay."""
     first = Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
@@ -213,7 +223,8 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
         assert set(json.loads(info.meta["variation"])) == {"A"}
     for info in stages["stage3"]:
         assert {r: Path(p["checkpoint"]).name for r, p in info.policies.items()} == {"A": "pi_A1.pt", "B": "pi_B2.pt"}
-        assert json.loads(info.meta["notes"])["pause"]["robot"] == "B"
+        pause = json.loads(info.meta["notes"])["pause"]
+        assert (pause["robot"], pause["at"]) == ("B", "enter_path"), "the first pause is the eval's"
         assert set(json.loads(info.meta["variation"])) == {"A", "B"}
         # The stop notes list the corrector's corrections: one dims choice recorded for each (at
         # its takeover, or when a correction under way takes more dims on).

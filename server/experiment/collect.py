@@ -4,8 +4,9 @@
   other side (the backend runs with --partner human).
 - Stage 2: the Demonstrator teleoperates B, following A's actual progress, while the console
   runs pi_A(1) on A with a deployment variation drawn from the episode's seed.
-- Stage 3: pi_A(1) on A and pi_B(2) on B, each varied; B is paused once at a random phase, and
-  the Corrector takes A on only the dims it corrects when coordination starts to fail.
+- Stage 3: pi_A(1) on A and pi_B(2) on B, each varied; B is paused once after a given
+  checkpoint, for a duration drawn from the seed, and the Corrector takes A on only the dims it
+  corrects when coordination starts to fail.
 
 Each episode: reset with its seed, wait for the world after the reset, hand the robots out,
 record, end with the outcome (success: every phase checkpoint reached), hand everything back.
@@ -124,11 +125,12 @@ class Collector:
         seed: int,
         policies: tuple[str, str],
         variations: tuple[m.DeploymentVariation, m.DeploymentVariation],
+        pause_at: str,
         pause_s: tuple[float, float],
     ) -> CollectedEpisode:
-        rng = np.random.default_rng([seed, 3])
-        phases = [c.name for c in checkpoints(self.task)][:-1]  # a pause after the last one tests nothing
-        pause_at, pause_len = str(rng.choice(phases)), round(float(rng.uniform(*pause_s)), 2)
+        if pause_at not in [c.name for c in checkpoints(self.task)]:
+            raise ValueError(f"no checkpoint {pause_at!r} to pause after in {self.task}")
+        pause_len = round(float(np.random.default_rng([seed, 3]).uniform(*pause_s)), 2)
         corrector = Corrector(self.task)
         self.operator.call("set_stage", stage="stage3")
         paused_until: list[float | None] = [None]

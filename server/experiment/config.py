@@ -8,6 +8,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Literal
 
+from server.eval.checkpoints import checkpoints
 from server.eval.config import PausePlan
 
 
@@ -83,7 +84,8 @@ class ExperimentConfig:
     """Eval partner pauses CHECKPOINT:ROBOT:SECONDS; default: the task's (painting enter_path:B:1.0,
     tablecloth grasp:B:1.0)."""
     stage3_pause_s: tuple[float, float] = (0.6, 1.3)
-    """Stage 3: B is paused once per episode at a random phase for a duration in this range."""
+    """Stage 3: B is paused once per episode, for a duration drawn from this range, after the
+    checkpoints in turn (stage3_pause_checkpoints)."""
     variation: Variation = field(default_factory=Variation)
     scripted_reference: bool = True
     """Also evaluate the scripted pair (the demonstrators' policies) as a reference row."""
@@ -130,3 +132,13 @@ class ExperimentConfig:
 
     def eval_pauses(self) -> list[str]:
         return list(self.pause) or list(EVAL_PAUSES[self.task])
+
+    def stage3_pause_checkpoints(self) -> list[str]:
+        """Where Stage 3 pauses B, episode i after the i-th of these (cycling): every checkpoint
+        but the last (a pause after it tests nothing), starting with the first eval pause of B,
+        so that even a short Stage 3 has the operator's answer to the pause the eval tests."""
+        names = [c.name for c in checkpoints(self.task)][:-1]
+        plans = [PausePlan.parse(text, self.task) for text in self.eval_pauses()]
+        on_b = [plan.checkpoint for plan in plans if plan.robot == "B" and plan.checkpoint in names]
+        first = names.index(on_b[0]) if on_b else 0
+        return names[first:] + names[:first]

@@ -80,6 +80,11 @@ MODELS = {
 DEPLOYED = {"stage2": {"A": "pi_A1"}, "stage3": {"A": "pi_A1", "B": "pi_B2"}}
 
 
+def node_name(model: str) -> str:
+    """The bus name of the policy node that serves a model's checkpoint (pi_A1: pi-A1)."""
+    return model.replace("_", "-")
+
+
 class Experiment:
     def __init__(self, config: ExperimentConfig, out: Console | None = None) -> None:
         self.config = config
@@ -198,7 +203,7 @@ class Experiment:
             return evals.get(method_of(info)) if info.stage == "eval" else info.stage
 
         def checkpoint_of(step: str) -> Path | None:
-            return self.checkpoints / f"{step.removeprefix('train ')}.pt" if step.startswith("train ") else None
+            return self._checkpoint(step.removeprefix("train ")) if step.startswith("train ") else None
 
         moved = supersede(self.root, stale, self.state, self._episodes(), belongs_to, checkpoint_of)
         self.state.setdefault("redone", []).append(
@@ -249,8 +254,11 @@ class Experiment:
                 bus.close()
             rig.close()
 
+    def _checkpoint(self, model: str) -> Path:
+        return self.checkpoints / f"{model}.pt"
+
     def _start_policy(self, rig: ProcessRig, endpoint: str, robot: str, name: str, model: str = "") -> None:
-        checkpoint = self.checkpoints / f"{model}.pt" if model else None
+        checkpoint = self._checkpoint(model) if model else None
         scripted = "" if model else self.config.task
         argv = policy_argv(endpoint, robot, name, checkpoint, scripted, lockstep=self.config.lockstep)
         rig.spawn(f"policy-{name}", argv, "policy: ")
@@ -304,7 +312,7 @@ class Experiment:
     def _collect_policy_stage(self, stage: str, total: int) -> dict[str, Any]:
         v = self.variation
         with self._stack(stage) as (rig, endpoint, bus):
-            nodes = {robot: model.replace("_", "-") for robot, model in DEPLOYED[stage].items()}
+            nodes = {robot: node_name(model) for robot, model in DEPLOYED[stage].items()}
             for robot, model in DEPLOYED[stage].items():
                 self._start_policy(rig, endpoint, robot, nodes[robot], model)
             collector = self._collector(bus, ("A", "B"), tuple(nodes.values()))
@@ -314,7 +322,10 @@ class Experiment:
                 if stage == "stage2":
                     return collector.stage2(seed, nodes["A"], vary_a)
                 vary_b = draw_variation(seed, "B", v.speed_spread, v.max_delay_ticks, v.noise_std)
-                return collector.stage3(seed, (nodes["A"], nodes["B"]), (vary_a, vary_b), self.config.stage3_pause_s)
+                schedule = self.config.stage3_pause_checkpoints()
+                pause_at = schedule[(seed - self.config.collect_seed - SEED_OFFSET[stage]) % len(schedule)]
+                policies, variations = (nodes["A"], nodes["B"]), (vary_a, vary_b)
+                return collector.stage3(seed, policies, variations, pause_at, self.config.stage3_pause_s)
 
             try:
                 return self._collect(stage, total, collect)
@@ -328,7 +339,7 @@ class Experiment:
 
         robot, stages, outcomes, init = MODELS["pi_A1" if model in ABLATIONS else model]
         ablation = ABLATIONS.get(model, {})
-        out = self.checkpoints / f"{model}.pt"
+        out = self._checkpoint(model)
         config = TrainConfig(
             dataset=self.dataset,
             out=out,
@@ -343,7 +354,7 @@ class Experiment:
             d_model=self.settings.d_model,
             history_token=ablation.get("history_token", True),
             cascaded_head=ablation.get("cascaded_head", True),
-            init=None if init is None else self.checkpoints / f"{init}.pt",
+            init=None if init is None else self._checkpoint(init),
         )
         started = time.monotonic()
         result = train(config)
@@ -377,9 +388,10 @@ class Experiment:
         with self._stack(f"eval-{pipeline.key}", human_for=pipeline.partner_for) as (rig, endpoint, bus):
             names = []
             for robot, part in (("A", pipeline.policy_a), ("B", pipeline.policy_b)):
-                name = part.removesuffix(".pt").replace("_", "-")
+                model = part.removesuffix(".pt") if part.endswith(".pt") else ""  # else a scripted policy's name
+                name = node_name(model) if model else part
                 if part:
-                    self._start_policy(rig, endpoint, robot, name, part.removesuffix(".pt") if ".pt" in part else "")
+                    self._start_policy(rig, endpoint, robot, name, model)
                 names.append(name)
             config = EvalConfig(
                 policy_a=names[0],
