@@ -20,7 +20,7 @@ from server.protocol.layout import ACTION_DIM, BASE, LEFT_ARM
 from server.sim.backend import env_state_of
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from server.teleop.corrector import ARMS, GRIPPERS, SHOULDERS, Corrector
+from server.teleop.corrector import ARMS, GRIPPERS, PLACED_SHOULDER, SHOULDERS, Corrector
 from server.teleop.demonstrator import TICK_S, Demonstrator, DemoStyle
 
 # Paused 0.6-1.3 s, the uncorrected pair fails and the corrected one succeeds. At 1.5 s both fail:
@@ -53,13 +53,16 @@ def rollout(
     pause_known: bool = True,
     a_lowers: bool = True,
     b_follows: bool = False,
+    stall_twitch_rad: float = 0.0,
 ) -> Rollout:
     """A ignores its partner (it goes on whatever B does); B is paused for `pause_s` shortly
     after A's phase `pause_phase` begins (None: never). B's script runs at `speed_b`. With
     `pause_known` False the corrector is not told: to it, B has stalled by itself. With
     `a_lowers` False A's arms stay up through its lower and release phases (it lets go of the
     object up); with `b_follows` B is the Stage-2 demonstrator following A's progress (it lowers
-    once the object starts down), as pi_B(2) learned to."""
+    once the object starts down), as pi_B(2) learned to. `stall_twitch_rad`: while paused, B's
+    shoulders twitch by this much every 1.5 s, up and back in turn (a learned policy that has
+    stopped is rarely perfectly still)."""
     build = build_scene(task)
     world = SimWorld(build.xml, build.spec)
     world.reset(0)
@@ -93,6 +96,9 @@ def rollout(
         if paused:  # the console holds B: base stopped, arms where they were
             action["B"] = last["B"].copy()
             action["B"][list(BASE)] = 0.0
+            since = tick - pause[0] if pause is not None else 0
+            if stall_twitch_rad and since % int(1.5 / TICK_S) == int(1.5 / TICK_S) - 1:
+                action["B"][list(SHOULDERS)] += stall_twitch_rad * (-1) ** (since // int(1.5 / TICK_S))
         mask = np.zeros(ACTION_DIM, dtype=bool)
         if correct:
             told = paused and pause_known
@@ -154,6 +160,9 @@ def test_a_premature_release_is_held_on_the_arms_and_grippers_until_the_partner_
     allowed = {tuple(np.isin(np.arange(ACTION_DIM), dims)) for _, dims in corrections}
     assert {tuple(row) for row in result.masks[corrected]} <= allowed, "exactly the dims corrected"
     assert not result.masks[:, list(BASE)].any(), "the base was never needed"
+    # A had lowered its side before it let go: lowering it further with B's would press its hands
+    # 0.2-0.3 rad past the placing pose into the table.
+    assert result.shoulder_a[corrected].max() < PLACED_SHOULDER + 0.03, "held at the table, not pressed into it"
     # On the painting A waits ~7 s with its side held down for B, which lags its carry by ~5 s.
     assert result.masks.mean() < 0.3, f"mask density {result.masks.mean():.3f}"
     assert result.corrector.active is None, "handed back once it was put down"
@@ -184,6 +193,19 @@ def test_on_the_tablecloth_a_held_release_is_not_led_down() -> None:
     assert [c.reason for c, _ in result.corrector.corrections] == ["release_early"]
     corrected = result.masks.any(axis=1)
     assert np.ptp(result.shoulder_a[corrected]) < 0.02, "A's side held where it was"
+
+
+def test_once_the_partner_lets_go_a_held_side_is_put_down_alone_before_letting_go() -> None:
+    """A opens its grippers with its side of the cloth up; B lowers its own side and lets go. The
+    corrector handed A back there, with its side up, and A dropped it: it now puts A's side down
+    itself, lets go on the table and only then hands back."""
+    result = rollout("tablecloth", correct=True, pause_phase=None, a_lowers=False)
+    assert "release_early" in [c.reason for c, _ in result.corrector.corrections]
+    assert result.failures.premature_release == {"B"}, "B let go of a cloth still up on A's side; A did not"
+    assert result.reached == [c.name for c in checkpoints("tablecloth")]
+    began = next(tick for c, tick in result.corrector.corrections if c.reason == "release_early")
+    assert result.shoulder_a[began:].max() - result.shoulder_a[began] > 0.2, "A's side was put down"
+    assert result.corrector.active is None, "handed back once it had let go"
 
 
 def test_a_release_escalated_from_a_base_correction_holds_the_arms_where_they_are_then() -> None:
@@ -275,6 +297,17 @@ def test_a_partner_that_will_not_lower_is_given_up_on_once_not_again_and_again()
     assert [reason for reason, _ in during] == ["lower_alone"], during
     corrected = result.masks[stalled].any(axis=1)
     assert 0.1 < corrected.mean() < 0.5, f"{corrected.mean():.2f} of the stall corrected: about 1 s of 6"
+
+
+def test_a_partner_that_twitches_in_place_has_not_moved_on() -> None:
+    """The same stall with B's shoulders twitching 0.01 rad in place: any motion used to count as
+    moving again, so the corrector stepped in on the same stall again and again."""
+    result = rollout(
+        "tablecloth", correct=True, pause_phase="settle", pause_s=6.0, pause_known=False, stall_twitch_rad=0.01
+    )
+    stalled = np.flatnonzero(result.paused)
+    during = [(c.reason, tick) for c, tick in result.corrector.corrections if stalled[0] <= tick <= stalled[-1]]
+    assert [reason for reason, _ in during] == ["lower_alone"], during
 
 
 def corrected_session(

@@ -12,14 +12,16 @@ intervenes on one robot only near a coordination failure, on only the dims that 
 - The watched robot opens its grippers while the object is still off the table and the partner
   holds its side (premature release, the paper's failure at place; typically the partner is
   late and its side still up): hold the grippers closed and the arms where they were, lowering
-  them as the partner lowers; on the painting, while the partner is not paused and its base
-  stands, also lead the lowering at the demonstrators' rate down to the placing pose (a learned
-  partner lowers with the load it feels, and waits while it does not: held still, the pair
-  would wait on each other; LEADS_LOWERING). Until the object is down and the partner has
-  stopped lowering, the partner has let go, or the partner stands still, unpaused, for
+  them as the partner lowers (no further than the placing pose); on the painting, while the
+  partner is not paused and its base stands, also lead the lowering at the demonstrators' rate
+  down to the placing pose (a learned partner lowers with the load it feels, and waits while it
+  does not: held still, the pair would wait on each other; LEADS_LOWERING). Until the object is
+  down and the partner has stopped lowering, or the partner stands still, unpaused, for
   GIVE_UP_S after the lead is done (it will not lower: hand back, and step in on it again only
-  once the partner has moved). Once it is down it lets
-  go itself, arms still, then hands back.
+  once the partner has moved on, its base MOVED_M or an arm joint MOVED_RAD from where it
+  stood: a jitter in place is no move). Once it is down it lets go itself, arms still, then hands back.
+  Once the partner has let go, it puts its own side down alone (led to the placing pose) and
+  lets go there.
 - The watched robot lowers its side while the object is lifted and the partner, still holding,
   is stalled or paused (a phase mismatch at place; on the tablecloth, one side lowering while the
   other holds the cloth up): hold its arms up with the partner's and lower them as it lowers,
@@ -60,6 +62,7 @@ TILT_RAD = 0.12
 HAND_BACK_S = 0.3
 STALL_S = 0.3  # the partner still this long while the watched robot carries: stalled
 GIVE_UP_S = 1.0  # unpaused and still this long: the partner will not move on, hand back
+MOVED_M, MOVED_RAD = 0.02, 0.05  # the partner's base or any arm joint this far from where it stood: it moved
 CARRYING_S = 0.1  # the watched robot's base moving this long: it is carrying on (not a jolt)
 LIFTING = 0.05  # rad/s of shoulder lift
 LIFTED_M = 0.02  # the board this far above where it rested: off the table
@@ -94,6 +97,7 @@ class Corrector:
         # A placing correction handed back because the partner would not lower: not again until the
         # partner moves (stepping in again would only record the same stall as more interventions).
         self._partner_wont_lower = False
+        self._partner_pose_given_up: np.ndarray | None = None  # the partner's pose then
         self._tick = 0
         self._partner_still_s = 0.0
         self._partner_resumed = False
@@ -121,7 +125,10 @@ class Corrector:
         self._partner_still_s = (
             self._partner_still_s + TICK_S if partner_base < MOVING / 3 and partner_arms < STILL_JOINTS else 0.0
         )
-        self._partner_wont_lower &= self._partner_still_s > 0.0
+        if self._partner_wont_lower:  # until it has moved on: a jitter in place is no move
+            assert self._partner_pose_given_up is not None
+            moved = np.abs(np.asarray(partner.position) - self._partner_pose_given_up)
+            self._partner_wont_lower = moved[list(BASE[:2])].max() < MOVED_M and moved[list(ARMS)].max() < MOVED_RAD
 
     def _failure(self, own: m.RobotState, partner: m.RobotState, env: m.EnvState, paused: bool) -> Correction | None:
         partner_still = self._partner_still_s >= STALL_S
@@ -159,10 +166,12 @@ class Corrector:
         if correction.reason in PLACING:
             # Down with the partner's lowering over (a board still levered up on its side springs
             # back when let go), or the partner let go, or it will not lower.
+            if self.partner not in holders:  # it let go: the side this robot holds goes down, alone
+                return self._down(object_height(env)) or self._lead_idle_s >= GIVE_UP_S
             settled = self._partner_still_s >= STALL_S
             led = correction.reason != "release_early" or self._lead_idle_s >= GIVE_UP_S  # a lead waits for B
             stuck = self._partner_still_s >= GIVE_UP_S and not paused and led
-            return (self._down(object_height(env)) and settled) or self.partner not in holders or stuck
+            return (self._down(object_height(env)) and settled) or stuck
         return self.partner in holders or self.robot not in holders
 
     def _lowering_alone(self, env: m.EnvState, paused: bool) -> bool:
@@ -209,24 +218,29 @@ class Corrector:
         self._tick += 1
         self._observe(own, partner)
         self._follow = partner_base_command(self.task, own.position, partner)
-        self._partner_shoulders = np.asarray(partner.position, dtype=float)[list(SHOULDERS)]
+        partner_holds = self.partner in self._holders(env)
+        if partner_holds:  # once it has let go, its arms (retreating) no longer move the object
+            self._partner_shoulders = np.asarray(partner.position, dtype=float)[list(SHOULDERS)]
         grown = self._escalation(env, own, paused) if self.active is not None else None
         if self.active is None or grown is not None:
             found = grown or self._failure(own, partner, env, paused)
             if found is not None:
                 self._take(found, np.asarray(own.position, dtype=float))
             return self.active
-        self._lead_down(partner, paused)
+        self._lead_down(partner, paused, partner_holds)
         if self._resolved(self.active, partner, env, paused):
             self._calm_s += TICK_S
-            # Put down together: let go here, arms still, before handing back (a policy that is
-            # ahead would lift its arms while its grippers open and drag the object up).
-            self._letting_go |= self.active.reason in PLACING and self._down(object_height(env))
+            # Put down (together, or alone once the partner let go): let go here, arms still,
+            # before handing back (a policy that is ahead would lift its arms while its grippers
+            # open and drag the object up).
+            put_down = self._down(object_height(env)) or not partner_holds
+            self._letting_go |= self.active.reason in PLACING and put_down
             let_go = not self._letting_go or self.robot not in self._holders(env)
             if self._calm_s >= HAND_BACK_S and let_go:
                 self._partner_wont_lower = (
                     self.active.reason in PLACING and not self._letting_go and self.partner in self._holders(env)
                 )
+                self._partner_pose_given_up = np.asarray(partner.position, dtype=float)
                 self.active = None
                 self._frozen = None
         else:
@@ -254,12 +268,15 @@ class Corrector:
         self._partner_resumed = False
         self._base_still_s = 0.0
 
-    def _lead_down(self, partner: m.RobotState, paused: bool) -> None:
+    def _lead_down(self, partner: m.RobotState, paused: bool, partner_holds: bool) -> None:
         """Lead a held release down to the placing pose while the partner is free to follow (not
-        paused, its base not carrying on)."""
+        paused, its base not carrying on), and any placing correction once the partner has let go
+        (nobody to wait for: this robot puts its side down alone)."""
         carrying = float(np.hypot(partner.velocity[0], partner.velocity[1])) > MOVING / 3
-        leading = LEADS_LOWERING[self.task] and self.active is not None and self.active.reason == "release_early"
-        if not leading or paused or carrying or self._letting_go:
+        reason = self.active.reason if self.active is not None else ""
+        with_partner = LEADS_LOWERING[self.task] and reason == "release_early" and not (paused or carrying)
+        alone = reason in PLACING and not partner_holds
+        if not (with_partner or alone) or self._letting_go:
             self._lead_idle_s += TICK_S  # not leading
             return
         assert self._frozen is not None
@@ -280,6 +297,10 @@ class Corrector:
         action[list(GRIPPERS)] = 0.0 if self._letting_go else 1.0
         if self.active and self.active.reason in PLACING:
             # Lift or lower with the partner (its shoulders' change since the correction began),
-            # and lower further where this correction leads.
-            action[list(SHOULDERS)] += self._partner_shoulders - self._partner_shoulders_then + self._lead
+            # and lower further where this correction leads; but not past the placing pose, hands
+            # at the table (the partner lowering its side by 0.35 rad from the lift would push a
+            # side already down 0.27 rad into the table).
+            held = self._frozen[list(SHOULDERS)]
+            shoulders = held + self._partner_shoulders - self._partner_shoulders_then + self._lead
+            action[list(SHOULDERS)] = np.minimum(shoulders, np.maximum(held, PLACED_SHOULDER))
         return np.clip(action, ACTION_LOW, ACTION_HIGH)
