@@ -96,6 +96,26 @@ def test_stage3_pauses_b_after_each_checkpoint_in_turn_from_the_one_the_eval_tes
     assert ExperimentConfig(out=tmp_path, pause=["lift:A:1.0"]).stage3_pause_checkpoints()[0] == "grasp"
 
 
+def test_with_cameras_the_demonstrations_hold_their_frames_and_the_policy_learns_from_them(tmp_path: Path) -> None:
+    """--cameras top: the simulator of each step renders, the recorded Stage-1 episode holds the
+    top camera's frames, the trained pi_A1 takes them as input (its policy node subscribes to the
+    cameras its checkpoint names), and the report says so; a folder made without cameras refuses."""
+    config = ExperimentConfig(out=tmp_path / "run", preset="tiny", cameras=["top"], lockstep=True)
+    experiment = Experiment(config)
+    experiment._collect_stage1("A", 1)
+    (info,) = list_episodes(tmp_path / "run" / "dataset")[0]
+    assert info.channels.get("/robot/env/camera/top", 0) > 20, info.channels
+    experiment._train("pi_A1", 5)
+    _, record = load_model(tmp_path / "run" / "checkpoints" / "pi_A1.pt")
+    assert tuple(record["model"]["cameras"]) == ("top",)
+    assert "- Observation: state and cameras top" in experiment._header()
+    experiment._save()
+    with pytest.raises(ValueError, match="other cameras"):
+        Experiment(ExperimentConfig(out=tmp_path / "run", preset="tiny", lockstep=True))
+    with pytest.raises(ValueError, match="cameras must be distinct names from top, left_wrist, right_wrist"):
+        ExperimentConfig(out=tmp_path, cameras=["front"])
+
+
 def test_more_rollouts_extend_the_finished_evals_and_fewer_are_refused(tmp_path: Path) -> None:
     """A finished eval of 2 rollouts is done for 2 and opens again for 5; the other steps stay."""
     first = Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))

@@ -36,6 +36,8 @@ PRESETS: dict[str, Preset] = {
 # Eval: partner pauses at fixed checkpoints (the Yield/Wait opportunities), the same in every
 # rollout of every pipeline.
 EVAL_PAUSES = {"painting": ("enter_path:B:1.0",), "tablecloth": ("grasp:B:1.0",)}
+# The simulator's cameras a policy can learn from: the shared top view and each robot's wrists.
+CAMERAS = ("top", "left_wrist", "right_wrist")
 
 
 @dataclass(frozen=True)
@@ -87,6 +89,10 @@ class ExperimentConfig:
     """Stage 3: B is paused once per episode, for a duration drawn from this range, after the
     checkpoints in turn (stage3_pause_checkpoints)."""
     variation: Variation = field(default_factory=Variation)
+    cameras: list[str] = field(default_factory=list)
+    """Cameras every policy learns from, besides its state (the simulator's: top, left_wrist,
+    right_wrist): the simulator renders them in every step, the trainer reads their frames and
+    each policy node subscribes to them; none (the default): state only."""
     scripted_reference: bool = True
     """Also evaluate the scripted pair (the demonstrators' policies) as a reference row."""
     ablations: bool = False
@@ -116,6 +122,9 @@ class ExperimentConfig:
             raise ValueError("stage3_pause_s must be two seconds 0 < low <= high <= 60")
         for text in self.eval_pauses():
             PausePlan.parse(text, self.task)  # a clear error now rather than at the eval step
+        unknown = sorted(set(self.cameras) - set(CAMERAS))
+        if unknown or len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"cameras must be distinct names from {', '.join(CAMERAS)}; got {' '.join(self.cameras)}")
 
     def settings(self) -> Preset:
         """The preset with this run's overrides."""

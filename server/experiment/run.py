@@ -110,11 +110,13 @@ class Experiment:
             "preset": asdict(self.settings),
             "variation": asdict(self.config.variation),
             "lockstep": self.config.lockstep,
+            "cameras": list(self.config.cameras),
         }
         if not path.exists():
             return {**record, "steps": {}}
         state = json.loads(path.read_text())
         state.setdefault("lockstep", False)  # written before lockstep existed
+        state.setdefault("cameras", [])  # before cameras: state only
         state.get("preset", {}).setdefault("patience", 0)  # before early stopping: every step trained
         # More rollouts extend the evals of a finished run; fewer would not undo the recorded ones.
         had = state.get("preset", {}).get("rollouts", self.settings.rollouts)
@@ -241,7 +243,7 @@ class Experiment:
         bus: Bus | None = None
         try:
             lockstep = self.config.lockstep
-            sim = SimArgs(self.config.task, human_for, lockstep=lockstep)
+            sim = SimArgs(self.config.task, human_for, cameras=bool(self.config.cameras), lockstep=lockstep)
             _, port = rig.spawn_on_port(f"{name}-sim", sim, "sim: task")
             endpoint = f"tcp/127.0.0.1:{port}"
             console = ConsoleArgs(endpoint, self.dataset, lockstep=lockstep)
@@ -348,6 +350,7 @@ class Experiment:
             tasks=(self.config.task,),
             outcomes=outcomes,
             backbone=self.config.backbone,
+            cameras=tuple(self.config.cameras),
             chunk=self.settings.chunk,
             steps=steps,
             patience=self.settings.patience,
@@ -438,6 +441,7 @@ class Experiment:
                 for r in self.state.get("redone", [])
             ),
             f"- Settings: {json.dumps(asdict(s))}",
+            "- Observation: state" + (f" and cameras {', '.join(c.cameras)}" if c.cameras else " only"),
             "- Training: " + self._training_summary(),
             "- Pacing: "
             + ("lockstep (simulated time; every tick waits for every node)" if c.lockstep else "real time"),
