@@ -49,14 +49,15 @@ def rollout(
     correct: bool,
     pause_phase: str | None = "carry",
     pause_s: float = PAUSE_S,
+    pause_after_s: float = 0.2,
     speed_b: float = 1.0,
     pause_known: bool = True,
     a_lowers: bool = True,
     b_follows: bool = False,
     stall_twitch_rad: float = 0.0,
 ) -> Rollout:
-    """A ignores its partner (it goes on whatever B does); B is paused for `pause_s` shortly
-    after A's phase `pause_phase` begins (None: never). B's script runs at `speed_b`. With
+    """A ignores its partner (it goes on whatever B does); B is paused for `pause_s`,
+    `pause_after_s` after A's phase `pause_phase` begins (None: never). B's script runs at `speed_b`. With
     `pause_known` False the corrector is not told: to it, B has stalled by itself. With
     `a_lowers` False A's arms stay up through its lower and release phases (it lets go of the
     object up); with `b_follows` B is the Stage-2 demonstrator following A's progress (it lowers
@@ -91,7 +92,8 @@ def rollout(
         if follower is not None:
             action["B"] = follower.act(world.robot_state("B")[0], env, observed(world, "A", tick))
         if pause is None and policies["A"].phase_at(policies["A"]._clock_s)[0] == pause_phase:
-            pause = (tick + 10, tick + 10 + int(pause_s / TICK_S))
+            begin = tick + round(pause_after_s / TICK_S)
+            pause = (begin, begin + int(pause_s / TICK_S))
         paused = pause is not None and pause[0] <= tick < pause[1]
         if paused:  # the console holds B: base stopped, arms where they were
             action["B"] = last["B"].copy()
@@ -206,6 +208,20 @@ def test_once_the_partner_lets_go_a_held_side_is_put_down_alone_before_letting_g
     began = next(tick for c, tick in result.corrector.corrections if c.reason == "release_early")
     assert result.shoulder_a[began:].max() - result.shoulder_a[began] > 0.2, "A's side was put down"
     assert result.corrector.active is None, "handed back once it had let go"
+
+
+def test_a_lift_while_the_partner_holding_its_side_is_paused_is_held_until_it_resumes() -> None:
+    """B holds its side and is paused just as A starts to lift (the tablecloth eval pauses B at
+    `grasp`): A's arms are held down until B goes on, not left to lift A's side alone (which a
+    rule for a partner not holding yet did not see)."""
+    pause = {"pause_phase": "lift", "pause_s": 1.0, "pause_after_s": 0.0, "speed_b": 1.15}
+    uncorrected = rollout("tablecloth", correct=False, **pause)
+    paused = np.flatnonzero(uncorrected.paused)
+    assert uncorrected.shoulder_a[paused[-1]] - uncorrected.shoulder_a[paused[0]] < -0.2, "A lifts alone"
+    result = rollout("tablecloth", correct=True, **pause)
+    assert result.corrector.corrections[0][0].reason == "lift_alone"
+    assert abs(result.shoulder_a[paused[-1]] - result.shoulder_a[paused[0]]) < 0.02, "held down through the pause"
+    assert result.reached == [c.name for c in checkpoints("tablecloth")]
 
 
 def test_a_release_escalated_from_a_base_correction_holds_the_arms_where_they_are_then() -> None:

@@ -27,7 +27,8 @@ intervenes on one robot only near a coordination failure, on only the dims that 
   other holds the cloth up): hold its arms up with the partner's and lower them as it lowers,
   until the same.
 - Before the pair has first lifted together, the watched robot lifts while the partner does
-  not hold its side yet: hold its arms down until it does (or the robot lets go).
+  not hold its side yet, or holds it but is paused: hold its arms down until the partner holds
+  it, unpaused (or the robot lets go).
 
 A correction under way grows when a failure of dims it does not hold yet begins: a release takes
 the grippers on (and the arms), a lowering alone during a base correction takes the arms on.
@@ -147,9 +148,10 @@ class Corrector:
         if self._lowering_alone(env, paused):
             return Correction(ARMS, "lower_alone")
         lifting = max(-own.velocity[i] for i in SHOULDERS) > LIFTING
-        self._lifted_together |= lifting and both_hold
-        if not self._lifted_together and self.robot in holders and self.partner not in holders and lifting:
+        alone = self.partner not in holders or paused  # its side not held yet, or held by a paused partner
+        if not self._lifted_together and self.robot in holders and alone and lifting:
             return Correction(ARMS, "lift_alone")
+        self._lifted_together |= lifting and both_hold
         return None
 
     def _resolved(self, correction: Correction, partner: m.RobotState, env: m.EnvState, paused: bool) -> bool:
@@ -172,7 +174,7 @@ class Corrector:
             led = correction.reason != "release_early" or self._lead_idle_s >= GIVE_UP_S  # a lead waits for B
             stuck = self._partner_still_s >= GIVE_UP_S and not paused and led
             return (self._down(object_height(env)) and settled) or stuck
-        return self.partner in holders or self.robot not in holders
+        return (self.partner in holders and not paused) or self.robot not in holders
 
     def _lowering_alone(self, env: m.EnvState, paused: bool) -> bool:
         """The watched robot lowers the lifted object while the partner, holding it, is stalled
