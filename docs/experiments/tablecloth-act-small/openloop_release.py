@@ -44,7 +44,7 @@ def episode_row(episode: int, samples: list[dict[str, np.ndarray]], models: dict
     ticks = [int(s["tick"]) for s in samples]
     recorded = np.array([s["target"][0, GRIPPERS].mean() for s in samples])
     driven = [bool(s["loss_mask"][0, GRIPPERS].all()) and float(s["weight"]) > 1 for s in samples]
-    lifted = np.flatnonzero(np.array([s["state"][SHOULDER] for s in samples]) < LIFTED_RAD)
+    lifted = np.flatnonzero(np.array([s["state"][-1, SHOULDER] for s in samples]) < LIFTED_RAD)
     after = int(lifted[0]) if len(lifted) else 0
     predicted = {name: predicted_grippers(model, samples) for name, model in models.items()}
     opening = first_open(recorded, after)
