@@ -224,6 +224,40 @@ def test_a_lift_while_the_partner_holding_its_side_is_paused_is_held_until_it_re
     assert result.reached == [c.name for c in checkpoints("tablecloth")]
 
 
+def _state(robot: str, shoulder: float, shoulder_velocity: float = 0.0, gripper_velocity: float = 0.0) -> m.RobotState:
+    position, velocity = np.zeros(ACTION_DIM), np.zeros(ACTION_DIM)
+    position[list(SHOULDERS)], velocity[list(SHOULDERS)] = shoulder, shoulder_velocity
+    position[list(GRIPPERS)], velocity[list(GRIPPERS)] = 1.0, gripper_velocity
+    header = m.Header(stamp_ns=1, seq=1, robot=robot)
+    return m.RobotState(header=header, position=position.tolist(), velocity=velocity.tolist(), holding=True)
+
+
+def _board(z: float, holders: str) -> m.EnvState:
+    grasps = [m.Grasp(gripper=f"{r}/{hand}", target=f"board/{r}_{hand}") for r in holders for hand in ("left", "right")]
+    header = m.Header(stamp_ns=1, seq=1, robot="env")
+    return m.EnvState(
+        header=header,
+        task="painting",
+        object_pose=[0, 0, z, 1, 0, 0, 0],
+        cloth_vertices=[],
+        cloth_shape=[],
+        grasps=grasps,
+    )
+
+
+def test_a_release_escalated_from_a_held_lift_holds_the_arms_with_the_partner_from_there() -> None:
+    """A lifts before B holds its side (held down), then opens its grippers once B holds: the
+    correction grows to a release, and A's arms move with B's shoulders from where B's were,
+    not from where B's were before it held (a shift by all of B's shoulder angle)."""
+    corrector = Corrector("painting")
+    corrector.decide(_state("A", -0.15), _state("B", -0.15), _board(0.62, ""))  # at rest
+    lift = corrector.decide(_state("A", -0.16, shoulder_velocity=-0.2), _state("B", -0.15), _board(0.62, "A"))
+    assert lift is not None and lift.reason == "lift_alone"
+    grown = corrector.decide(_state("A", -0.16, gripper_velocity=-1.0), _state("B", -0.15), _board(0.66, "AB"))
+    assert grown is not None and grown.reason == "release_early"
+    np.testing.assert_allclose(corrector.target()[list(SHOULDERS)], -0.16, atol=1e-9)
+
+
 def test_a_release_escalated_from_a_base_correction_holds_the_arms_where_they_are_then() -> None:
     """A's base is corrected while B is paused; A then lowers and opens its grippers: the arms
     are held where they are then, not pulled back up to where they were when the base was taken."""

@@ -19,9 +19,9 @@ intervenes on one robot only near a coordination failure, on only the dims that 
   down and the partner has stopped lowering, or the partner stands still, unpaused, for
   GIVE_UP_S after the lead is done (it will not lower: hand back, and step in on it again only
   once the partner has moved on, its base MOVED_M or an arm joint MOVED_RAD from where it
-  stood: a jitter in place is no move). Once it is down it lets go itself, arms still, then hands back.
-  Once the partner has let go, it puts its own side down alone (led to the placing pose) and
-  lets go there.
+  stood: a jitter in place is no move). Once it is down it lets go itself, arms still, then
+  hands back. Once the partner has let go, it puts its own side down alone (led to the placing
+  pose) and lets go there.
 - The watched robot lowers its side while the object is lifted and the partner, still holding,
   is stalled or paused (a phase mismatch at place; on the tablecloth, one side lowering while the
   other holds the cloth up): hold its arms up with the partner's and lower them as it lowers,
@@ -167,7 +167,7 @@ class Corrector:
         holders = self._holders(env)
         if correction.reason in PLACING:
             # Down with the partner's lowering over (a board still levered up on its side springs
-            # back when let go), or the partner let go, or it will not lower.
+            # back when let go), or it will not lower; once it let go, down alone.
             if self.partner not in holders:  # it let go: the side this robot holds goes down, alone
                 return self._down(object_height(env)) or self._lead_idle_s >= GIVE_UP_S
             settled = self._partner_still_s >= STALL_S
@@ -221,7 +221,8 @@ class Corrector:
         self._observe(own, partner)
         self._follow = partner_base_command(self.task, own.position, partner)
         partner_holds = self.partner in self._holders(env)
-        if partner_holds:  # once it has let go, its arms (retreating) no longer move the object
+        placing = self.active is not None and self.active.reason in PLACING
+        if partner_holds or not placing:  # once it let go, its arms (retreating) no longer move the object
             self._partner_shoulders = np.asarray(partner.position, dtype=float)[list(SHOULDERS)]
         grown = self._escalation(env, own, paused) if self.active is not None else None
         if self.active is None or grown is not None:
