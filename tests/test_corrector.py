@@ -224,15 +224,21 @@ def test_a_lift_while_the_partner_holding_its_side_is_paused_is_held_until_it_re
     assert result.reached == [c.name for c in checkpoints("tablecloth")]
 
 
-def _state(robot: str, shoulder: float, shoulder_velocity: float = 0.0, gripper_velocity: float = 0.0) -> m.RobotState:
-    position, velocity = np.zeros(ACTION_DIM), np.zeros(ACTION_DIM)
-    position[list(SHOULDERS)], velocity[list(SHOULDERS)] = shoulder, shoulder_velocity
-    position[list(GRIPPERS)], velocity[list(GRIPPERS)] = 1.0, gripper_velocity
+def _robot(robot: str, position: np.ndarray, velocity: np.ndarray) -> m.RobotState:
     header = m.Header(stamp_ns=1, seq=1, robot=robot)
     return m.RobotState(header=header, position=position.tolist(), velocity=velocity.tolist(), holding=True)
 
 
-def _board(z: float, holders: str) -> m.EnvState:
+def _arms(robot: str, shoulder: float, shoulder_velocity: float = 0.0, gripper_velocity: float = 0.0) -> m.RobotState:
+    """A robot state with only the shoulders and grippers set (grippers closed)."""
+    position, velocity = np.zeros(ACTION_DIM), np.zeros(ACTION_DIM)
+    position[list(SHOULDERS)], velocity[list(SHOULDERS)] = shoulder, shoulder_velocity
+    position[list(GRIPPERS)], velocity[list(GRIPPERS)] = 1.0, gripper_velocity
+    return _robot(robot, position, velocity)
+
+
+def _board(z: float, holders: str = "AB") -> m.EnvState:
+    """The painting's board at height z, held with both hands by each of `holders`."""
     grasps = [m.Grasp(gripper=f"{r}/{hand}", target=f"board/{r}_{hand}") for r in holders for hand in ("left", "right")]
     header = m.Header(stamp_ns=1, seq=1, robot="env")
     return m.EnvState(
@@ -250,10 +256,10 @@ def test_a_release_escalated_from_a_held_lift_holds_the_arms_with_the_partner_fr
     correction grows to a release, and A's arms move with B's shoulders from where B's were,
     not from where B's were before it held (a shift by all of B's shoulder angle)."""
     corrector = Corrector("painting")
-    corrector.decide(_state("A", -0.15), _state("B", -0.15), _board(0.62, ""))  # at rest
-    lift = corrector.decide(_state("A", -0.16, shoulder_velocity=-0.2), _state("B", -0.15), _board(0.62, "A"))
+    corrector.decide(_arms("A", -0.15), _arms("B", -0.15), _board(0.62, ""))  # at rest
+    lift = corrector.decide(_arms("A", -0.16, shoulder_velocity=-0.2), _arms("B", -0.15), _board(0.62, "A"))
     assert lift is not None and lift.reason == "lift_alone"
-    grown = corrector.decide(_state("A", -0.16, gripper_velocity=-1.0), _state("B", -0.15), _board(0.66, "AB"))
+    grown = corrector.decide(_arms("A", -0.16, gripper_velocity=-1.0), _arms("B", -0.15), _board(0.66, "AB"))
     assert grown is not None and grown.reason == "release_early"
     np.testing.assert_allclose(corrector.target()[list(SHOULDERS)], -0.16, atol=1e-9)
 
@@ -262,38 +268,20 @@ def test_a_release_escalated_from_a_base_correction_holds_the_arms_where_they_ar
     """A's base is corrected while B is paused; A then lowers and opens its grippers: the arms
     are held where they are then, not pulled back up to where they were when the base was taken."""
     corrector = Corrector("painting")
-    board = ("A_left", "A_right", "B_left", "B_right")
-    grasps = [m.Grasp(gripper=f"{side[0]}/{side[2:]}", target=f"board/{side}") for side in board]
-
-    def env(z: float) -> m.EnvState:
-        header = m.Header(stamp_ns=0, seq=0, robot="env")
-        return m.EnvState(
-            header=header,
-            task="painting",
-            object_pose=[0, 0, z, 1, 0, 0, 0],
-            cloth_vertices=[],
-            cloth_shape=[],
-            grasps=grasps,
-        )
-
-    def state(robot: str, position: np.ndarray, velocity: np.ndarray) -> m.RobotState:
-        header = m.Header(stamp_ns=0, seq=0, robot=robot)
-        return m.RobotState(header=header, position=position.tolist(), velocity=velocity.tolist(), holding=True)
-
     lifted = np.zeros(ACTION_DIM)
     lifted[list(SHOULDERS)] = -0.5
     still, carrying = np.zeros(ACTION_DIM), np.zeros(ACTION_DIM)
     carrying[1] = 0.1
-    corrector.decide(state("A", lifted, still), state("B", lifted, still), env(0.62), paused=True)  # at rest
+    corrector.decide(_robot("A", lifted, still), _robot("B", lifted, still), _board(0.62), paused=True)  # at rest
     found = None
     for _ in range(10):
-        found = corrector.decide(state("A", lifted, carrying), state("B", lifted, still), env(0.72), paused=True)
+        found = corrector.decide(_robot("A", lifted, carrying), _robot("B", lifted, still), _board(0.72), paused=True)
     assert found is not None and found.reason == "partner_stalled"
     lowered = lifted.copy()
     lowered[list(SHOULDERS)] = -0.3
     opening = still.copy()
     opening[list(GRIPPERS)] = -1.0
-    found = corrector.decide(state("A", lowered, opening), state("B", lifted, still), env(0.70), paused=True)
+    found = corrector.decide(_robot("A", lowered, opening), _robot("B", lifted, still), _board(0.70), paused=True)
     assert found is not None and found.reason == "release_early"
     target = corrector.target()
     assert np.allclose(target[list(SHOULDERS)], -0.3), target[list(SHOULDERS)]
