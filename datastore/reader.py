@@ -4,7 +4,8 @@ A sample at tick t of one robot:
 - history: HISTORY_FRAMES ticks out of the last `history` (t included), sampled
   logarithmically (denser near now), oldest first: state (position, velocity), arm torques,
   the previous action (the one applied at the tick before each), optionally camera images;
-  with a validity flag for ticks before the episode start;
+  with a validity flag for ticks before the episode start (or, with `history_start="held"`,
+  those ticks read as the robot standing still, holding, where it started);
 - target: the K actions from t on (zero past the episode end);
 - loss mask (K x 17): the recorded intervention mask, one exactly where a person drove that dim
   on that tick (every dim of the teleoperated robot in a demonstration, the corrected dims of a
@@ -20,9 +21,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal, get_args
 
 import cv2
 import numpy as np
+
+from server.protocol.layout import BASE
 
 from . import channels as ch
 from .catalog import EpisodeInfo, list_episodes
@@ -49,10 +53,29 @@ def log_offsets(history: int, frames: int) -> np.ndarray:
     return np.array(out, dtype=np.int64)
 
 
+HistoryStart = Literal["invalid", "held"]
+
+
+def held_action(position: np.ndarray) -> np.ndarray:
+    """The action that holds a robot at proprio `position`: zero base velocity, arms and grippers
+    where they are (what the console applies while it holds a robot still)."""
+    action = np.array(position, dtype=np.float64, copy=True)
+    action[list(BASE)] = 0.0
+    return action
+
+
+def check_history_start(start: str) -> None:
+    if start not in get_args(HistoryStart):
+        raise ValueError(f"unknown history start {start!r}; choose one of {get_args(HistoryStart)}")
+
+
 @dataclass(frozen=True)
 class ReaderConfig:
     history: int = 30
     history_frames: int = 12
+    history_start: HistoryStart = "invalid"
+    """History slots before a stretch's first tick: "invalid" (flagged, prev action zero) or
+    "held" (as if the robot had stood still there, holding: valid, prev action the hold)."""
     chunk: int = 100  # K
     intervention_weight: float = 5.0
     stages: tuple[str, ...] = ()  # empty: all
@@ -62,6 +85,9 @@ class ReaderConfig:
     cameras: tuple[str, ...] = ()  # camera names ("top", "left_wrist", ...) to return images of
     supervised_only: bool = True  # skip samples whose loss mask is all zero
     partner_masks: bool = False  # also return each image's recorded partner mask (Stage 1 masking)
+
+    def __post_init__(self) -> None:
+        check_history_start(self.history_start)
 
 
 @dataclass
@@ -142,7 +168,10 @@ class DatasetReader:
         valid = past >= first
         at = np.clip(past, first, None)
         previous = past - 1
-        prev_actions = np.where((previous >= first)[:, None], arrays.action[np.clip(previous, first, None)], 0.0)
+        before = held_action(arrays.position[first]) if self.config.history_start == "held" else 0.0
+        prev_actions = np.where((previous >= first)[:, None], arrays.action[np.clip(previous, first, None)], before)
+        if self.config.history_start == "held":
+            valid = np.ones_like(valid)
         future = np.arange(t, t + k)
         inside = future < steps
         target = np.where(inside[:, None], arrays.action[np.clip(future, None, steps - 1)], 0.0)

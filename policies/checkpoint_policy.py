@@ -15,6 +15,7 @@ class CheckpointPolicy:
     def __init__(self, checkpoint: Path) -> None:
         self.model, self.record = load_model(checkpoint)
         self.chunk = self.model.config.chunk
+        self.history_start = self.model.config.history_start
         self.cameras = self.model.config.cameras
         self.checkpoint = Path(checkpoint)
         self.sha256 = file_sha256(self.checkpoint)  # recorded with every episode it drives

@@ -12,6 +12,7 @@ from typing import Self
 import torch
 from torch import nn
 
+from datastore.reader import HistoryStart
 from server.protocol.layout import ACTION_DIM, TORQUE_DIM
 
 from .vision import make_backbone
@@ -91,6 +92,7 @@ class BackboneConfig:
     state_latent: int = 64
     gru_hidden: int = 128
     history_frames: int = 12
+    history_start: HistoryStart = "held"  # how history slots before the start read
     cameras: tuple[str, ...] = ()
     backbone: str = "small_cnn"  # or a local torch.export .pt2 file (frozen), never a download
     dropout: float = 0.1

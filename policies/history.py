@@ -1,7 +1,8 @@
 """The live history a policy sees, built exactly as the training reader builds it
 (datastore.reader): one entry per robot control tick; history slots log-spaced over the last
 `history` ticks, oldest first; the previous action of a slot is the action applied on the tick
-before it; slots before the first entry repeat it and are marked invalid."""
+before it; slots before the first entry repeat it and are marked invalid, or with `start="held"`
+read as the robot standing still there, holding (valid, previous action the hold)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datastore.reader import log_offsets
+from datastore.reader import HistoryStart, check_history_start, held_action, log_offsets
 from server.protocol.layout import ACTION_DIM, TORQUE_DIM
 
 from .interface import Observation
@@ -27,8 +28,10 @@ class Entry:
 
 
 class HistoryBuffer:
-    def __init__(self, history: int = 30, frames: int = 12) -> None:
+    def __init__(self, history: int = 30, frames: int = 12, start: HistoryStart = "invalid") -> None:
+        check_history_start(start)
         self.history = history
+        self.start = start
         self.offsets = log_offsets(history, frames)
         self._entries: deque[Entry] = deque(maxlen=history + 1)  # +1: the action before the oldest slot
 
@@ -67,15 +70,13 @@ class HistoryBuffer:
         entries = list(self._entries)
         newest = len(entries) - 1
         slots = newest - self.offsets[::-1]  # oldest first
-        valid = slots >= 0
+        valid = slots >= 0 if self.start == "invalid" else np.ones(len(slots), dtype=bool)
+        before = np.zeros(ACTION_DIM) if self.start == "invalid" else held_action(entries[0].position)
         at = np.clip(slots, 0, None)
         state = np.stack([np.concatenate([entries[i].position, entries[i].velocity]) for i in at])
         torques = np.stack([entries[i].torques for i in at])
         prev = np.stack(
-            [
-                entries[i - 1].action if i - 1 >= 0 and s - 1 >= 0 else np.zeros(ACTION_DIM)
-                for i, s in zip(at, slots, strict=True)
-            ]
+            [entries[i - 1].action if i - 1 >= 0 and s - 1 >= 0 else before for i, s in zip(at, slots, strict=True)]
         )
         cameras = entries[newest].images.keys()
         images = {name: np.stack([entries[i].images[name] for i in at]) for name in cameras}

@@ -13,6 +13,7 @@ from typing import Protocol
 
 import numpy as np
 
+from datastore.reader import HistoryStart
 from server.protocol.layout import ACTION_DIM
 
 
@@ -31,6 +32,7 @@ class Policy(Protocol):
     callers run it off the control loop (async_runner.AsyncPolicyRunner)."""
 
     chunk: int  # K
+    history_start: HistoryStart  # how its history reads before the episode's first tick
 
     def reset(self) -> None:
         """Forget internal state (a new episode, or control handed back from a person)."""

@@ -64,7 +64,7 @@ class PolicyNode:
         self.bus = bus
         self.cameras = cameras
         self.console = console
-        self.history = HistoryBuffer()
+        self.history = HistoryBuffer(start=policy.history_start)
         self.ensembler = TemporalEnsembler(policy.chunk, alpha)
         self.runner = AsyncPolicyRunner(policy)
         self.variation = VariationApplier()

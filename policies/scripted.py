@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from datastore.reader import HistoryStart
 from server.protocol.layout import ACTION_DIM, BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
 from server.sim.scenes import GRASP_ARM
 
@@ -69,6 +70,8 @@ PHASES = {
 
 
 class ScriptedPolicy:
+    history_start: HistoryStart = "invalid"  # it reads only the newest slot
+
     def __init__(
         self,
         task: str,

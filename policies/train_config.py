@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 if TYPE_CHECKING:
     from .act import ActConfig
@@ -53,6 +53,10 @@ class TrainConfig:
     """ACT: the history token among the encoder's inputs (--no-history-token: the ablation)."""
     cascaded_head: bool = True
     """ACT: the base-then-arm head (--no-cascaded-head: one flat head, the ablation)."""
+    history_start: Literal["held", "invalid"] | None = None
+    """History slots before an episode's first tick: held (read as the robot standing still,
+    holding, where it started) or invalid (flagged and zeroed, as checkpoints made before
+    2026-12-19 were trained). Default: held, or --init's when fine-tuning."""
     init: Path | None = None
     """Fine-tune: start from this checkpoint's weights and normalization (pi_A(3) from pi_A(1));
     its backbone and model settings must be the ones given here."""
@@ -61,6 +65,8 @@ class TrainConfig:
         from .backbones import model_config  # torch loads only when training starts
 
         overrides: dict[str, object] = {"chunk": self.chunk, "cameras": self.cameras}
+        if self.history_start is not None:
+            overrides["history_start"] = self.history_start
         if self.backbone == "act":
             overrides |= {"use_cvae": self.use_cvae, "history_token": self.history_token}
             overrides["cascaded_head"] = self.cascaded_head

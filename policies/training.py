@@ -11,7 +11,7 @@ import json
 import logging
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -123,12 +123,15 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
 
 def _train(config: TrainConfig, progress: bool, workers: Workers) -> TrainResult:
     torch.manual_seed(config.seed)
+    if config.history_start is None and config.init is not None:  # a fine-tune reads its start as its init did
+        config = replace(config, history_start=load_model(config.init)[1]["model"]["history_start"])
     model_config = config.model_config()
     init = init_record(config, model_config)
     reader = DatasetReader(
         config.dataset,
         ReaderConfig(
             history_frames=model_config.history_frames,
+            history_start=model_config.history_start,
             chunk=config.chunk,
             intervention_weight=config.intervention_weight,
             stages=config.stages,
@@ -317,7 +320,9 @@ def load_model(path: Path) -> tuple[Any, dict]:
     record = torch.load(path, map_location="cpu", weights_only=False)
     if not isinstance(record, dict) or record.get("kind") != CHECKPOINT_KIND:
         raise ValueError(f"{path} is not an SAI policy checkpoint")
-    model = build_model(record["backbone"], config_from_record(record["backbone"], record["model"]))
+    config = config_from_record(record["backbone"], record["model"])
+    record["model"] = config_record(config)  # with the defaults of fields it predates
+    model = build_model(record["backbone"], config)
     model.load_state_dict(record["state_dict"])
     model.eval()
     return model, record

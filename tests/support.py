@@ -421,7 +421,7 @@ def policy_stack(tmp_path: str, operator: str = "op") -> Iterator[PolicyStack]:
 def run_in_world(world: SimWorld, policies: Mapping[str, Policy], seconds: float) -> Iterator[int]:
     """Step an in-process SimWorld with each robot's policy at 50 Hz (each acts on its own
     history, first action of each chunk); yields each tick after the world stepped."""
-    history = {robot: HistoryBuffer() for robot in policies}
+    history = {robot: HistoryBuffer(start=policy.history_start) for robot, policy in policies.items()}
     last = {robot: np.zeros(ACTION_DIM) for robot in policies}
     for tick in range(int(seconds / 0.02)):
         for robot, policy in policies.items():

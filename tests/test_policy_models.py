@@ -132,7 +132,8 @@ def test_a_small_act_model_overfits_a_tiny_recorded_dataset(tiny_dataset: Path, 
     model, record = load_model(result.path)
     assert record["robot"] == "A" and len(record["manifest"]) == 2
     assert all(len(entry["sha256"]) == 64 for entry in record["manifest"])
-    reader = DatasetReader(tiny_dataset, ReaderConfig(chunk=K))
+    assert model.config.history_start == "held"  # tick 25 has slots before the start: both read them so
+    reader = DatasetReader(tiny_dataset, ReaderConfig(chunk=K, history_start="held"))
     sample = reader.sample(25)
     batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in sample.items() if k != "robot"}
     predicted = model.predict_actions(batch)[0].numpy()
@@ -140,12 +141,12 @@ def test_a_small_act_model_overfits_a_tiny_recorded_dataset(tiny_dataset: Path, 
     assert error < 0.03, f"predicted actions are off by {error:.3f} (targets span 0 .. 0.49)"
 
     # Behind the Policy interface, fed by the live history, the checkpoint predicts the same.
-    live = HistoryBuffer()
+    policy = CheckpointPolicy(result.path)
+    live = HistoryBuffer(start=policy.history_start)
     for tick in range(26):
         live.push(
             tick, np.full(17, float(tick)), np.full(17, 10.0 + tick), np.full(17, 0.01 * tick), np.full(12, 20.0 + tick)
         )
-    policy = CheckpointPolicy(result.path)
     assert len(policy.sha256) == 64
     np.testing.assert_allclose(policy.predict(live.observation()), predicted, atol=1e-5)
 
@@ -200,7 +201,10 @@ def test_early_stopping_keeps_the_weights_of_the_best_heldout_report(tiny_datase
     assert record["steps_run"] == history[-1]["step"] == best["step"] + 30, "three reports after its best"
     assert record["best_step"] == best["step"]
     # The checkpoint holds the best report's weights: its held-out loss is that report's.
-    reader = DatasetReader(tiny_dataset, ReaderConfig(chunk=10, history_frames=model.config.history_frames))
+    reader_config = ReaderConfig(
+        chunk=10, history_frames=model.config.history_frames, history_start=model.config.history_start
+    )
+    reader = DatasetReader(tiny_dataset, reader_config)
     heldout = [e["index"] for e in record["manifest"] if e["split"] == "heldout"]
     data = {k: torch.from_numpy(v) for k, v in reader.arrays(images=True).items() if k != "robot"}
     keep = torch.isin(data["episode"], torch.tensor(heldout, dtype=data["episode"].dtype))
@@ -262,7 +266,7 @@ def test_a_small_diffusion_model_overfits_a_tiny_recorded_dataset(tiny_dataset: 
     assert last < 0.05 * first, f"loss only fell from {first:.4f} to {last:.4f}"
     policy = CheckpointPolicy(result.path)
     assert policy.record["backbone"] == "diffusion"
-    reader = DatasetReader(tiny_dataset, ReaderConfig(chunk=K))
+    reader = DatasetReader(tiny_dataset, ReaderConfig(chunk=K, history_start=policy.history_start))
     for index in (5, 25, 45):
         sample = reader.sample(index)
         batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in sample.items() if k != "robot"}
@@ -313,6 +317,33 @@ def test_fine_tuning_starts_from_the_given_checkpoint_and_refuses_another_model(
         train(TrainConfig(dataset=tiny_dataset, out=tmp_path / "x.pt", chunk=2 * K, steps=1, init=base.path))
     with pytest.raises(ValueError, match="a policy for robot A, not B"):
         train(TrainConfig(dataset=tiny_dataset, out=tmp_path / "x.pt", robot="B", chunk=K, steps=1, init=base.path))
+
+
+def test_a_checkpoint_from_before_held_starts_keeps_reading_its_history_as_invalid(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    """New checkpoints read the history before an episode's start as held; one made before the
+    field existed was trained on invalid starts, is deployed with them, and a fine-tune from it
+    keeps them (its weights learned that input)."""
+    new = train(TrainConfig(dataset=tiny_dataset, out=tmp_path / "new.pt", chunk=K, steps=2), progress=False)
+    assert CheckpointPolicy(new.path).history_start == "held"
+    record = torch.load(new.path, map_location="cpu", weights_only=False)
+    del record["model"]["history_start"]
+    torch.save(record, tmp_path / "old.pt")
+    assert CheckpointPolicy(tmp_path / "old.pt").history_start == "invalid"
+    tuned = train(
+        TrainConfig(dataset=tiny_dataset, out=tmp_path / "tuned.pt", chunk=K, steps=2, init=tmp_path / "old.pt"),
+        progress=False,
+    )
+    assert load_model(tuned.path)[1]["model"]["history_start"] == "invalid"
+    with pytest.raises(ValueError, match="not the act model"):
+        train(
+            TrainConfig(
+                dataset=tiny_dataset, out=tmp_path / "x.pt", chunk=K, steps=1, init=new.path, history_start="invalid"
+            )
+        )
+    with pytest.raises(ValueError, match="unknown history start"):
+        ReaderConfig(history_start="soon")  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize("kind", [Normalizer, MinMaxNormalizer])

@@ -13,6 +13,7 @@ from mcap.reader import make_reader
 from datastore import channels as ch
 from datastore.catalog import read_info
 from datastore.layout import DatasetLayout
+from datastore.reader import HistoryStart
 from policies.interface import Observation
 from policies.node import PolicyNode
 from policies.training import TrainConfig, train
@@ -37,6 +38,7 @@ class TurnLeftWaist:
     """Holds the pose it first sees, with the left waist TURN further and the base still."""
 
     chunk = 20
+    history_start: HistoryStart = "invalid"
 
     def __init__(self) -> None:
         self.start: np.ndarray | None = None

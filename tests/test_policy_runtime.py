@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datastore.reader import DatasetReader, ReaderConfig
+from datastore.reader import DatasetReader, HistoryStart, ReaderConfig
 from policies.async_runner import AsyncPolicyRunner
 from policies.executors import ChunkExecutor, TemporalEnsembler
 from policies.history import HistoryBuffer
@@ -57,9 +57,10 @@ def test_plain_chunk_execution_plays_a_chunk_then_switches() -> None:
     assert ex.action(2) is None
 
 
-def test_the_live_history_is_what_the_training_reader_reads(tmp_path: Path) -> None:
-    reader = DatasetReader(record_demo(tmp_path, ticks=40), ReaderConfig(chunk=4))
-    live = HistoryBuffer(history=30, frames=12)
+@pytest.mark.parametrize("start", ["invalid", "held"])
+def test_the_live_history_is_what_the_training_reader_reads(tmp_path: Path, start: HistoryStart) -> None:
+    reader = DatasetReader(record_demo(tmp_path, ticks=40), ReaderConfig(chunk=4, history_start=start))
+    live = HistoryBuffer(history=30, frames=12, start=start)
     for tick in range(40):
         live.push(
             tick, np.full(17, float(tick)), np.full(17, 10.0 + tick), np.full(17, 0.01 * tick), np.full(12, 20.0 + tick)
@@ -71,6 +72,17 @@ def test_the_live_history_is_what_the_training_reader_reads(tmp_path: Path) -> N
         np.testing.assert_allclose(obs.torques, sample["torques"], rtol=1e-6)
         np.testing.assert_allclose(obs.prev_actions, sample["prev_actions"], rtol=1e-6, atol=1e-7)
         assert (obs.valid == sample["history_valid"]).all()
+    first = HistoryBuffer(start=start)
+    position = np.arange(1.0, 18.0)
+    first.push(0, position, np.zeros(17), np.full(17, 9.0))
+    obs = first.observation()
+    np.testing.assert_allclose(obs.state[:, :17], np.tile(position, (12, 1)))
+    if start == "held":  # as if the robot had stood still where it starts, holding there
+        assert obs.valid.all()
+        np.testing.assert_allclose(obs.prev_actions, np.tile(np.r_[0.0, 0.0, 0.0, position[3:]], (12, 1)))
+    else:
+        assert obs.valid.tolist() == [False] * 11 + [True]
+        assert not obs.prev_actions.any()
 
 
 class SlowModel:
@@ -78,6 +90,7 @@ class SlowModel:
     so the right action for tick t is exactly t however late the answer comes."""
 
     chunk = 20
+    history_start: HistoryStart = "invalid"
 
     def reset(self) -> None:
         pass

@@ -15,7 +15,7 @@ from datastore import channels as ch
 from datastore.catalog import read_info
 from datastore.episode_arrays import load_episode
 from datastore.layout import DatasetLayout
-from datastore.reader import DatasetReader, ReaderConfig
+from datastore.reader import DatasetReader, HistoryStart, ReaderConfig
 from policies.interface import Observation
 from policies.node import PolicyNode
 from server.protocol import messages as m
@@ -34,6 +34,7 @@ class TurnWaist:
     robot turn slower."""
 
     chunk = 20
+    history_start: HistoryStart = "invalid"
 
     def __init__(self) -> None:
         self.start: np.ndarray | None = None

@@ -12,7 +12,7 @@ from mcap.reader import make_reader
 
 from datastore import channels as ch
 from datastore.layout import DatasetLayout
-from datastore.reader import DatasetReader, ReaderConfig
+from datastore.reader import DatasetReader, HistoryStart, ReaderConfig
 from policies.interface import Observation
 from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
@@ -100,6 +100,7 @@ class SweepWaist:
     """Sweeps the left waist around the first pose it sees, 0.5 Hz: every tick's command differs."""
 
     chunk = 20
+    history_start: HistoryStart = "invalid"
 
     def __init__(self) -> None:
         self.start: np.ndarray | None = None

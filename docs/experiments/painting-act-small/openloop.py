@@ -22,7 +22,11 @@ def main(root: Path) -> None:
     for name, stages in (("pi_B1", ("stage1",)), ("pi_B2", ("stage2",))):
         model, _ = load_model(root / "checkpoints" / f"{name}.pt")
         config = ReaderConfig(
-            history_frames=model.config.history_frames, chunk=model.config.chunk, stages=stages, robots=("B",)
+            history_frames=model.config.history_frames,
+            history_start=model.config.history_start,
+            chunk=model.config.chunk,
+            stages=stages,
+            robots=("B",),
         )
         reader = DatasetReader(root / "dataset", config)
         errors, predicted, wanted = [], [], []

@@ -28,6 +28,7 @@ STRIDE = 5  # every 5th sample
 def samples(root: Path, model, stage: str) -> list[dict]:
     config = ReaderConfig(
         history_frames=model.config.history_frames,
+        history_start=model.config.history_start,
         chunk=model.config.chunk,
         stages=(stage,),
         robots=("A",),

@@ -20,7 +20,11 @@ VX, STATE_VX = 0, 17  # vx in the action, and in the state (position 17 + veloci
 def main(root: Path) -> None:
     model, _ = load_model(root / "checkpoints" / "pi_A1.pt")
     config = ReaderConfig(
-        history_frames=model.config.history_frames, chunk=model.config.chunk, stages=("stage1",), robots=("A",)
+        history_frames=model.config.history_frames,
+        history_start=model.config.history_start,
+        chunk=model.config.chunk,
+        stages=("stage1",),
+        robots=("A",),
     )
     reader = DatasetReader(root / "dataset", config)
     predicted, wanted, moving = [], [], []

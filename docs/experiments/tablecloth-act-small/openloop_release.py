@@ -64,7 +64,8 @@ def episode_row(episode: int, samples: list[dict[str, np.ndarray]], models: dict
 def main(root: Path) -> None:
     models = {name: load_model(root / "checkpoints" / f"{name}.pt")[0] for name in MODELS}
     chunk, frames = models["pi_A3"].config.chunk, models["pi_A3"].config.history_frames
-    config = ReaderConfig(history_frames=frames, chunk=chunk, stages=("stage3",), robots=("A",))
+    start = models["pi_A3"].config.history_start  # pi_A3 is fine-tuned from pi_A1: they read it alike
+    config = ReaderConfig(history_frames=frames, history_start=start, chunk=chunk, stages=("stage3",), robots=("A",))
     reader = DatasetReader(root / "dataset", config)
     by_episode: dict[int, list[dict[str, np.ndarray]]] = {}
     for i in range(len(reader)):
