@@ -8,6 +8,7 @@ import bisect
 import time
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -16,10 +17,11 @@ from policies.interface import Observation
 from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
 from server.eval.background import BackgroundEval
-from server.eval.checkpoints import CheckpointTracker, Reached, checkpoints
+from server.eval.checkpoints import PAINTING_TABLE_HALF_M, CheckpointTracker, Reached, checkpoints
 from server.eval.config import EvalConfig, PausePlan
 from server.eval.proposals import propose
 from server.eval.runner import EvalError, EvalRunner
+from server.protocol import messages as m
 from server.sim.backend import env_state_of
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
@@ -61,6 +63,30 @@ def test_a_pair_that_falls_out_of_phase_reaches_no_later_checkpoints() -> None:
     # A does not wait for a partner 3 s late: the painting is never held by both.
     knobs: dict[str, dict[str, object]] = {"A": {"ignore_partner": True}, "B": {"delay_s": 3.0}}
     assert [r.name for r, _ in scripted_rollout("painting", 1, knobs)] == []
+
+
+def board_states(carried_y: float) -> list[m.EnvState]:
+    """A painting carried together to `carried_y` and let go there at table height."""
+    both = [m.Grasp(gripper=f"{robot}/left", target=f"board/{robot}_left") for robot in "AB"]
+    poses = [(0.0, 0.0, 0.62, both), (0.0, 0.0, 0.72, both), (0.0, 0.1, 0.72, both), (0.0, carried_y, 0.72, both)]
+    poses += [(0.0, carried_y, 0.62, both), (0.0, carried_y, 0.62, [])]
+    header = m.Header(stamp_ns=0, seq=0, robot=m.ENV_ID)
+    return [m.EnvState(header, "painting", [x, y, z, 1.0, 0.0, 0.0, 0.0], [], [], grasps) for x, y, z, grasps in poses]
+
+
+def test_a_painting_let_go_past_the_tables_edge_is_not_placed() -> None:
+    """Released at table height with its centre beyond the table top, the board tips off and falls:
+    no placing (the painting's table is 0.72 m long in y; its demonstrations carry 0.26 m)."""
+    for carried_y, placed in ((0.3, True), (0.5, False), (-0.5, False)):
+        tracker = CheckpointTracker("painting")
+        reached = [r.name for state in board_states(carried_y) for r in tracker.update(state)]
+        assert ("place" in reached) == placed, (carried_y, reached)
+        assert reached[:4] == ["grasp", "lift", "enter_path", "transport"]
+    scene = build_scene("painting")
+    model = mujoco.MjModel.from_xml_string(scene.xml)
+    table_top = model.geom("table_top")
+    assert tuple(table_top.size[:2]) == pytest.approx(PAINTING_TABLE_HALF_M)
+    assert table_top.pos[:2] == pytest.approx([0.0, 0.0])
 
 
 def test_a_pause_plan_is_checked_against_the_task() -> None:

@@ -24,6 +24,9 @@ TRANSPORTED_M = 0.18  # horizontal travel of a completed transport
 CLOTH_LIFTED_M = 0.05
 CLOTH_SPREAD = 0.9  # the cloth's extent, as a fraction of its extent at rest (both axes)
 CLOTH_DOWN_M = 0.02
+# The painting's table top, centred on the world origin (server/sim/scenes.py builds it). A board
+# let go at table height with its centre beyond it tips off the edge: that is no placing.
+PAINTING_TABLE_HALF_M = (0.32, 0.36)
 # Each task's object back on the table: below this rise, letting go of it is no premature release.
 DOWN_M = {"painting": SET_DOWN_M, "tablecloth": CLOTH_DOWN_M}
 # Largest gap between the two robots' grasps (or releases) of a synchronized checkpoint.
@@ -91,6 +94,11 @@ class Scene:
     def tilt(self) -> float:
         return board_tilt(self.env.object_pose)
 
+    def over_table(self) -> bool:
+        """The board's centre is above the table top (so the table carries it)."""
+        half_x, half_y = PAINTING_TABLE_HALF_M
+        return abs(self.env.object_pose[0]) <= half_x and abs(self.env.object_pose[1]) <= half_y
+
     # Cloth.
     def cloth(self, env: m.EnvState) -> np.ndarray:
         return np.asarray(env.cloth_vertices, dtype=float).reshape(-1, 3)
@@ -127,6 +135,7 @@ TASK_CHECKPOINTS: dict[str, tuple[tuple[Checkpoint, Condition], ...]] = {
             lambda s: (
                 not s.robots_holding("board")
                 and abs(s.rise()) < SET_DOWN_M
+                and s.over_table()
                 and s.travel() > TRANSPORTED_M
                 and s.tilt() < LEVEL_RAD
             ),
