@@ -12,15 +12,15 @@ from datastore.catalog import read_info
 from datastore.layout import DatasetLayout
 from datastore.reader import DatasetReader, ReaderConfig
 from policies.history import HistoryBuffer
-from policies.scripted import PHASES, ScriptedPolicy
-from server.eval.checkpoints import CheckpointTracker, checkpoints
+from policies.scripted import PHASES, Phase, ScriptedPolicy
+from server.eval.checkpoints import PAINTING_TABLE_HALF_M, CheckpointTracker, checkpoints
 from server.eval.proposals import propose
 from server.protocol import messages as m
-from server.protocol.layout import LEFT_ARM
+from server.protocol.layout import BASE, LEFT_ARM
 from server.sim.backend import env_state_of
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from server.teleop.demonstrator import TICK_S, Demonstrator, DemoStyle
+from server.teleop.demonstrator import TABLE_EDGE_STOP_M, TICK_S, Demonstrator, DemoStyle
 from server.teleop.scripted_operator import ScriptedOperator
 from tests.support import RobotClient, client_bus, console_process, sim_process, wait_until
 
@@ -118,14 +118,18 @@ def rollout_against_scripted_a(
     lead: str,
     b_path: list[float] | None = None,
     shoulders: list[tuple[float, float]] | None = None,
+    a_carry_s: float | None = None,
+    carried: list[tuple[float, np.ndarray]] | None = None,
 ) -> list[str]:
-    """Scripted A (the stand-in for a deployed pi_A(1), varied in speed and start) with a
-    demonstrator driving B: the checkpoints the pair reaches (and B's base x, and A's and B's
-    left shoulder lift, per tick)."""
+    """Scripted A (the stand-in for a deployed pi_A(1), varied in speed and start, carrying for
+    `a_carry_s` if given) with a demonstrator driving B: the checkpoints the pair reaches (and
+    per tick B's base x, A's and B's left shoulder lift, the board's y with B's base command)."""
     build = build_scene(task)
     world = SimWorld(build.xml, build.spec)
     world.reset(0)
     policy_a = ScriptedPolicy(task, "A", speed=speed, delay_s=delay_s)
+    if a_carry_s is not None:
+        policy_a.phases = tuple(Phase("carry", a_carry_s) if p.name == "carry" else p for p in policy_a.phases)
     history, last = HistoryBuffer(), np.zeros(17)
     demonstrator = Demonstrator(task, "B", DemoStyle.draw(5), lead=lead)
     tracker = CheckpointTracker(task)
@@ -139,7 +143,10 @@ def rollout_against_scripted_a(
         reached += [r.name for r in tracker.update(env)]
         header = m.Header(stamp_ns=tick, seq=tick, robot="A")
         seen = m.RobotState(header=header, position=position.tolist(), velocity=velocity.tolist(), holding=False)
-        world.apply("B", demonstrator.act(world.robot_state("B")[0], env, seen))
+        action_b = demonstrator.act(world.robot_state("B")[0], env, seen)
+        world.apply("B", action_b)
+        if carried is not None:
+            carried.append((env.object_pose[1], action_b[list(BASE)]))
         if b_path is not None:
             b_path.append(float(world.robot_state("B")[0][0]))
         if shoulders is not None:
@@ -157,6 +164,25 @@ def test_the_stage2_operator_follows_a_lagging_or_on_time_partner(speed: float, 
     demonstrator, against the same A, loses the board during the carry."""
     assert rollout_against_scripted_a("painting", speed, delay_s, lead="A") == [c.name for c in checkpoints("painting")]
     assert rollout_against_scripted_a("painting", speed, delay_s, lead="") == ["grasp", "lift", "enter_path"]
+
+
+def test_the_stage2_operator_stops_carrying_at_the_tables_edge() -> None:
+    """A partner that carries the painting 0.6 m (pi_A(1) has carried it 0.56 m; the table's
+    half length is 0.36 m) is followed only until the board's centre is 6 cm from the edge: from
+    there B commands its base to stand still, as a person would, rather than follow A off the
+    table. Against A's usual 0.26 m carry the edge is never reached and the pair places it."""
+    carried: list[tuple[float, np.ndarray]] = []
+    rollout_against_scripted_a("painting", 1.0, 0.0, lead="A", a_carry_s=5.0, carried=carried)
+    edge = PAINTING_TABLE_HALF_M[1] - TABLE_EDGE_STOP_M
+    followed = [np.abs(base).max() for y, base in carried if abs(y) < edge - 0.02]
+    past = [np.abs(base).max() for y, base in carried if abs(y) > edge + 0.01]
+    assert max(followed) > 0.05, "B followed A while the board was well inside the table"
+    assert past and max(past) == 0.0, f"B's base moved with the board past the stop: {max(past)}"
+    usual: list[tuple[float, np.ndarray]] = []
+    assert rollout_against_scripted_a("painting", 1.0, 0.0, lead="A", carried=usual) == [
+        c.name for c in checkpoints("painting")
+    ]
+    assert max(abs(y) for y, _ in usual) < edge
 
 
 def test_the_stage2_operator_backs_away_with_a_on_the_tablecloth() -> None:

@@ -56,6 +56,13 @@ def holding_sides(env: m.EnvState, prefix: str) -> set[str]:
     return {g.gripper.split("/")[0] for g in env.grasps if g.target.startswith(prefix)}
 
 
+def table_edge_margin(object_pose: list[float]) -> float:
+    """How far the board's centre is inside the painting's table top, to its nearest edge in x or
+    y (negative once it is beyond one)."""
+    half_x, half_y = PAINTING_TABLE_HALF_M
+    return min(half_x - abs(object_pose[0]), half_y - abs(object_pose[1]))
+
+
 def board_tilt(object_pose: list[float]) -> float:
     """Angle between the board's normal and the vertical (0 without a board pose): acos of the
     rotation matrix's zz entry, 1 - 2 (x^2 + y^2) for the unit quaternion (w, x, y, z)."""
@@ -96,8 +103,7 @@ class Scene:
 
     def over_table(self) -> bool:
         """The board's centre is above the table top (so the table carries it)."""
-        half_x, half_y = PAINTING_TABLE_HALF_M
-        return abs(self.env.object_pose[0]) <= half_x and abs(self.env.object_pose[1]) <= half_y
+        return table_edge_margin(self.env.object_pose) >= 0.0
 
     # Cloth.
     def cloth(self, env: m.EnvState) -> np.ndarray:

@@ -16,7 +16,8 @@ demonstrator follows the lead's actual progress instead of its own clock. It lif
 lead holds its side (the load is shared), carries at the lead's measured base velocity (so it
 waits while the lead lags and keeps up when it leads; mirrored on the tablecloth, where both
 back away), lowers once the object starts down or the lead's arms come down, and
-releases once it is back on the table.
+releases once it is back on the table. Leading or following, it carries the painting no further
+than near the table's edge.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from policies.scripted import CARRY, LIFT_RAD, PHASES, SHOULDER, TICK_S
-from server.eval.checkpoints import OBJECT_PREFIX, holding_sides
+from server.eval.checkpoints import OBJECT_PREFIX, holding_sides, table_edge_margin
 from server.protocol import messages as m
 from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
 from server.sim.scenes import GRASP_ARM
@@ -37,6 +38,10 @@ RISEN_M = 0.015  # the object this far above (below) where it was: the lead lift
 LEAD_MOVING = 0.02  # m/s of lead base speed that counts as carrying
 LEAD_STOPPED_S = 0.5  # the lead still this long after moving: the carry is over
 LEAD_LOWERED_RAD = 0.03  # the lead's shoulders this far down from their highest: it lowers
+# The painting's carry ends with the board's centre this close to the table's edge, wherever the
+# lead goes: a person stops there rather than carry the board off the table (demonstrations carry
+# it 0.26 m, to about 0.10 m from the edge; pi_A(1) has carried it 0.56 m).
+TABLE_EDGE_STOP_M = 0.06
 # Nominal seconds of each timed step at speed 1: the scripted policy's phases (the pair that
 # is the experiment's reference row), so demonstrations and reference move alike.
 SECONDS = {task: {phase.name: phase.seconds for phase in phases} for task, phases in PHASES.items()}
@@ -176,6 +181,8 @@ class Demonstrator:
         if step == "share":  # the load is shared: the other side is held too (untimed)
             return self._other_side_held(env) or elapsed >= GATE_TIMEOUT_S
         timed_out = elapsed >= self._duration(step) + GATE_TIMEOUT_S
+        if step == "carry" and self._at_table_edge(env):
+            return True
         if step == "reach":
             arms = [*LEFT_ARM, *RIGHT_ARM]
             there = np.abs(position[arms] - self._arms(0.0, 0.0)[arms]).max() < AT_TARGET_RAD
@@ -207,6 +214,11 @@ class Demonstrator:
             lead_lowered = lead_shoulder > self._lead_top + LEAD_LOWERED_RAD
             return rise < self._carried_z - RISEN_M or lead_lowered or elapsed >= 2 * GATE_TIMEOUT_S
         return elapsed >= self._duration(step)
+
+    def _at_table_edge(self, env: m.EnvState | None) -> bool:
+        """The painting's board has come near the table's edge (the cloth stays over its table)."""
+        pose = env.object_pose if env is not None else []
+        return len(pose) == 7 and table_edge_margin(pose) < TABLE_EDGE_STOP_M
 
     def _lead_shoulder(self) -> float:
         """The lead's mean shoulder lift (rises as its hands come down); inf before it is seen."""
