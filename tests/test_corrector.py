@@ -20,7 +20,16 @@ from server.protocol.layout import ACTION_DIM, BASE, LEFT_ARM
 from server.sim.backend import env_state_of
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from server.teleop.corrector import ARMS, GRIPPERS, PLACED_SHOULDER, SHOULDERS, Corrector
+from server.teleop.corrector import (
+    ARMS,
+    CAUGHT_UP_M,
+    GRIPPERS,
+    HAND_BACK_S,
+    PLACED_SHOULDER,
+    SHOULDERS,
+    Correction,
+    Corrector,
+)
 from server.teleop.demonstrator import TICK_S, Demonstrator, DemoStyle
 
 # Paused 0.6-1.3 s, the uncorrected pair fails and the corrected one succeeds. At 1.5 s both fail:
@@ -286,6 +295,52 @@ def test_a_release_escalated_from_a_base_correction_holds_the_arms_where_they_ar
     target = corrector.target()
     assert np.allclose(target[list(SHOULDERS)], -0.3), target[list(SHOULDERS)]
     assert np.allclose(target[list(GRIPPERS)], 1.0)
+
+
+def test_a_base_correction_waits_for_a_following_partner_to_catch_up_then_hands_back() -> None:
+    """B stalls mid-carry while A carries on; A's base is stopped. B then moves again, following A
+    (pi_B(2) learned to): A's base stays stopped until B has made up the distance A went on
+    without it, then moves with B and hands back while B still moves. Moving with B from its
+    first step, each followed the other and the pair carried the board off the table."""
+    corrector = Corrector("painting")
+    lifted = np.zeros(ACTION_DIM)
+    lifted[list(SHOULDERS)] = -0.5
+    carrying = np.zeros(ACTION_DIM)
+    carrying[1] = 0.1  # m/s in y, yaw 0: world y
+    a, b = lifted.copy(), lifted.copy()
+    b[1] = -1.0
+    step = carrying[1] * TICK_S
+
+    def tick(a_moves: bool, b_moves: bool) -> Correction | None:
+        a[1] += step if a_moves else 0.0
+        b[1] += step if b_moves else 0.0
+        own = _robot("A", a, carrying if a_moves else np.zeros(ACTION_DIM))
+        return corrector.decide(own, _robot("B", b, carrying if b_moves else np.zeros(ACTION_DIM)), _board(0.72))
+
+    corrector.decide(_robot("A", a, np.zeros(ACTION_DIM)), _robot("B", b, np.zeros(ACTION_DIM)), _board(0.62))
+    for _ in range(10):  # carrying together
+        assert tick(a_moves=True, b_moves=True) is None
+    found = None
+    while found is None:  # B stalls, A carries on
+        found = tick(a_moves=True, b_moves=False)
+        assert a[1] < 0.2, "the stall was never corrected"
+    assert found.reason == "partner_stalled"
+    went_on = a[1] - 0.1 * TICK_S * 10
+    assert went_on > 0.03
+    waited = 0
+    while corrector.target()[1] == 0.0:  # B follows; A's base waits
+        assert tick(a_moves=False, b_moves=True) is not None
+        waited += 1
+        assert waited < 100, "A never moved with B again"
+    made_up = b[1] - (-1.0 + 10 * step)
+    assert made_up >= went_on - CAUGHT_UP_M - 1e-9, f"A moved with B {made_up:.3f} m into {went_on:.3f} m"
+    followed = [corrector.target()[1]]
+    while corrector.active is not None:  # caught up: A moves with B, and hands back
+        tick(a_moves=True, b_moves=True)
+        followed.append(corrector.target()[1] if corrector.active is not None else carrying[1])
+        assert len(followed) < round(HAND_BACK_S / TICK_S) + 3, "still correcting while B moves on"
+    assert np.allclose(followed, carrying[1])
+    assert [c.reason for c, _ in corrector.corrections] == ["partner_stalled"]
 
 
 def test_a_base_correction_takes_the_arms_on_when_a_lowers_alone_during_the_pause() -> None:

@@ -3,9 +3,13 @@ intervenes on one robot only near a coordination failure, on only the dims that 
 
 - The partner is stalled (base and arms still for STALL_S) or paused while the watched robot's
   base moves the shared object on, off the table (LIFTED_M above where it rested): correct the
-  base (dims 0-2), to a stop while the partner stands and then moving with it, until the
-  partner's own move is over (it stops again): the pair carried the object together, and the
-  policy takes the base back.
+  base (dims 0-2) to a stop until the partner, moving again, has made up the distance the watched
+  robot went on without it (CAUGHT_UP_M; mirrored on the tablecloth, where they move apart), then
+  move with it while handing back; or until the partner's own move is over (it stops again), or
+  it stands, unpaused, for GIVE_UP_S. The pair is in phase again and the policy takes the base
+  back. Moving with the partner from its first step instead ran away with a partner that follows
+  (pi_B(2) learned to): each followed the other, and a Stage-3 episode carried the board 0.87 m,
+  off the table.
 - The object tilts past TILT_RAD while both robots hold it off the table (painting, LIFTED_M
   above its rest height): hold the watched robot's arms where they were until the partner has
   caught up (tilt back under half of it).
@@ -52,7 +56,7 @@ from server.protocol import messages as m
 from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
 from server.sim.scenes import GRASP_ARM
 
-from .demonstrator import TICK_S, object_height, partner_base_command
+from .demonstrator import MIRROR_X, TICK_S, object_height, partner_base_command
 
 ARMS = (*LEFT_ARM, *RIGHT_ARM)
 GRIPPERS = (LEFT_GRIPPER, RIGHT_GRIPPER)
@@ -63,6 +67,7 @@ TILT_RAD = 0.12
 HAND_BACK_S = 0.3
 STALL_S = 0.3  # the partner still this long while the watched robot carries: stalled
 GIVE_UP_S = 1.0  # unpaused and still this long: the partner will not move on, hand back
+CAUGHT_UP_M = 0.01  # the partner within this of making up the distance the watched robot went on
 MOVED_M, MOVED_RAD = 0.02, 0.05  # the partner's base or any arm joint this far from where it stood: it moved
 CARRYING_S = 0.1  # the watched robot's base moving this long: it is carrying on (not a jolt)
 LIFTING = 0.05  # rad/s of shoulder lift
@@ -103,6 +108,10 @@ class Corrector:
         self._partner_still_s = 0.0
         self._partner_resumed = False
         self._base_still_s = 0.0
+        # Both bases (x, y) when the partner last moved: what a base correction measures the
+        # partner's catching up from.
+        self._bases_when_partner_moved = (np.zeros(2), np.zeros(2))
+        self._caught_up = False
         self._lifted_together = False
         self._own_moving_s = 0.0
         self._own_lowering_s = 0.0
@@ -115,7 +124,7 @@ class Corrector:
         self._lead = 0.0  # rad the correction has lowered the shoulders by, leading the partner
         self._lead_idle_s = 0.0  # time since the lead reached the placing pose (or could not go on)
 
-    def _observe(self, own: m.RobotState, partner: m.RobotState) -> None:
+    def _observe(self, own: m.RobotState, partner: m.RobotState, paused: bool) -> None:
         """Advance the motion timers, every tick whether or not a correction is active."""
         own_speed = float(np.hypot(own.velocity[0], own.velocity[1]))
         self._own_moving_s = self._own_moving_s + TICK_S if own_speed > MOVING else 0.0
@@ -126,6 +135,9 @@ class Corrector:
         self._partner_still_s = (
             self._partner_still_s + TICK_S if partner_base < MOVING / 3 and partner_arms < STILL_JOINTS else 0.0
         )
+        correcting_base = self.active is not None and self.active.reason == "partner_stalled"
+        if self._partner_still_s == 0.0 and not paused and not correcting_base:
+            self._bases_when_partner_moved = (np.array(own.position[:2]), np.array(partner.position[:2]))
         if self._partner_wont_lower:  # until it has moved on: a jitter in place is no move
             assert self._partner_pose_given_up is not None
             moved = np.abs(np.asarray(partner.position) - self._partner_pose_given_up)
@@ -154,14 +166,30 @@ class Corrector:
         self._lifted_together |= lifting and both_hold
         return None
 
-    def _resolved(self, correction: Correction, partner: m.RobotState, env: m.EnvState, paused: bool) -> bool:
+    def _made_up_distance(self, own: m.RobotState, partner: m.RobotState) -> bool:
+        """The partner has moved, in the direction the watched robot went on without it (mirrored
+        in x where the pair moves apart), as far as it went."""
+        own_then, partner_then = self._bases_when_partner_moved
+        lost = np.array(own.position[:2]) - own_then
+        if MIRROR_X[self.task]:
+            lost[0] = -lost[0]
+        distance = float(np.hypot(*lost))
+        if distance < CAUGHT_UP_M:
+            return True
+        made_up = float(np.dot(np.array(partner.position[:2]) - partner_then, lost / distance))
+        return made_up >= distance - CAUGHT_UP_M
+
+    def _resolved(
+        self, correction: Correction, own: m.RobotState, partner: m.RobotState, env: m.EnvState, paused: bool
+    ) -> bool:
         if correction.reason == "partner_stalled":
             moving = float(np.hypot(partner.velocity[0], partner.velocity[1])) > MOVING / 3
             self._partner_resumed |= moving and not paused
             # Its move is over (it stopped again), or it never came: still, unpaused, for GIVE_UP_S.
             self._base_still_s = 0.0 if moving or paused else self._base_still_s + TICK_S
             gave_up = self._base_still_s >= GIVE_UP_S
-            return (self._partner_resumed and not moving) or gave_up
+            self._caught_up |= self._partner_resumed and self._made_up_distance(own, partner)
+            return self._caught_up or (self._partner_resumed and not moving) or gave_up
         if correction.reason == "tilt":
             return board_tilt(env.object_pose) < TILT_RAD / 2
         holders = self._holders(env)
@@ -218,7 +246,7 @@ class Corrector:
         """The correction to apply this tick (None: the policy drives alone). `paused`: the
         partner is paused by the console (a person knows: they pressed Pause)."""
         self._tick += 1
-        self._observe(own, partner)
+        self._observe(own, partner, paused)
         self._follow = partner_base_command(self.task, own.position, partner)
         partner_holds = self.partner in self._holders(env)
         placing = self.active is not None and self.active.reason in PLACING
@@ -231,7 +259,7 @@ class Corrector:
                 self._take(found, np.asarray(own.position, dtype=float))
             return self.active
         self._lead_down(partner, paused, partner_holds)
-        if self._resolved(self.active, partner, env, paused):
+        if self._resolved(self.active, own, partner, env, paused):
             self._calm_s += TICK_S
             # Put down (together, or alone once the partner let go): let go here, arms still,
             # before handing back (a policy that is ahead would lift its arms while its grippers
@@ -270,6 +298,7 @@ class Corrector:
         self._letting_go = False
         self._partner_resumed = False
         self._base_still_s = 0.0
+        self._caught_up = False
 
     def _lead_down(self, partner: m.RobotState, paused: bool, partner_holds: bool) -> None:
         """Lead a held release down to the placing pose while the partner is free to follow (not
@@ -290,13 +319,14 @@ class Corrector:
         self._lead_idle_s = 0.0 if step > 0 else self._lead_idle_s + TICK_S
 
     def target(self) -> np.ndarray:
-        """The teleop action while correcting: the base stopped while the partner stands and
-        moving with it once it goes on, the arms held where they were (lifting and lowering with
+        """The teleop action while correcting: the base stopped until the partner has caught up
+        and moving with it after, the arms held where they were (lifting and lowering with
         the partner's shoulders around a release or a lowering out of phase), the grippers
         closed (only the corrected dims count; the policy keeps the others)."""
         assert self._frozen is not None, "no correction is active"
         action = self._frozen.copy()
-        action[list(BASE)] = self._follow if self.active and self.active.reason == "partner_stalled" else 0.0
+        base_follows = self.active is not None and self.active.reason == "partner_stalled" and self._caught_up
+        action[list(BASE)] = self._follow if base_follows else 0.0
         action[list(GRIPPERS)] = 0.0 if self._letting_go else 1.0
         if self.active and self.active.reason in PLACING:
             # Lift or lower with the partner (its shoulders' change since the correction began),
