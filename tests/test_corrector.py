@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from policies.history import HistoryBuffer
-from policies.scripted import ScriptedPolicy
-from server.eval.checkpoints import CheckpointTracker, checkpoints
+from policies.scripted import Phase, ScriptedPolicy
+from server.eval.checkpoints import PAINTING_TABLE_HALF_M, CheckpointTracker, checkpoints
 from server.eval.execution_failures import ExecutionFailures, ExecutionFailureTracker
 from server.protocol import messages as m
 from server.protocol.layout import ACTION_DIM, BASE, LEFT_ARM
@@ -30,7 +30,7 @@ from server.teleop.corrector import (
     Correction,
     Corrector,
 )
-from server.teleop.demonstrator import TICK_S, Demonstrator, DemoStyle
+from server.teleop.demonstrator import TABLE_EDGE_STOP_M, TICK_S, Demonstrator, DemoStyle
 
 # Paused 0.6-1.3 s, the uncorrected pair fails and the corrected one succeeds. At 1.5 s both fail:
 # B's scripted clock runs on through its pause, so it carries too little of the way afterwards.
@@ -51,6 +51,7 @@ class Rollout:
     failures: ExecutionFailures
     shoulder_a: np.ndarray  # per tick, A's measured left shoulder
     paused: np.ndarray  # per tick, B paused
+    board_y: np.ndarray  # per tick, the board's y (painting)
 
 
 def rollout(
@@ -64,6 +65,7 @@ def rollout(
     a_lowers: bool = True,
     b_follows: bool = False,
     stall_twitch_rad: float = 0.0,
+    a_carry_s: float | None = None,
 ) -> Rollout:
     """A ignores its partner (it goes on whatever B does); B is paused for `pause_s`,
     `pause_after_s` after A's phase `pause_phase` begins (None: never). B's script runs at `speed_b`. With
@@ -72,18 +74,22 @@ def rollout(
     object up); with `b_follows` B is the Stage-2 demonstrator following A's progress (it lowers
     once the object starts down), as pi_B(2) learned to. `stall_twitch_rad`: while paused, B's
     shoulders twitch by this much every 1.5 s, up and back in turn (a learned policy that has
-    stopped is rarely perfectly still)."""
+    stopped is rarely perfectly still). `a_carry_s`: A's carry lasts this long (it goes on past
+    the table's edge after about 4 s)."""
     build = build_scene(task)
     world = SimWorld(build.xml, build.spec)
     world.reset(0)
     policies = {"A": ScriptedPolicy(task, "A", ignore_partner=True), "B": ScriptedPolicy(task, "B", speed=speed_b)}
+    if a_carry_s is not None:
+        phases = policies["A"].phases
+        policies["A"].phases = tuple(Phase("carry", a_carry_s) if p.name == "carry" else p for p in phases)
     follower = Demonstrator(task, "B", DemoStyle(), lead="A") if b_follows else None
     arms_up = np.zeros(ACTION_DIM)
     history = {robot: HistoryBuffer() for robot in "AB"}
     last = {robot: np.zeros(ACTION_DIM) for robot in "AB"}
     corrector, tracker, failures = Corrector(task), CheckpointTracker(task), ExecutionFailureTracker(task)
     reached: list[str] = []
-    masks, shoulder, paused_ticks = [], [], []
+    masks, shoulder, paused_ticks, board_y = [], [], [], []
     pause: tuple[int, int] | None = None
     for tick in range(int(25.0 / TICK_S)):
         env = env_state_of(world, tick, tick)
@@ -121,11 +127,20 @@ def rollout(
         masks.append(mask)
         shoulder.append(world.robot_state("A")[0][LEFT_ARM[1]])
         paused_ticks.append(paused)
+        board_y.append(env.object_pose[1] if env.object_pose else 0.0)
         for robot in "AB":
             last[robot] = action[robot]
             world.apply(robot, action[robot])
         world.step()
-    return Rollout(reached, corrector, np.array(masks), failures.result, np.array(shoulder), np.array(paused_ticks))
+    return Rollout(
+        reached,
+        corrector,
+        np.array(masks),
+        failures.result,
+        np.array(shoulder),
+        np.array(paused_ticks),
+        np.array(board_y),
+    )
 
 
 def test_a_base_correction_during_the_partners_pause_saves_the_carry() -> None:
@@ -246,14 +261,14 @@ def _arms(robot: str, shoulder: float, shoulder_velocity: float = 0.0, gripper_v
     return _robot(robot, position, velocity)
 
 
-def _board(z: float, holders: str = "AB") -> m.EnvState:
-    """The painting's board at height z, held with both hands by each of `holders`."""
+def _board(z: float, holders: str = "AB", y: float = 0.0) -> m.EnvState:
+    """The painting's board at height z (and y), held with both hands by each of `holders`."""
     grasps = [m.Grasp(gripper=f"{r}/{hand}", target=f"board/{r}_{hand}") for r in holders for hand in ("left", "right")]
     header = m.Header(stamp_ns=1, seq=1, robot="env")
     return m.EnvState(
         header=header,
         task="painting",
-        object_pose=[0, 0, z, 1, 0, 0, 0],
+        object_pose=[0, y, z, 1, 0, 0, 0],
         cloth_vertices=[],
         cloth_shape=[],
         grasps=grasps,
@@ -341,6 +356,53 @@ def test_a_base_correction_waits_for_a_following_partner_to_catch_up_then_hands_
         assert len(followed) < round(HAND_BACK_S / TICK_S) + 3, "still correcting while B moves on"
     assert np.allclose(followed, carrying[1])
     assert [c.reason for c, _ in corrector.corrections] == ["partner_stalled"]
+
+
+def test_a_carry_on_past_the_tables_edge_is_stopped_on_the_base() -> None:
+    """A carries the painting 5 s, past the table's edge (0.36 m from the start), with B's
+    Stage-2 demonstrator following: uncorrected, the board is let go past the edge and falls.
+    The corrector stops A's base (its dims alone) once the board's centre comes within 6 cm of the
+    edge and holds it until the board is down: the pair places it on the table."""
+    uncorrected = rollout("painting", correct=False, pause_phase=None, b_follows=True, a_carry_s=5.0)
+    assert "place" not in uncorrected.reached and uncorrected.board_y.max() > PAINTING_TABLE_HALF_M[1]
+    corrected = rollout("painting", correct=True, pause_phase=None, b_follows=True, a_carry_s=5.0)
+    assert corrected.reached == [c.name for c in checkpoints("painting")]
+    assert [c.reason for c, _ in corrected.corrector.corrections] == ["at_table_edge"]
+    driven = corrected.masks[corrected.masks.any(axis=1)]
+    assert (driven == np.isin(np.arange(ACTION_DIM), BASE)).all(), "the base dims alone"
+    began = corrected.corrector.corrections[0][1]
+    assert abs(corrected.board_y[began]) > PAINTING_TABLE_HALF_M[1] - 0.06 - 0.01
+    assert corrected.board_y.max() < PAINTING_TABLE_HALF_M[1] - 0.03
+    assert corrected.corrector.active is None, "handed back once the board was down"
+
+
+def test_the_edge_rule_waits_for_the_board_to_near_the_edge_going_towards_it() -> None:
+    """Direct: A's base carries the lifted board towards the edge; the correction begins only
+    within 6 cm of it, holds the base still while the board stays up, and ends once it is down.
+    Carried back inwards from near the edge, nothing is corrected."""
+    lifted, carrying = np.zeros(ACTION_DIM), np.zeros(ACTION_DIM)
+    lifted[list(SHOULDERS)] = -0.5
+    carrying[1] = 0.1
+    corrector = Corrector("painting")
+    assert corrector.decide(_robot("A", lifted, carrying), _robot("B", lifted, carrying), _board(0.62)) is None
+    found, y = None, 0.20
+    for y in np.arange(0.20, 0.34, 0.002):
+        found = corrector.decide(_robot("A", lifted, carrying), _robot("B", lifted, carrying), _board(0.72, y=y))
+        if found is not None:
+            break
+    assert found is not None and found.reason == "at_table_edge" and found.dims == BASE
+    assert PAINTING_TABLE_HALF_M[1] - y < TABLE_EDGE_STOP_M <= PAINTING_TABLE_HALF_M[1] - y + 0.003
+    for _ in range(20):
+        assert corrector.decide(_robot("A", lifted, carrying), _robot("B", lifted, carrying), _board(0.72, y=y))
+        assert np.allclose(corrector.target()[list(BASE)], 0.0)
+    still = np.zeros(ACTION_DIM)
+    for _ in range(round(HAND_BACK_S / TICK_S) + 1):
+        corrector.decide(_robot("A", lifted, still), _robot("B", lifted, still), _board(0.62, y=y))
+    assert corrector.active is None
+    inwards = Corrector("painting")
+    inwards.decide(_robot("A", lifted, carrying), _robot("B", lifted, carrying), _board(0.62, y=0.33))
+    for y in np.arange(0.33, 0.25, -0.002):
+        assert inwards.decide(_robot("A", lifted, carrying), _robot("B", lifted, carrying), _board(0.72, y=y)) is None
 
 
 def test_a_base_correction_takes_the_arms_on_when_a_lowers_alone_during_the_pause() -> None:

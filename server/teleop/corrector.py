@@ -10,6 +10,10 @@ intervenes on one robot only near a coordination failure, on only the dims that 
   back. Moving with the partner from its first step instead ran away with a partner that follows
   (pi_B(2) learned to): each followed the other, and a Stage-3 episode carried the board 0.87 m,
   off the table.
+- The watched robot's base carries the painting on with the board's centre within
+  TABLE_EDGE_STOP_M of the table's edge (where the Stage-2 demonstrator stops: a board let go
+  past the edge falls; pi_A(1) against a partner that follows carried it 0.4 m and more, past the
+  edge at 0.36 m): stop the base (dims 0-2) until the board is down or the robot let go.
 - The object tilts past TILT_RAD while both robots hold it off the table (painting, LIFTED_M
   above its rest height): hold the watched robot's arms where they were until the partner has
   caught up (tilt back under half of it).
@@ -51,12 +55,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from policies.scripted import LIFT_RAD, PHASES
-from server.eval.checkpoints import DOWN_M, OBJECT_PREFIX, board_tilt, holding_sides
+from server.eval.checkpoints import DOWN_M, OBJECT_PREFIX, board_tilt, holding_sides, table_edge_margin
 from server.protocol import messages as m
 from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
 from server.sim.scenes import GRASP_ARM
 
-from .demonstrator import MIRROR_X, TICK_S, object_height, partner_base_command
+from .demonstrator import MIRROR_X, TABLE_EDGE_STOP_M, TICK_S, object_height, partner_base_command
 
 ARMS = (*LEFT_ARM, *RIGHT_ARM)
 GRIPPERS = (LEFT_GRIPPER, RIGHT_GRIPPER)
@@ -85,7 +89,7 @@ LEADS_LOWERING = {"painting": True, "tablecloth": False}
 @dataclass(frozen=True)
 class Correction:
     dims: tuple[int, ...]
-    reason: str  # partner_stalled, tilt, release_early, lower_alone, lift_alone
+    reason: str  # partner_stalled, at_table_edge, tilt, release_early, lower_alone, lift_alone
 
 
 RELEASE_EARLY = Correction(tuple(sorted((*ARMS, *GRIPPERS))), "release_early")
@@ -116,6 +120,8 @@ class Corrector:
         self._own_moving_s = 0.0
         self._own_lowering_s = 0.0
         self._rest_z: float | None = None  # the object's height when the corrector started watching
+        self._edge_margin = np.inf  # the board's centre to the table's edge, the tick before
+        self._nearing_edge = False  # ... and it is within TABLE_EDGE_STOP_M, closer than then
         self._follow = np.zeros(3)  # base velocity that moves with the partner (watched robot's frame)
         self._partner_shoulders = np.zeros(2)  # the partner's shoulder lifts now
         self._partner_shoulders_then = np.zeros(2)  # ... when the correction began
@@ -143,6 +149,13 @@ class Corrector:
             moved = np.abs(np.asarray(partner.position) - self._partner_pose_given_up)
             self._partner_wont_lower = moved[list(BASE[:2])].max() < MOVED_M and moved[list(ARMS)].max() < MOVED_RAD
 
+    def _observe_edge(self, env: m.EnvState) -> None:
+        """Whether the painting's board is near the table's edge and going towards it (the cloth
+        stays over its table)."""
+        margin = table_edge_margin(env.object_pose) if self.task == "painting" and len(env.object_pose) == 7 else np.inf
+        self._nearing_edge = margin < TABLE_EDGE_STOP_M and margin < self._edge_margin
+        self._edge_margin = margin
+
     def _failure(self, own: m.RobotState, partner: m.RobotState, env: m.EnvState, paused: bool) -> Correction | None:
         partner_still = self._partner_still_s >= STALL_S
         holders = self._holders(env)
@@ -153,6 +166,8 @@ class Corrector:
         both_hold = {self.robot, self.partner} <= holders
         if lifted and self.robot in holders and (paused or partner_still) and self._own_moving_s >= CARRYING_S:
             return Correction(BASE, "partner_stalled")
+        if lifted and self.robot in holders and self._own_moving_s >= CARRYING_S and self._nearing_edge:
+            return Correction(BASE, "at_table_edge")
         if lifted and both_hold and board_tilt(env.object_pose) > TILT_RAD:
             return Correction(ARMS, "tilt")
         if self._releasing(own, env):
@@ -193,6 +208,8 @@ class Corrector:
         if correction.reason == "tilt":
             return board_tilt(env.object_pose) < TILT_RAD / 2
         holders = self._holders(env)
+        if correction.reason == "at_table_edge":
+            return self._down(object_height(env)) or self.robot not in holders
         if correction.reason in PLACING:
             # Down with the partner's lowering over (a board still levered up on its side springs
             # back when let go), or it will not lower; once it let go, down alone.
@@ -247,6 +264,7 @@ class Corrector:
         partner is paused by the console (a person knows: they pressed Pause)."""
         self._tick += 1
         self._observe(own, partner, paused)
+        self._observe_edge(env)
         self._follow = partner_base_command(self.task, own.position, partner)
         partner_holds = self.partner in self._holders(env)
         placing = self.active is not None and self.active.reason in PLACING
