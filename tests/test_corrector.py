@@ -405,6 +405,27 @@ def test_the_edge_rule_waits_for_the_board_to_near_the_edge_going_towards_it() -
         assert inwards.decide(_robot("A", lifted, carrying), _robot("B", lifted, carrying), _board(0.72, y=y)) is None
 
 
+def test_a_held_release_that_carries_on_towards_the_edge_takes_the_base_on() -> None:
+    """A opened its grippers with the board up (a held release), and its base carries on towards
+    the table's edge: the correction grows to stop the base too, keeping its own rule (the
+    release is still held and led down), and the record says it grew for the edge."""
+    corrector = Corrector("painting")
+    lifted, still = np.zeros(ACTION_DIM), np.zeros(ACTION_DIM)
+    lifted[list(SHOULDERS)], lifted[list(GRIPPERS)] = -0.5, 1.0
+    opening, carrying = still.copy(), still.copy()
+    opening[list(GRIPPERS)] = -1.0
+    carrying[1] = 0.1
+    corrector.decide(_robot("A", lifted, still), _robot("B", lifted, still), _board(0.62))  # at rest
+    found = corrector.decide(_robot("A", lifted, opening), _robot("B", lifted, still), _board(0.72, y=0.2))
+    assert found is not None and found.reason == "release_early" and not set(BASE) & set(found.dims)
+    for y in np.arange(0.20, 0.34, 0.002):
+        found = corrector.decide(_robot("A", lifted, carrying), _robot("B", lifted, carrying), _board(0.72, y=y))
+    assert found is not None and found.reason == "release_early" and set(found.dims) == set(range(ACTION_DIM))
+    assert [c.reason for c, _ in corrector.corrections] == ["release_early", "at_table_edge"]
+    target = corrector.target()
+    assert np.allclose(target[list(BASE)], 0.0) and np.allclose(target[list(GRIPPERS)], 1.0)
+
+
 def test_a_base_correction_takes_the_arms_on_when_a_lowers_alone_during_the_pause() -> None:
     """Tablecloth: B is paused as A backs away (its base is corrected), and A goes on to lower its
     side while B still holds the cloth up: the correction grows to hold A's arms up with B's for

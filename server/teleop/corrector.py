@@ -39,7 +39,8 @@ intervenes on one robot only near a coordination failure, on only the dims that 
   it, unpaused (or the robot lets go).
 
 A correction under way grows when a failure of dims it does not hold yet begins: a release takes
-the grippers on (and the arms), a lowering alone during a base correction takes the arms on.
+the grippers on (and the arms), a lowering alone during a base correction takes the arms on, and
+a carry on towards the table's edge takes the base on (stopped; the correction keeps its rule).
 Dims it held keep their targets; the dims it takes on are held from where they are then.
 
 It hands back once the pair is in phase again and has stayed so for HAND_BACK_S. Like a person
@@ -93,6 +94,7 @@ class Correction:
 
 
 RELEASE_EARLY = Correction(tuple(sorted((*ARMS, *GRIPPERS))), "release_early")
+AT_TABLE_EDGE = Correction(BASE, "at_table_edge")
 PLACING = ("release_early", "lower_alone")  # corrections that put the object down with the partner
 
 
@@ -156,6 +158,12 @@ class Corrector:
         self._nearing_edge = margin < TABLE_EDGE_STOP_M and margin < self._edge_margin
         self._edge_margin = margin
 
+    def _carrying_to_edge(self, env: m.EnvState) -> bool:
+        """The watched robot's base carries the lifted painting on towards the table's edge, near it."""
+        assert self._rest_z is not None
+        lifted = object_height(env) - self._rest_z > LIFTED_M
+        return lifted and self.robot in self._holders(env) and self._own_moving_s >= CARRYING_S and self._nearing_edge
+
     def _failure(self, own: m.RobotState, partner: m.RobotState, env: m.EnvState, paused: bool) -> Correction | None:
         partner_still = self._partner_still_s >= STALL_S
         holders = self._holders(env)
@@ -166,8 +174,8 @@ class Corrector:
         both_hold = {self.robot, self.partner} <= holders
         if lifted and self.robot in holders and (paused or partner_still) and self._own_moving_s >= CARRYING_S:
             return Correction(BASE, "partner_stalled")
-        if lifted and self.robot in holders and self._own_moving_s >= CARRYING_S and self._nearing_edge:
-            return Correction(BASE, "at_table_edge")
+        if self._carrying_to_edge(env):
+            return AT_TABLE_EDGE
         if lifted and both_hold and board_tilt(env.object_pose) > TILT_RAD:
             return Correction(ARMS, "tilt")
         if self._releasing(own, env):
@@ -239,6 +247,8 @@ class Corrector:
             found = RELEASE_EARLY
         elif not set(ARMS) <= set(self.active.dims) and self._lowering_alone(env, paused):
             found = Correction(ARMS, "lower_alone")
+        elif not set(BASE) <= set(self.active.dims) and self._carrying_to_edge(env):
+            found = AT_TABLE_EDGE  # the correction under way keeps its rule, with the base still
         if found is None:
             return None
         return Correction(tuple(sorted({*self.active.dims, *found.dims})), found.reason)
@@ -309,7 +319,12 @@ class Corrector:
         if not held.intersection(SHOULDERS):
             self._partner_shoulders_then = self._partner_shoulders.copy()
             self._lead = 0.0
-        self.active = found
+        # Grown by the table's edge, a correction keeps its own rule (a held release still leads
+        # the board down and lets go), the base held still too; the record says why it grew.
+        kept = found.reason
+        if self.active is not None and held and found.reason == AT_TABLE_EDGE.reason:
+            kept = self.active.reason
+        self.active = Correction(found.dims, kept)
         self.corrections.append((found, self._tick))
         self._calm_s = 0.0
         self._lead_idle_s = 0.0
