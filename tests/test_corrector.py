@@ -426,6 +426,23 @@ def test_a_held_release_that_carries_on_towards_the_edge_takes_the_base_on() -> 
     assert np.allclose(target[list(BASE)], 0.0) and np.allclose(target[list(GRIPPERS)], 1.0)
 
 
+def test_a_partner_that_has_let_go_is_not_stalled() -> None:
+    """B has let go of its side and stands still while A's base moves the board on: that is no
+    stall to wait out (B will not carry again), so A's base is not held for it. With B holding,
+    the same states are a stall."""
+    lifted, still, carrying = np.zeros(ACTION_DIM), np.zeros(ACTION_DIM), np.zeros(ACTION_DIM)
+    lifted[list(SHOULDERS)] = -0.5
+    carrying[1] = 0.1
+    for holders, stalled in (("A", False), ("AB", True)):
+        corrector = Corrector("painting")
+        corrector.decide(_robot("A", lifted, still), _robot("B", lifted, still), _board(0.62))  # at rest
+        found = [
+            corrector.decide(_robot("A", lifted, carrying), _robot("B", lifted, still), _board(0.72, holders))
+            for _ in range(30)
+        ]
+        assert any(f is not None and f.reason == "partner_stalled" for f in found) == stalled, holders
+
+
 def test_a_base_correction_takes_the_arms_on_when_a_lowers_alone_during_the_pause() -> None:
     """Tablecloth: B is paused as A backs away (its base is corrected), and A goes on to lower its
     side while B still holds the cloth up: the correction grows to hold A's arms up with B's for

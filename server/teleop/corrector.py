@@ -1,8 +1,8 @@
 """A scripted stand-in for the Stage-3 operator: watches a joint rollout of two policies and
 intervenes on one robot only near a coordination failure, on only the dims that need it.
 
-- The partner is stalled (base and arms still for STALL_S) or paused while the watched robot's
-  base moves the shared object on, off the table (LIFTED_M above where it rested): correct the
+- The partner, holding its side, is stalled (base and arms still for STALL_S) or paused while the
+  watched robot's base moves the shared object on, off the table (LIFTED_M above where it rested): correct the
   base (dims 0-2) to a stop until the partner, moving again, has made up the distance the watched
   robot went on without it (CAUGHT_UP_M; mirrored on the tablecloth, where they move apart), then
   move with it while handing back; or until the partner's own move is over (it stops again), or
@@ -172,7 +172,7 @@ class Corrector:
             self._rest_z = height
         lifted = height - self._rest_z > LIFTED_M
         both_hold = {self.robot, self.partner} <= holders
-        if lifted and self.robot in holders and (paused or partner_still) and self._own_moving_s >= CARRYING_S:
+        if lifted and both_hold and (paused or partner_still) and self._own_moving_s >= CARRYING_S:
             return Correction(BASE, "partner_stalled")
         if self._carrying_to_edge(env):
             return AT_TABLE_EDGE
