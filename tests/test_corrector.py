@@ -23,8 +23,10 @@ from server.sim.world import SimWorld
 from server.teleop.corrector import (
     ARMS,
     CAUGHT_UP_M,
+    GIVE_UP_S,
     GRIPPERS,
     HAND_BACK_S,
+    HELD_ALONE,
     PLACED_SHOULDER,
     SHOULDERS,
     Correction,
@@ -441,6 +443,36 @@ def test_a_partner_that_has_let_go_is_not_stalled() -> None:
             for _ in range(30)
         ]
         assert any(f is not None and f.reason == "partner_stalled" for f in found) == stalled, holders
+
+
+def test_a_side_held_up_alone_after_the_partner_let_go_is_put_down_and_let_go() -> None:
+    """The pair lifted the board together; B let go of its side and A holds the board up alone:
+    after GIVE_UP_S the corrector takes A's arms and grippers, leads its shoulders down to the
+    placing pose with the grippers closed, then lets go once the board is down, and hands back.
+    A board held alone only briefly (A letting go itself) is left alone."""
+    corrector = Corrector("painting")
+    corrector.decide(_arms("A", -0.15), _arms("B", -0.15), _board(0.62))  # at rest
+    corrector.decide(_arms("A", -0.3, shoulder_velocity=-0.2), _arms("B", -0.3, -0.2), _board(0.66))  # lift together
+    found = [corrector.decide(_arms("A", -0.5), _arms("B", -0.5), _board(0.70, "A")) for _ in range(60)]
+    began = next(i for i, f in enumerate(found) if f is not None)
+    assert found[began] == HELD_ALONE and began * TICK_S >= GIVE_UP_S - 2 * TICK_S
+    shoulders = []
+    for _ in range(150):
+        corrector.decide(_arms("A", -0.5), _arms("B", -0.5), _board(0.70, "A"))
+        target = corrector.target()
+        shoulders.append(target[SHOULDERS[0]])
+        assert np.allclose(target[list(GRIPPERS)], 1.0), "held closed while the board is up"
+    assert np.all(np.diff(shoulders) >= 0) and shoulders[-1] == pytest.approx(PLACED_SHOULDER)
+    for _ in range(round(HAND_BACK_S / TICK_S) + 2):  # down: A lets go, then hands back
+        corrector.decide(_arms("A", PLACED_SHOULDER), _arms("B", -0.5), _board(0.62, "A"))
+    assert corrector.active is not None and np.allclose(corrector.target()[list(GRIPPERS)], 0.0)
+    corrector.decide(_arms("A", PLACED_SHOULDER), _arms("B", -0.5), _board(0.62, ""))
+    assert corrector.active is None
+    brief = Corrector("painting")
+    brief.decide(_arms("A", -0.15), _arms("B", -0.15), _board(0.62))
+    brief.decide(_arms("A", -0.3, shoulder_velocity=-0.2), _arms("B", -0.3, -0.2), _board(0.66))
+    assert all(brief.decide(_arms("A", -0.5), _arms("B", -0.5), _board(0.70, "A")) is None for _ in range(40))
+    assert brief.decide(_arms("A", -0.5), _arms("B", -0.5), _board(0.62, "")) is None
 
 
 def test_a_base_correction_takes_the_arms_on_when_a_lowers_alone_during_the_pause() -> None:

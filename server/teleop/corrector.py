@@ -34,13 +34,17 @@ intervenes on one robot only near a coordination failure, on only the dims that 
   is stalled or paused (a phase mismatch at place; on the tablecloth, one side lowering while the
   other holds the cloth up): hold its arms up with the partner's and lower them as it lowers,
   until the same.
+- The partner has let go while the watched robot, after they lifted it together, still holds
+  the object up on its own for GIVE_UP_S: hold the grippers closed, lead its side down alone to
+  the placing pose and let go there.
 - Before the pair has first lifted together, the watched robot lifts while the partner does
   not hold its side yet, or holds it but is paused: hold its arms down until the partner holds
   it, unpaused (or the robot lets go).
 
 A correction under way grows when a failure of dims it does not hold yet begins: a release takes
 the grippers on (and the arms), a lowering alone during a base correction takes the arms on, and
-a carry on towards the table's edge takes the base on (stopped; the correction keeps its rule).
+a carry on towards the table's edge takes the base on (stopped; the correction keeps its rule),
+and the object held up alone after the partner let go turns it into putting it down.
 Dims it held keep their targets; the dims it takes on are held from where they are then.
 
 It hands back once the pair is in phase again and has stayed so for HAND_BACK_S. Like a person
@@ -90,12 +94,14 @@ LEADS_LOWERING = {"painting": True, "tablecloth": False}
 @dataclass(frozen=True)
 class Correction:
     dims: tuple[int, ...]
-    reason: str  # partner_stalled, at_table_edge, tilt, release_early, lower_alone, lift_alone
+    reason: str  # partner_stalled, at_table_edge, tilt, release_early, lower_alone, held_alone, lift_alone
 
 
 RELEASE_EARLY = Correction(tuple(sorted((*ARMS, *GRIPPERS))), "release_early")
 AT_TABLE_EDGE = Correction(BASE, "at_table_edge")
-PLACING = ("release_early", "lower_alone")  # corrections that put the object down with the partner
+HELD_ALONE = Correction(RELEASE_EARLY.dims, "held_alone")
+# Corrections that put the object down (with the partner, or alone once it let go).
+PLACING = ("release_early", "lower_alone", "held_alone")
 
 
 class Corrector:
@@ -124,6 +130,7 @@ class Corrector:
         self._rest_z: float | None = None  # the object's height when the corrector started watching
         self._edge_margin = np.inf  # the board's centre to the table's edge, the tick before
         self._nearing_edge = False  # ... and it is within TABLE_EDGE_STOP_M, closer than then
+        self._alone_up_s = 0.0  # the watched robot alone holds the object up, after lifting it together
         self._follow = np.zeros(3)  # base velocity that moves with the partner (watched robot's frame)
         self._partner_shoulders = np.zeros(2)  # the partner's shoulder lifts now
         self._partner_shoulders_then = np.zeros(2)  # ... when the correction began
@@ -158,6 +165,12 @@ class Corrector:
         self._nearing_edge = margin < TABLE_EDGE_STOP_M and margin < self._edge_margin
         self._edge_margin = margin
 
+    def _observe_alone(self, env: m.EnvState) -> None:
+        holders = self._holders(env)
+        lifted = self._rest_z is not None and object_height(env) - self._rest_z > LIFTED_M
+        alone = self._lifted_together and lifted and self.robot in holders and self.partner not in holders
+        self._alone_up_s = self._alone_up_s + TICK_S if alone else 0.0
+
     def _carrying_to_edge(self, env: m.EnvState) -> bool:
         """The watched robot's base carries the lifted painting on towards the table's edge, near it."""
         assert self._rest_z is not None
@@ -176,6 +189,8 @@ class Corrector:
             return Correction(BASE, "partner_stalled")
         if self._carrying_to_edge(env):
             return AT_TABLE_EDGE
+        if self._alone_up_s >= GIVE_UP_S:
+            return HELD_ALONE
         if lifted and both_hold and board_tilt(env.object_pose) > TILT_RAD:
             return Correction(ARMS, "tilt")
         if self._releasing(own, env):
@@ -247,6 +262,8 @@ class Corrector:
             found = RELEASE_EARLY
         elif not set(ARMS) <= set(self.active.dims) and self._lowering_alone(env, paused):
             found = Correction(ARMS, "lower_alone")
+        elif self.active.reason not in PLACING and self._alone_up_s >= GIVE_UP_S:
+            found = HELD_ALONE
         elif not set(BASE) <= set(self.active.dims) and self._carrying_to_edge(env):
             found = AT_TABLE_EDGE  # the correction under way keeps its rule, with the base still
         if found is None:
@@ -275,6 +292,7 @@ class Corrector:
         self._tick += 1
         self._observe(own, partner, paused)
         self._observe_edge(env)
+        self._observe_alone(env)
         self._follow = partner_base_command(self.task, own.position, partner)
         partner_holds = self.partner in self._holders(env)
         placing = self.active is not None and self.active.reason in PLACING
