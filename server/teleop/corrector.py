@@ -2,8 +2,8 @@
 intervenes on one robot only near a coordination failure, on only the dims that need it.
 
 - The partner, holding its side, is stalled (base and arms still for STALL_S) or paused while the
-  watched robot's base moves the shared object on, off the table (LIFTED_M above where it rested): correct the
-  base (dims 0-2) to a stop until the partner, moving again, has made up the distance the watched
+  watched robot's base moves the shared object on, off the table (LIFTED_M above where it
+  rested): correct the base (dims 0-2) to a stop until the partner, moving again, has made up the distance the watched
   robot went on without it (CAUGHT_UP_M; mirrored on the tablecloth, where they move apart), then
   move with it while handing back; or until the partner's own move is over (it stops again), or
   it stands, unpaused, for GIVE_UP_S. The pair is in phase again and the policy takes the base
@@ -42,9 +42,10 @@ intervenes on one robot only near a coordination failure, on only the dims that 
   it, unpaused (or the robot lets go).
 
 A correction under way grows when a failure of dims it does not hold yet begins: a release takes
-the grippers on (and the arms), a lowering alone during a base correction takes the arms on, and
-a carry on towards the table's edge takes the base on (stopped; the correction keeps its rule),
-and the object held up alone after the partner let go turns it into putting it down.
+the grippers on (and the arms), a lowering alone during a base correction takes the arms on, a
+carry on towards the table's edge takes the base on (stopped; the correction keeps its rule),
+and the object held up alone after the partner let go turns a correction that does not put it
+down into one that does.
 Dims it held keep their targets; the dims it takes on are held from where they are then.
 
 It hands back once the pair is in phase again and has stayed so for HAND_BACK_S. Like a person
@@ -166,6 +167,7 @@ class Corrector:
         self._edge_margin = margin
 
     def _observe_alone(self, env: m.EnvState) -> None:
+        """How long the watched robot has held the object up alone, after lifting it together."""
         holders = self._holders(env)
         lifted = self._rest_z is not None and object_height(env) - self._rest_z > LIFTED_M
         alone = self._lifted_together and lifted and self.robot in holders and self.partner not in holders
