@@ -3,13 +3,13 @@ intervenes on one robot only near a coordination failure, on only the dims that 
 
 - The partner, holding its side, is stalled (base and arms still for STALL_S) or paused while the
   watched robot's base moves the shared object on, off the table (LIFTED_M above where it
-  rested): correct the base (dims 0-2) to a stop until the partner, moving again, has made up the distance the watched
-  robot went on without it (CAUGHT_UP_M; mirrored on the tablecloth, where they move apart), then
-  move with it while handing back; or until the partner's own move is over (it stops again), or
-  it stands, unpaused, for GIVE_UP_S. The pair is in phase again and the policy takes the base
-  back. Moving with the partner from its first step instead ran away with a partner that follows
-  (pi_B(2) learned to): each followed the other, and a Stage-3 episode carried the board 0.87 m,
-  off the table.
+  rested): correct the base (dims 0-2) to a stop until the partner, moving again, has made up
+  the distance the watched robot went on without it (CAUGHT_UP_M; mirrored on the tablecloth,
+  where they move apart), then move with it while handing back; or until the partner's own move
+  is over (it stops again), or it stands, unpaused, for GIVE_UP_S. The pair is in phase again
+  and the policy takes the base back. Moving with the partner from its first step instead ran
+  away with a partner that follows (pi_B(2) learned to): each followed the other, and a Stage-3
+  episode carried the board 0.87 m, off the table.
 - The watched robot's base carries the painting on with the board's centre within
   TABLE_EDGE_STOP_M of the table's edge (where the Stage-2 demonstrator stops: a board let go
   past the edge falls; pi_A(1) against a partner that follows carried it 0.4 m and more, past the
@@ -169,23 +169,24 @@ class Corrector:
     def _observe_alone(self, env: m.EnvState) -> None:
         """How long the watched robot has held the object up alone, after lifting it together."""
         holders = self._holders(env)
-        lifted = self._rest_z is not None and object_height(env) - self._rest_z > LIFTED_M
-        alone = self._lifted_together and lifted and self.robot in holders and self.partner not in holders
+        alone = self._lifted_together and self._lifted(env) and self.robot in holders and self.partner not in holders
         self._alone_up_s = self._alone_up_s + TICK_S if alone else 0.0
 
     def _carrying_to_edge(self, env: m.EnvState) -> bool:
         """The watched robot's base carries the lifted painting on towards the table's edge, near it."""
-        assert self._rest_z is not None
-        lifted = object_height(env) - self._rest_z > LIFTED_M
-        return lifted and self.robot in self._holders(env) and self._own_moving_s >= CARRYING_S and self._nearing_edge
+        return (
+            self._lifted(env)
+            and self.robot in self._holders(env)
+            and self._own_moving_s >= CARRYING_S
+            and self._nearing_edge
+        )
 
     def _failure(self, own: m.RobotState, partner: m.RobotState, env: m.EnvState, paused: bool) -> Correction | None:
         partner_still = self._partner_still_s >= STALL_S
         holders = self._holders(env)
-        height = object_height(env)
         if self._rest_z is None:
-            self._rest_z = height
-        lifted = height - self._rest_z > LIFTED_M
+            self._rest_z = object_height(env)
+        lifted = self._lifted(env)
         both_hold = {self.robot, self.partner} <= holders
         if lifted and both_hold and (paused or partner_still) and self._own_moving_s >= CARRYING_S:
             return Correction(BASE, "partner_stalled")
@@ -249,8 +250,7 @@ class Corrector:
     def _lowering_alone(self, env: m.EnvState, paused: bool) -> bool:
         """The watched robot lowers the lifted object while the partner, holding it, is stalled
         or paused."""
-        assert self._rest_z is not None
-        lifted = object_height(env) - self._rest_z > LIFTED_M
+        lifted = self._lifted(env)
         both_hold = {self.robot, self.partner} <= self._holders(env)
         placing_stalled = (paused or self._partner_still_s >= STALL_S) and not self._partner_wont_lower
         return lifted and both_hold and placing_stalled and self._own_lowering_s >= LOWERING_S
@@ -278,6 +278,10 @@ class Corrector:
         holders = self._holders(env)
         up = not self._down(object_height(env))
         return opening and {self.robot, self.partner} <= holders and up and not self._partner_wont_lower
+
+    def _lifted(self, env: m.EnvState) -> bool:
+        """The object is off the table: LIFTED_M above where it rested (never before that is known)."""
+        return self._rest_z is not None and object_height(env) - self._rest_z > LIFTED_M
 
     def _down(self, height: float) -> bool:
         assert self._rest_z is not None
