@@ -17,9 +17,9 @@ from server.eval.execution_failures import execution_failures
 from server.eval.proposals import method_of
 from server.eval.variation import draw_variation
 from server.experiment.config import ExperimentConfig, Variation
-from server.experiment.redo import RedoError, built_on
 from server.experiment.report import ABLATED, ABLATIONS, PIPELINES, SCRIPTED, SOLO, ordering, wilson
 from server.experiment.run import Experiment, command_line
+from server.experiment.step_graph import StepError, built_on, needed_for
 from tests.support import recorded_events
 
 TINY_TIMEOUT_S = 900
@@ -153,9 +153,30 @@ def test_a_redo_takes_every_step_built_on_the_asked_one(tmp_path: Path) -> None:
     stale = built_on(["stage1-A"], needs)
     assert "eval scripted" not in stale and not any(step.endswith("pi_B1") or "solo-B" in step for step in stale)
     assert {"train pi_A1_flat_head", "eval ablation-no-history", "stage2", "eval independent"} <= set(stale)
-    with pytest.raises(RedoError, match=r"no step .train pi_A2.*.stage3."):
+    with pytest.raises(StepError, match=r"no step .train pi_A2.*.stage3."):
         built_on(["train pi_A2"], needs)
     assert "--redo" not in command_line(ExperimentConfig(out=tmp_path, redo=["stage3"]))
+
+
+def test_only_runs_the_asked_steps_and_what_they_need(tmp_path: Path) -> None:
+    """`--only "eval solo-A" "eval solo-B"`: Stage 1 of both robots, their two policies and the two
+    solo evals, nothing of Stage 2 or 3; the command line keeps the option, so that the report's
+    command makes the same run; an unknown step is a clear error before anything runs."""
+    ran: list[str] = []
+    experiment = Experiment(ExperimentConfig(out=tmp_path, preset="tiny", only=["eval solo-A", "eval solo-B"]))
+    experiment._step = lambda name, _: ran.append(name)  # type: ignore[method-assign]
+    experiment.report = dict  # type: ignore[method-assign]  # nothing was recorded to report on
+    experiment.run()
+    assert ran == ["stage1-A", "stage1-B", "train pi_A1", "train pi_B1", "eval solo-A", "eval solo-B"]
+    needs = {name: step_needs for name, step_needs, _ in experiment.plan()}
+    sai = ["stage1-A", "train pi_A1", "stage2", "train pi_B2", "stage3", "train pi_A3", "eval sai"]
+    assert needed_for(["eval sai"], needs) == sai  # not stage1-B: it trains pi_B1, which SAI does not deploy
+    assert "--only 'eval solo-A' 'eval solo-B'" in command_line(experiment.config)
+    wrong = Experiment(ExperimentConfig(out=tmp_path / "wrong", preset="tiny", only=["eval solo-C"]))
+    wrong._step = lambda name, _: ran.append(name)  # type: ignore[method-assign]
+    with pytest.raises(StepError, match=r"no step .eval solo-C. to run"):
+        wrong.run()
+    assert len(ran) == 6
 
 
 def _episodes_by_stage(dataset: Path) -> dict[str, list]:

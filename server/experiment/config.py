@@ -104,6 +104,11 @@ class ExperimentConfig:
     "eval sai"), after a fix to the code they ran: each is forgotten with every step built on it
     (redo stage3 also redoes train pi_A3 and eval sai), their episodes and checkpoints move to
     OUT/superseded/TIME/, and the run goes on as usual. It acts once: resume without it."""
+    only: list[str] = field(default_factory=list)
+    """Run only these steps and the steps they need, by the names the progress and
+    experiment.json use: `--only "eval solo-A" "eval solo-B"` collects Stage 1 of both robots,
+    trains pi_A1 and pi_B1 and evaluates each alone with the compliant partner. The report shows
+    what has been evaluated; the same command without it goes on with the rest."""
     lockstep: bool = False
     """Run every step in lockstep (docs/protocol.md section 10): the simulator advances tick by
     tick once the console, policy nodes and scripted operators have all answered, on simulated

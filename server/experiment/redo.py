@@ -1,5 +1,5 @@
 """`experiment --redo STEP`: forget finished steps so that the run does them again, after a fix to
-the code they ran. A step is forgotten with every step built on it (a re-collected Stage 3 makes
+the code they ran. A step is forgotten with every step built on it (step_graph.built_on: a re-collected Stage 3 makes
 pi_A(3) and the SAI eval stale too); their episodes and checkpoints move to
 OUT/superseded/TIME/ with the forgotten step records, so nothing recorded is lost."""
 
@@ -8,33 +8,12 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from datastore.catalog import EpisodeInfo
-
-
-class RedoError(ValueError):
-    """A step name the experiment does not have."""
-
-
-def built_on(asked: list[str], needs: Mapping[str, tuple[str, ...]]) -> list[str]:
-    """`asked` and every step that needs one of them, directly or through others, in the order of
-    `needs` (the run's order)."""
-    unknown = [step for step in asked if step not in needs]
-    if unknown:
-        raise RedoError(f"no step {unknown[0]!r} to redo; the steps are: {', '.join(map(repr, needs))}")
-    stale = set(asked)
-    grew = True
-    while grew:
-        grew = False
-        for step, required in needs.items():
-            if step not in stale and stale.intersection(required):
-                stale.add(step)
-                grew = True
-    return [step for step in needs if step in stale]
 
 
 @dataclass(frozen=True)

@@ -49,7 +49,7 @@ from .code_version import code_version
 from .collect import CollectedEpisode, Collector
 from .config import ExperimentConfig, Preset
 from .processes import ConsoleArgs, ProcessError, ProcessRig, SimArgs, policy_argv
-from .redo import built_on, supersede
+from .redo import supersede
 from .report import (
     ABLATED,
     ABLATIONS,
@@ -62,6 +62,7 @@ from .report import (
     fraction_cell,
     write_report,
 )
+from .step_graph import built_on, needed_for
 
 STATE_FILE = "experiment.json"
 SEED_OFFSET = {"stage1-A": 0, "stage1-B": 100, "stage2": 200, "stage3": 300}
@@ -189,6 +190,9 @@ class Experiment:
         if self.config.redo:  # over every step this folder may hold, ablations included
             self._redo({name: needs for name, needs, _ in self.plan(ablations=True)})
         plan = self.plan()
+        if self.config.only:
+            wanted = set(needed_for(list(self.config.only), {name: needs for name, needs, _ in plan}))
+            plan = [step for step in plan if step[0] in wanted]
         for name, _, action in plan:
             self._step(name, action)
         self._save()
