@@ -54,7 +54,7 @@ class ActConfig(BackboneConfig):
     def presets(cls) -> dict[str, dict[str, object]]:
         # "paper": the SAI paper's sizes (appendix A, table of hyperparameters).
         paper = {"d_model": 512, "heads": 8, "encoder_layers": 4, "decoder_layers": 1, "feedforward": 3200}
-        return {"cpu": {}, "paper": {**paper, "gru_hidden": 512}}
+        return {"cpu": {}, "paper": {**paper, "gru_hidden": 512, "image_downsample": 1}}
 
 
 class ActPolicyModel(nn.Module):

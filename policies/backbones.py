@@ -34,8 +34,10 @@ def build_model(backbone: str, config: ActConfig | DiffusionConfig) -> Any:
 
 def config_from_record(backbone: str, record: dict[str, Any]) -> ActConfig | DiffusionConfig:
     config_type = _entry(backbone)[0]
-    # Checkpoints from before history_start existed were trained with invalid starts.
-    return config_type(**{"history_start": "invalid", **record, "cameras": tuple(record["cameras"])})
+    # Checkpoints from before history_start existed were trained with invalid starts, those from
+    # before image_downsample with full images.
+    legacy = {"history_start": "invalid", "image_downsample": 1}
+    return config_type(**{**legacy, **record, "cameras": tuple(record["cameras"])})
 
 
 def config_record(config: ActConfig | DiffusionConfig) -> dict[str, Any]:

@@ -34,7 +34,17 @@ class DiffusionConfig(BackboneConfig):
 
     @classmethod
     def presets(cls) -> dict[str, dict[str, object]]:
-        return {"cpu": {}, "paper": {"d_model": 256, "heads": 8, "layers": 4, "feedforward": 1024, "gru_hidden": 512}}
+        return {
+            "cpu": {},
+            "paper": {
+                "d_model": 256,
+                "heads": 8,
+                "layers": 4,
+                "feedforward": 1024,
+                "gru_hidden": 512,
+                "image_downsample": 1,
+            },
+        }
 
 
 def squared_cosine_alphas_cumprod(steps: int, s: float = 0.008) -> torch.Tensor:

@@ -11,6 +11,7 @@ from typing import Self
 
 import torch
 from torch import nn
+from torch.nn import functional
 
 from datastore.reader import HistoryStart
 from server.protocol.layout import ACTION_DIM, TORQUE_DIM
@@ -95,6 +96,11 @@ class BackboneConfig:
     history_start: HistoryStart = "held"  # how history slots before the start read
     cameras: tuple[str, ...] = ()
     backbone: str = "small_cnn"  # or a local torch.export .pt2 file (frozen), never a download
+    # Each image is average-pooled by this factor before the backbone: on a CPU the backbone over
+    # every history frame is most of a training step (a 4x smaller top view, 80 x 60, is 16x
+    # cheaper). Checkpoints from before it existed saw full images (1); a frozen backbone of
+    # your own wants the size it was made for, usually 1.
+    image_downsample: int = 4
     dropout: float = 0.1
 
     @classmethod
@@ -122,6 +128,9 @@ class HistoryEncoder(nn.Module):
         d, state_latent, gru_hidden, cameras = config.d_model, config.state_latent, config.gru_hidden, config.cameras
         backbone = config.backbone
         self.cameras = cameras
+        if config.image_downsample < 1:
+            raise ValueError(f"image_downsample must be 1 (full images) or more; got {config.image_downsample}")
+        self.image_downsample = config.image_downsample
         self.norm_state = Normalizer(STATE_DIM)
         self.norm_torques = Normalizer(TORQUE_DIM)
         self.norm_prev = Normalizer(ACTION_DIM)
@@ -149,19 +158,31 @@ class HistoryEncoder(nn.Module):
             dim=-1,
         )
         state_latent = self.state_mlp(slots)  # (B, F, latent)
-        b, f, _ = state_latent.shape
         pooled: list[torch.Tensor] = []
         maps_now: list[torch.Tensor] = []
         backbone = self.backbone
         for name in self.cameras:
             assert backbone is not None
-            images = batch[f"image_{name}"].float().div(255.0).permute(0, 1, 4, 2, 3)  # (B, F, 3, H, W)
-            maps = backbone(images.flatten(0, 1))  # (B*F, C, h, w)
-            pooled.append(maps.mean(dim=(2, 3)).view(b, f, -1))
-            maps_now.append(maps.view(b, f, *maps.shape[1:])[:, -1])
+            maps = self._frame_maps(backbone, batch[f"image_{name}"])  # (B, F, C, h, w)
+            pooled.append(maps.mean(dim=(3, 4)))
+            maps_now.append(maps[:, -1])
         fused = self.fusion(torch.cat([state_latent, *pooled], dim=-1))
         _, hidden = self.gru(fused * valid)  # slots before the start enter as zeros (and say so)
         return Encoded(self.history_proj(hidden[-1]), state_latent[:, -1], maps_now)
+
+    def _frame_maps(self, backbone: nn.Module, images: torch.Tensor) -> torch.Tensor:
+        """(B, F, H, W, 3) uint8 history frames -> (B, F, C, h, w) feature maps. The cameras run
+        slower than the control ticks the history slots are spaced by, so neighbouring slots often
+        hold the same frame: the backbone sees each run of equal frames once."""
+        b, f = images.shape[:2]
+        new = torch.ones(b, f, dtype=torch.bool, device=images.device)
+        new[:, 1:] = (images[:, 1:] != images[:, :-1]).flatten(2).any(-1)
+        distinct = images[new].float().div(255.0).permute(0, 3, 1, 2)  # (N, 3, H, W)
+        if self.image_downsample > 1:
+            distinct = functional.avg_pool2d(distinct, self.image_downsample)
+        maps = backbone(distinct)  # (N, C, h, w)
+        source = new.flatten().cumsum(0) - 1  # each slot's frame: the last distinct one up to it
+        return maps[source].view(b, f, *maps.shape[1:])
 
 
 def masked_mean(error: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:

@@ -57,6 +57,10 @@ class TrainConfig:
     """History slots before an episode's first tick: held (read as the robot standing still,
     holding, where it started) or invalid (flagged and zeroed, as checkpoints made before
     2026-12-19 were trained). Default: held, or --init's when fine-tuning."""
+    image_downsample: int | None = None
+    """Average-pool each camera image by this factor before the visual backbone (4: the top
+    view's 320 x 240 becomes 80 x 60). Default: the preset's (cpu 4, paper 1), or --init's when
+    fine-tuning."""
     init: Path | None = None
     """Fine-tune: start from this checkpoint's weights and normalization (pi_A(3) from pi_A(1));
     its backbone and model settings must be the ones given here."""
@@ -74,4 +78,6 @@ class TrainConfig:
             raise ValueError("--no-history-token and --no-cascaded-head are ACT ablations (--backbone act)")
         if self.d_model is not None:
             overrides["d_model"] = self.d_model
+        if self.image_downsample is not None:
+            overrides["image_downsample"] = self.image_downsample
         return model_config(self.backbone, self.preset, **overrides)

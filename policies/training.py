@@ -121,10 +121,17 @@ def train(config: TrainConfig, progress: bool = True) -> TrainResult:
         leave(workers)
 
 
+# Model settings that a fine-tune takes from its init checkpoint when not given: their defaults
+# changed, and the init's weights were trained with its own.
+INHERITED_FROM_INIT = ("history_start", "image_downsample")
+
+
 def _train(config: TrainConfig, progress: bool, workers: Workers) -> TrainResult:
     torch.manual_seed(config.seed)
-    if config.history_start is None and config.init is not None:  # a fine-tune reads its start as its init did
-        config = replace(config, history_start=load_model(config.init)[1]["model"]["history_start"])
+    if config.init is not None:  # a fine-tune reads its start and images as its init did, unless told
+        inherited = load_model(config.init)[1]["model"]
+        unset = [name for name in INHERITED_FROM_INIT if getattr(config, name) is None]
+        config = replace(config, **{name: inherited[name] for name in unset})
     model_config = config.model_config()
     init = init_record(config, model_config)
     reader = DatasetReader(

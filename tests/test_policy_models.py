@@ -281,7 +281,8 @@ def test_a_frozen_pretrained_backbone_loads_from_a_local_file_and_never_trains(t
     n, h, w = torch.export.Dim("n"), torch.export.Dim("h", min=16, max=2048), torch.export.Dim("w", min=16, max=2048)
     program = torch.export.export(net, (torch.zeros(2, 3, 64, 64),), dynamic_shapes=({0: n, 2: h, 3: w},))
     torch.export.save(program, str(path))
-    model = ActPolicyModel(ActConfig(chunk=K, cameras=("top",), backbone=str(path), use_cvae=False))
+    config = ActConfig(chunk=K, cameras=("top",), backbone=str(path), use_cvae=False, image_downsample=1)
+    model = ActPolicyModel(config)  # a pretrained backbone sees the images at the size it was made for
     backbone = model.encoder_history.backbone
     assert backbone is not None and backbone.channels == 8
     assert not any(p.requires_grad for p in backbone.parameters()), "a pretrained backbone stays frozen"
@@ -295,6 +296,56 @@ def test_a_frozen_pretrained_backbone_loads_from_a_local_file_and_never_trains(t
     (tmp_path / "junk.pt2").write_bytes(b"not a program")
     with pytest.raises(ValueError, match=r"not a torch\.export program"):
         ActPolicyModel(ActConfig(chunk=K, cameras=("top",), backbone=str(tmp_path / "junk.pt2")))
+
+
+def test_each_run_of_equal_history_frames_goes_through_the_backbone_once_downsampled() -> None:
+    """A 10 Hz camera under 50 Hz history slots repeats frames: the backbone sees each distinct
+    frame once, average-pooled by image_downsample, and every slot gets exactly the features the
+    backbone gives its own frame."""
+    model = ActPolicyModel(ActConfig(chunk=K, cameras=("top",), image_downsample=2, use_cvae=False))
+    encoder = model.encoder_history
+    assert encoder.backbone is not None
+    g = torch.Generator().manual_seed(1)
+    frames = torch.randint(0, 255, (2, 4, 48, 64, 3), dtype=torch.uint8, generator=g)
+    runs = [[0, 0, 1, 1, 1, 2, 3, 3], [0, 1, 1, 2, 2, 2, 2, 3]]  # each sample's frame per slot
+    images = torch.stack([frames[i, run] for i, run in enumerate(runs)])
+    seen: list[tuple[int, ...]] = []
+    encoder.backbone.register_forward_hook(lambda _m, inputs, _o: seen.append(tuple(inputs[0].shape)))
+    batch = fake_batch(2, f=8)
+    batch["image_top"] = images
+    with torch.no_grad():
+        maps = encoder._frame_maps(encoder.backbone, images)
+        each = encoder.backbone(
+            torch.nn.functional.avg_pool2d(images.flatten(0, 1).float().div(255).permute(0, 3, 1, 2), 2)
+        )
+    assert seen[0] == (8, 3, 24, 32), "4 distinct frames per sample, each at half size"
+    torch.testing.assert_close(maps, each.view(2, 8, *each.shape[1:]))
+    assert ActConfig().image_downsample == 4 and ActConfig.preset("paper").image_downsample == 1
+    assert DiffusionConfig.preset("paper").image_downsample == 1
+    with pytest.raises(ValueError, match="image_downsample must be 1"):
+        ActPolicyModel(ActConfig(chunk=K, cameras=("top",), image_downsample=0))
+
+
+def test_a_checkpoint_from_before_image_downsampling_keeps_full_images_and_so_does_its_fine_tune(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    new = train(TrainConfig(dataset=tiny_dataset, out=tmp_path / "new.pt", chunk=K, steps=2), progress=False)
+    assert load_model(new.path)[1]["model"]["image_downsample"] == 4
+    record = torch.load(new.path, map_location="cpu", weights_only=False)
+    del record["model"]["image_downsample"]
+    torch.save(record, tmp_path / "old.pt")
+    assert load_model(tmp_path / "old.pt")[1]["model"]["image_downsample"] == 1
+    tuned = train(
+        TrainConfig(dataset=tiny_dataset, out=tmp_path / "tuned.pt", chunk=K, steps=2, init=tmp_path / "old.pt"),
+        progress=False,
+    )
+    assert load_model(tuned.path)[1]["model"]["image_downsample"] == 1
+    with pytest.raises(ValueError, match="not the act model"):
+        train(
+            TrainConfig(
+                dataset=tiny_dataset, out=tmp_path / "x.pt", chunk=K, steps=1, init=new.path, image_downsample=1
+            )
+        )
 
 
 def test_fine_tuning_starts_from_the_given_checkpoint_and_refuses_another_model(
