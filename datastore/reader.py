@@ -156,6 +156,16 @@ class DatasetReader:
         return len(self._index)
 
     def sample(self, i: int) -> dict[str, np.ndarray]:
+        out, track, at = self._sample_without_images(i)
+        for name, topic in zip(self.config.cameras, track.camera_topics, strict=True):
+            images, stamps = self._images(track, topic, track.arrays.log_ns[at])
+            out[f"image_{name}"] = images
+            if self.config.partner_masks:
+                out[f"partner_mask_{name}"] = self._masks(track, topic, stamps, images.shape[1:3])
+        return out
+
+    def _sample_without_images(self, i: int) -> tuple[dict[str, np.ndarray], _Track, np.ndarray]:
+        """Sample i without its images, its track and its history ticks (oldest first)."""
         number, t = self._index[i]
         track = self._tracks[number]
         arrays = track.arrays
@@ -191,22 +201,23 @@ class DatasetReader:
             "tick": np.int64(t),
             "robot": np.array(track.robot),
         }
-        for name, topic in zip(self.config.cameras, track.camera_topics, strict=True):
-            images, stamps = self._images(track, topic, arrays.log_ns[at])
-            out[f"image_{name}"] = images
-            if self.config.partner_masks:
-                out[f"partner_mask_{name}"] = self._masks(track, topic, stamps, images.shape[1:3])
-        return out
+        return out, track, at
 
     @staticmethod
     def _images(track: _Track, topic: str, when: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """RGB frames received at or before each of `when`, and their source stamps."""
         stream = track.episode.frames[topic]
         index = stream.index_at(when)
+        return DatasetReader._frames(track, topic, index), stream.stamp_ns[index]
+
+    @staticmethod
+    def _frames(track: _Track, topic: str, index: np.ndarray) -> np.ndarray:
+        """The RGB frames of a camera topic at these indices."""
+        stream = track.episode.frames[topic]
         images = [
             _decode(stream.data[j], cv2.IMREAD_COLOR, f"episode {track.episode.info.index}: {topic}") for j in index
         ]
-        return np.stack([cv2.cvtColor(image, cv2.COLOR_BGR2RGB) for image in images]), stream.stamp_ns[index]
+        return np.stack([cv2.cvtColor(image, cv2.COLOR_BGR2RGB) for image in images])
 
     @staticmethod
     def _masks(track: _Track, topic: str, stamps: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
@@ -221,7 +232,40 @@ class DatasetReader:
         return out
 
     def arrays(self, images: bool = False) -> dict[str, np.ndarray]:
-        """Every sample stacked (images only when asked): for small datasets, training, tests."""
+        """Every sample stacked (images only when asked): for small datasets and tests. Each
+        sample holds its own copy of every history image; training uses frame_arrays()."""
         samples = [self.sample(i) for i in range(len(self))]
         keys = [key for key in samples[0] if images or not key.startswith("image_")] if samples else []
         return {key: np.stack([s[key] for s in samples]) for key in keys}
+
+    def frame_arrays(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """(samples, frames): every sample stacked as by arrays(), but its `image_{camera}` (and
+        `partner_mask_{camera}`) is (F,) indices into frames[same key], each recorded frame decoded
+        once: `frames[key][samples[key]]` gives what sample() gives. Samples of one camera
+        frame's time share it, so memory grows with the frames, not with samples x history."""
+        offsets: dict[tuple[int, str], int] = {}  # (episode, topic) -> its first frame's row
+        decoded: dict[str, list[np.ndarray]] = {}
+        samples: list[dict[str, np.ndarray]] = []
+        for i in range(len(self)):
+            out, track, at = self._sample_without_images(i)
+            for name, topic in zip(self.config.cameras, track.camera_topics, strict=True):
+                stream = track.episode.frames[topic]
+                key = (track.episode.info.index, topic)
+                if key not in offsets:
+                    offsets[key] = len(decoded.setdefault(f"image_{name}", []))
+                    self._decode_stream(track, topic, name, decoded)
+                out[f"image_{name}"] = offsets[key] + stream.index_at(track.arrays.log_ns[at])
+                if self.config.partner_masks:
+                    out[f"partner_mask_{name}"] = out[f"image_{name}"]
+            samples.append(out)
+        stacked = {key: np.stack([s[key] for s in samples]) for key in samples[0]} if samples else {}
+        return stacked, {key: np.stack(frames) for key, frames in decoded.items()}
+
+    def _decode_stream(self, track: _Track, topic: str, name: str, decoded: dict[str, list[np.ndarray]]) -> None:
+        """Append every frame of an episode's camera (and its partner masks, when asked)."""
+        stream = track.episode.frames[topic]
+        images = self._frames(track, topic, np.arange(len(stream.data)))
+        decoded[f"image_{name}"].extend(images)
+        if self.config.partner_masks:
+            masks = self._masks(track, topic, stream.stamp_ns, images.shape[1:3])
+            decoded.setdefault(f"partner_mask_{name}", []).extend(masks)

@@ -171,18 +171,30 @@ class HistoryEncoder(nn.Module):
         return Encoded(self.history_proj(hidden[-1]), state_latent[:, -1], maps_now)
 
     def _frame_maps(self, backbone: nn.Module, images: torch.Tensor) -> torch.Tensor:
-        """(B, F, H, W, 3) uint8 history frames -> (B, F, C, h, w) feature maps. The cameras run
-        slower than the control ticks the history slots are spaced by, so neighbouring slots often
-        hold the same frame: the backbone sees each run of equal frames once."""
+        """History frames, (B, F, H, W, 3) uint8 or already prepared (prepare_images), -> (B, F,
+        C, h, w) feature maps. The cameras run slower than the control ticks the history slots
+        are spaced by, so neighbouring slots often hold the same frame: the backbone sees each run
+        of equal frames once."""
         b, f = images.shape[:2]
         new = torch.ones(b, f, dtype=torch.bool, device=images.device)
         new[:, 1:] = (images[:, 1:] != images[:, :-1]).flatten(2).any(-1)
-        distinct = images[new].float().div(255.0).permute(0, 3, 1, 2)  # (N, 3, H, W)
-        if self.image_downsample > 1:
-            distinct = functional.avg_pool2d(distinct, self.image_downsample)
+        distinct = images[new]
+        if distinct.dtype == torch.uint8:
+            distinct = prepare_images(distinct, self.image_downsample)
         maps = backbone(distinct)  # (N, C, h, w)
         source = new.flatten().cumsum(0) - 1  # each slot's frame: the last distinct one up to it
         return maps[source].view(b, f, *maps.shape[1:])
+
+
+def prepare_images(images: torch.Tensor, downsample: int, chunk: int = 64) -> torch.Tensor:
+    """(N, H, W, 3) uint8 RGB -> (N, 3, H / d, W / d) float in [0, 1], average-pooled by d: what
+    the visual backbone sees. Training prepares each recorded frame once; `chunk` frames at a
+    time bounds the full-size float copy."""
+    parts = []
+    for start in range(0, len(images), chunk):
+        part = images[start : start + chunk].float().div(255.0).permute(0, 3, 1, 2)
+        parts.append(functional.avg_pool2d(part, downsample) if downsample > 1 else part)
+    return torch.cat(parts) if parts else images.new_zeros((0, 3, *images.shape[1:3]), dtype=torch.float32)
 
 
 def masked_mean(error: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:

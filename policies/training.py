@@ -24,6 +24,7 @@ from datastore.reader import DatasetReader, ReaderConfig
 from .augment import PartnerMasking, mask_partner_in_batch
 from .backbones import build_model, config_from_record, config_record
 from .distributed import Workers, agree, join, leave, objective, weights_digest
+from .encoders import prepare_images
 from .train_config import TrainConfig
 
 log = logging.getLogger("sai.train")
@@ -155,7 +156,11 @@ def _train(config: TrainConfig, progress: bool, workers: Workers) -> TrainResult
         raise ValueError(
             f"no supervised samples of robot {config.robot} in stages {', '.join(config.stages)} of {config.dataset}"
         )
-    data = {key: torch.from_numpy(value) for key, value in reader.arrays(images=True).items() if key != "robot"}
+    samples, decoded = reader.frame_arrays()
+    data = {key: torch.from_numpy(value) for key, value in samples.items() if key != "robot"}
+    frames = {key: torch.from_numpy(value) for key, value in decoded.items()}
+    if not config.partner_masking:  # masking edits the full images per step; else prepare each frame once
+        frames = {key: prepare_images(value, model_config.image_downsample) for key, value in frames.items()}
     with_samples = sorted({int(i) for i in data["episode"].unique()})
     stage_of = {info.index: info.stage for info in reader.episodes if info.index in with_samples}
     heldout = heldout_by_stage(stage_of, config.val_fraction, config.seed)
@@ -174,7 +179,7 @@ def _train(config: TrainConfig, progress: bool, workers: Workers) -> TrainResult
     if init is not None:
         model.load_state_dict(init["state_dict"])  # with the normalization the weights were trained with
     else:
-        model.fit_normalization({key: value[train_index] for key, value in data.items()})
+        model.fit_normalization({key: value[train_index] for key, value in data.items() if key not in frames})
     loss_of = objective(model, workers)  # the same initial weights on every worker from here
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     seed = config.seed + workers.rank  # each worker its own batches, dropout and masking
@@ -192,7 +197,7 @@ def _train(config: TrainConfig, progress: bool, workers: Workers) -> TrainResult
             pick = train_index[
                 torch.randint(0, len(train_index), (min(config.batch, len(train_index)),), generator=generator)
             ]
-            batch = {key: value[pick] for key, value in data.items()}
+            batch = gather(data, frames, pick)
             if config.partner_masking:
                 batch = _masked(batch, config.cameras, rng)
             total, action_loss = loss_of(batch)
@@ -203,7 +208,7 @@ def _train(config: TrainConfig, progress: bool, workers: Workers) -> TrainResult
             losses.append(float(action_loss.detach()))
             if report.due(step):
                 running = float(np.mean(losses[-every:]))
-                held = heldout_loss(model, data, heldout_index, config.batch)
+                held = heldout_loss(model, data, heldout_index, config.batch, frames)
                 history.append({"step": step + 1, "loss": running, "heldout_loss": held})
                 report.report(step, running, held)
                 if agree(stopper.should_stop(step + 1, held, model), workers):
@@ -295,8 +300,23 @@ def init_record(config: TrainConfig, model_config: Any) -> dict | None:
     return record
 
 
+def gather(
+    data: dict[str, torch.Tensor], frames: dict[str, torch.Tensor], index: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """The samples at `index`, their images looked up: data's keys that `frames` also has hold
+    frame indices (DatasetReader.frame_arrays)."""
+    batch = {key: value[index] for key, value in data.items()}
+    return batch | {key: frames[key][batch[key]] for key in frames}
+
+
 @torch.no_grad()
-def heldout_loss(model: Any, data: dict[str, torch.Tensor], index: torch.Tensor, batch: int) -> float:
+def heldout_loss(
+    model: Any,
+    data: dict[str, torch.Tensor],
+    index: torch.Tensor,
+    batch: int,
+    frames: dict[str, torch.Tensor] | None = None,
+) -> float:
     """The masked action loss on held-out samples, as at inference (eval mode: no dropout, ACT's
     latent at zero); NaN when no episode is held out."""
     if len(index) == 0:
@@ -305,7 +325,7 @@ def heldout_loss(model: Any, data: dict[str, torch.Tensor], index: torch.Tensor,
     total = weight = 0.0
     for start in range(0, len(index), batch):
         chunk = index[start : start + batch]
-        _, action_loss = model.loss({key: value[chunk] for key, value in data.items()})
+        _, action_loss = model.loss(gather(data, frames or {}, chunk))
         total += float(action_loss) * len(chunk)
         weight += len(chunk)
     model.train()

@@ -110,3 +110,50 @@ def test_the_reader_pairs_each_image_with_its_recorded_mask_and_training_uses_it
         dataset=tmp_path, out=tmp_path / "m.pt", chunk=4, cameras=("top",), partner_masking=True, steps=2
     )
     assert train(config, progress=False).path.is_file()
+
+
+def test_training_reads_each_recorded_frame_once_and_every_sample_sees_the_same_images(tmp_path: Path) -> None:
+    """frame_arrays (what training reads) gives, looked up, exactly the images and partner masks
+    that sample() gives, with one decoded frame per recorded frame (a camera at a third of the
+    tick rate here), not one per sample and history slot."""
+    image, mask = scene()
+    recorder = Recorder(tmp_path)
+    try:
+        for episode in range(2):
+            record_shifting_frames(recorder, image, mask, shift=20 * episode)
+    finally:
+        recorder.close()
+    reader = DatasetReader(tmp_path, ReaderConfig(chunk=4, cameras=("top",), partner_masks=True))
+    samples, frames = reader.frame_arrays()
+    every = reader.arrays(images=True)
+    assert frames["image_top"].shape == (20, H, W, 3) and frames["partner_mask_top"].shape == (20, H, W)
+    assert samples["image_top"].shape == (len(reader), 12)
+    for key in ("image_top", "partner_mask_top"):
+        assert np.array_equal(frames[key][samples[key]], every[key]), key
+    assert len({tuple(row) for row in samples["image_top"]}) > 10, "the samples see different frames"
+    assert set(samples) == set(every) and all(np.array_equal(samples[k], every[k]) for k in every if "_top" not in k)
+
+
+def record_shifting_frames(recorder: Recorder, image: np.ndarray, mask: np.ndarray, shift: int) -> None:
+    """30 ticks with a frame every third tick, each image and mask shifted its own way."""
+    recorder.start_episode(EpisodeMeta(stage="stage1", task="painting", teleoperated="A"))
+    record_robot(recorder, "A", 30, {i: [True] * 17 for i in range(30)})
+    base = 1_800_000_000_000_000_000
+    for i in range(0, 30, 3):
+        stamp = base + i * 20_000_000
+        shifted, moved = np.roll(image, i + shift, axis=1), np.roll(mask, i + shift, axis=1)
+        for name, data in (
+            ("top", png(shifted[:, :, ::-1])),
+            ("top_partner_mask", png(moved.astype(np.uint8) * 255)),
+        ):
+            frame = m.CameraFrame(
+                header=m.Header(stamp_ns=stamp, seq=i, robot="env"),
+                camera=name,
+                encoding="png",
+                width=W,
+                height=H,
+                data=data,
+            )
+            recorder.record_frame(ch.CAMERA.key("env", name), frame, stamp + 500_000)
+            time.sleep(0.001)
+    recorder.stop_episode("success")
