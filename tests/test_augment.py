@@ -76,20 +76,7 @@ def test_the_reader_pairs_each_image_with_its_recorded_mask_and_training_uses_it
         base = 1_800_000_000_000_000_000
         for i in range(20):  # one camera frame per tick, received just before the tick's log time
             stamp = base + i * 20_000_000
-            for name, data, encoding in (
-                ("top", png(image[:, :, ::-1]), "png"),
-                ("top_partner_mask", png(mask.astype(np.uint8) * 255), "png"),
-            ):
-                frame = m.CameraFrame(
-                    header=m.Header(stamp_ns=stamp, seq=i, robot="env"),
-                    camera=name,
-                    encoding=encoding,
-                    width=W,
-                    height=H,
-                    data=data,
-                )
-                recorder.record_frame(ch.CAMERA.key("env", name), frame, stamp + 500_000)
-                time.sleep(0.001)
+            record_top_frame(recorder, i, stamp, image, mask)
         recorder.stop_episode("success")
     finally:
         recorder.close()
@@ -141,19 +128,20 @@ def record_shifting_frames(recorder: Recorder, image: np.ndarray, mask: np.ndarr
     base = 1_800_000_000_000_000_000
     for i in range(0, 30, 3):
         stamp = base + i * 20_000_000
-        shifted, moved = np.roll(image, i + shift, axis=1), np.roll(mask, i + shift, axis=1)
-        for name, data in (
-            ("top", png(shifted[:, :, ::-1])),
-            ("top_partner_mask", png(moved.astype(np.uint8) * 255)),
-        ):
-            frame = m.CameraFrame(
-                header=m.Header(stamp_ns=stamp, seq=i, robot="env"),
-                camera=name,
-                encoding="png",
-                width=W,
-                height=H,
-                data=data,
-            )
-            recorder.record_frame(ch.CAMERA.key("env", name), frame, stamp + 500_000)
-            time.sleep(0.001)
+        record_top_frame(recorder, i, stamp, np.roll(image, i + shift, axis=1), np.roll(mask, i + shift, axis=1))
     recorder.stop_episode("success")
+
+
+def record_top_frame(recorder: Recorder, seq: int, stamp: int, image: np.ndarray, mask: np.ndarray) -> None:
+    """The top camera's RGB frame and its partner mask, same stamp, received just after it."""
+    for name, data in (("top", png(image[:, :, ::-1])), ("top_partner_mask", png(mask.astype(np.uint8) * 255))):
+        frame = m.CameraFrame(
+            header=m.Header(stamp_ns=stamp, seq=seq, robot="env"),
+            camera=name,
+            encoding="png",
+            width=W,
+            height=H,
+            data=data,
+        )
+        recorder.record_frame(ch.CAMERA.key("env", name), frame, stamp + 500_000)
+        time.sleep(0.001)
