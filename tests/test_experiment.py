@@ -158,6 +158,21 @@ def test_a_redo_takes_every_step_built_on_the_asked_one(tmp_path: Path) -> None:
     assert "--redo" not in command_line(ExperimentConfig(out=tmp_path, redo=["stage3"]))
 
 
+def test_a_solo_eval_cut_short_gets_no_verdict_until_every_rollout_is_in(tmp_path: Path) -> None:
+    """The 90%-of-the-demonstrator column says yes or no only over the planned rollouts: 4 of 5
+    successes so far is not yet a result."""
+    from types import SimpleNamespace
+
+    from server.eval.metrics import MetricRow
+
+    experiment = Experiment(ExperimentConfig(out=tmp_path, preset="tiny", rollouts=5))
+    experiment._finished = lambda key: [SimpleNamespace(outcome="success")] * 2  # type: ignore[method-assign]
+    rows = [MetricRow("painting", "pi_A1.pt", rollouts=4, successes=4), MetricRow("painting", "pi_B1.pt", 5, 4)]
+    table = "\n".join(experiment._solo_table(rows))
+    assert "| 100.0% (2/2) | 1.00 | not yet: 4 of 5 rollouts |" in table
+    assert "| 100.0% (2/2) | 0.80 | no |" in table
+
+
 def test_only_runs_the_asked_steps_and_what_they_need(tmp_path: Path) -> None:
     """`--only "eval solo-A" "eval solo-B"`: Stage 1 of both robots, their two policies and the two
     solo evals, nothing of Stage 2 or 3; the command line keeps the option, so that the report's

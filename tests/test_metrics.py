@@ -48,6 +48,8 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
         record(recorder, "painting", "failure", EpisodeLabels(checkpoints=reached(T, T), yields=yields(T)))
         # Aborted when recorded; a reviewer labelled it a success.
         record(recorder, "painting", "aborted", EpisodeLabels(outcome="success", checkpoints=reached(T, T, T, T, T)))
+        # Aborted, nobody labelled its outcome: not a trial, left out.
+        record(recorder, "painting", "aborted", EpisodeLabels(checkpoints=reached(T)))
         # A baseline on the tablecloth (K = 3); the reviewer overrides the recorded success.
         baseline = EpisodeLabels(
             outcome="failure", method="Independent Imit.", checkpoints=reached(T, F), yields=yields(F)
@@ -81,6 +83,7 @@ def test_metrics_match_hand_computed_success_phase_sync_and_yield_wait(dataset: 
     base = rows[("tablecloth", "Independent Imit.")]
     assert (base["successes"], base["synced_checkpoints"], base["checkpoints"], base["yielded"]) == ("0", "1", "3", "0")
     assert "66.7% (2/3)" in out and "73.3% (11/15)" in out and "33.3% (1/3)" in out
+    assert "left out 1 rollout that did not finish" in out
     rc, _ = run_metrics(str(dataset), "--no-auto", "--csv", str(tmp_path / "b.csv"), tmp_path=tmp_path)
     assert rc == 0 and (tmp_path / "b.csv").read_text() == out_csv.read_text(), "no recording to propose from"
     rc, out = run_metrics(str(tmp_path / "nothing"), tmp_path=tmp_path)

@@ -10,7 +10,7 @@ from datastore.catalog import EpisodeInfo, list_episodes
 from datastore.labels import EpisodeLabels, load_labels, merge
 
 from .config import MetricsConfig
-from .metrics import HEADER, MetricRow, compute, table_rows, write_csv
+from .metrics import DECIDED, HEADER, MetricRow, compute, table_rows, write_csv
 from .proposals import method_of, propose
 
 
@@ -20,7 +20,10 @@ def dataset_rows(config: MetricsConfig, out: Console) -> list[MetricRow]:
 
 
 def dataset_episodes(config: MetricsConfig, out: Console) -> list[tuple[EpisodeInfo, EpisodeLabels, str]]:
-    """(info, merged labels, proposed outcome) of each of the dataset's rollouts: one pass."""
+    """(info, merged labels, proposed outcome) of each of the dataset's rollouts: one pass. A
+    rollout that did not finish (recorded aborted or recovered: stopped by hand, a process killed)
+    is no trial and is left out, said so, unless a person labelled its outcome; the experiment
+    runs that seed again."""
     infos, problems = list_episodes(config.dataset)
     for problem in problems:
         out.print(f"[yellow]skipped[/yellow] {problem}")
@@ -28,9 +31,20 @@ def dataset_episodes(config: MetricsConfig, out: Console) -> list[tuple[EpisodeI
     if not rollouts:
         raise ValueError(f"{config.dataset}: no episodes of stage {', '.join(config.stages)}")
     episodes = []
+    unfinished = 0
     for info in track(rollouts, description="labels", console=out, transient=True):
+        person = load_labels(info.path)
+        if info.outcome not in DECIDED and not person.outcome:
+            unfinished += 1
+            continue
         proposed = propose(info.path, info) if config.auto else EpisodeLabels(method=method_of(info))
-        episodes.append((info, merge(proposed, load_labels(info.path)), proposed.outcome))
+        episodes.append((info, merge(proposed, person), proposed.outcome))
+    if unfinished:
+        out.print(
+            f"left out {unfinished} rollout{'s' if unfinished > 1 else ''} that did not finish (recorded aborted or"
+            " recovered);"
+            " label an outcome in review to count one"
+        )
     return episodes
 
 

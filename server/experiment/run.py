@@ -488,10 +488,11 @@ class Experiment:
                 lines.append(f"| {pipeline.title} | {cell(row, 'success')} | {demo_cell} | - | - |")
                 continue
             ratio = row.successes / row.rollouts / demo_rate
-            lines.append(
-                f"| {pipeline.title} | {cell(row, 'success')} | {demo_cell} | {ratio:.2f} "
-                f"| {'yes' if ratio >= 0.9 else 'no'} |"
-            )
+            planned = self.settings.rollouts
+            verdict = "yes" if ratio >= 0.9 else "no"
+            if row.rollouts < planned:  # a stopped eval: the verdict waits for every rollout
+                verdict = f"not yet: {row.rollouts} of {planned} rollouts"
+            lines.append(f"| {pipeline.title} | {cell(row, 'success')} | {demo_cell} | {ratio:.2f} | {verdict} |")
         return lines
 
     def _sections(
