@@ -63,7 +63,7 @@ def test_variations_are_drawn_per_seed_and_robot_within_bounds() -> None:
 def test_a_run_folder_refuses_other_options_and_the_command_line_repeats_the_run(tmp_path: Path) -> None:
     Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))._save()
     with pytest.raises(ValueError, match="other preset"):
-        Experiment(ExperimentConfig(out=tmp_path, preset="tiny", stage1_episodes=5))
+        Experiment(ExperimentConfig(out=tmp_path, preset="tiny", train_steps=5))  # episodes may grow: not these
     with pytest.raises(ValueError, match="other variation"):
         Experiment(ExperimentConfig(out=tmp_path, preset="tiny", variation=Variation(noise_std=0.01)))
     with pytest.raises(ValueError, match="other preset"):
@@ -131,6 +131,38 @@ def test_more_rollouts_extend_the_finished_evals_and_fewer_are_refused(tmp_path:
         Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
 
 
+def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp_path: Path) -> None:
+    """--stage3-episodes 3 on a run that collected 1: Stage 3 goes on from its episode, pi_A(3) and
+    the SAI eval are done again (the old checkpoint moved aside, recorded as redone), nothing else;
+    resuming then grows nothing, and fewer episodes are refused."""
+    first = Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
+    first._step = lambda name, _: first.state["steps"].setdefault(name, {"done": True})  # type: ignore[method-assign]
+    first.report = dict  # type: ignore[method-assign]  # nothing was recorded to report on
+    first.run()
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "pi_A3.pt").write_bytes(b"the first pi_A3")
+
+    def resumed(stage3_episodes: int | None = None) -> list[str]:
+        ran: list[str] = []
+        more = Experiment(ExperimentConfig(out=tmp_path, preset="tiny", stage3_episodes=stage3_episodes))
+        real_step = more._step
+        more._step = lambda name, action: real_step(name, lambda: ran.append(name) or {})  # type: ignore[method-assign]
+        more.report = dict  # type: ignore[method-assign]
+        more.run()
+        return ran
+
+    assert resumed(stage3_episodes=3) == ["stage3", "train pi_A3", "eval sai"]
+    state = json.loads((tmp_path / "experiment.json").read_text())
+    assert state["preset"]["stage3_episodes"] == 3
+    (redone,) = state["redone"]
+    assert redone["asked"] == ["stage3_episodes 1 -> 3"]
+    assert redone["steps"] == ["train pi_A3", "eval sai"]
+    assert (tmp_path / redone["superseded"] / "checkpoints" / "pi_A3.pt").read_bytes() == b"the first pi_A3"
+    assert resumed(stage3_episodes=3) == []
+    with pytest.raises(ValueError, match="holds 3 stage3 episodes; --stage3-episodes may grow, not shrink"):
+        Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
+
+
 def test_a_session_that_is_killed_keeps_its_wall_time(tmp_path: Path) -> None:
     """Each finished step saves the wall time so far; a later session adds its own to it."""
     import time
@@ -149,7 +181,15 @@ def test_a_redo_takes_every_step_built_on_the_asked_one(tmp_path: Path) -> None:
     (trained on the same demonstrations) and each eval that deploys one; an unknown step is named."""
     needs = {name: step_needs for name, step_needs, _ in Experiment(ExperimentConfig(out=tmp_path)).plan(True)}
     assert built_on(["stage3"], needs) == ["stage3", "train pi_A3", "eval sai"]
-    assert built_on(["train pi_B2"], needs) == ["train pi_B2", "stage3", "train pi_A3", "eval partner", "eval sai"]
+    assert built_on(["train pi_B2"], needs) == [
+        "train pi_B2",
+        "stage3",
+        "train pi_A3",
+        "eval partner",
+        "eval sai",
+        "eval ablation-no-history-partner",
+        "eval ablation-flat-head-partner",
+    ]
     stale = built_on(["stage1-A"], needs)
     assert "eval scripted" not in stale and not any(step.endswith("pi_B1") or "solo-B" in step for step in stale)
     assert {"train pi_A1_flat_head", "eval ablation-no-history", "stage2", "eval independent"} <= set(stale)
@@ -226,10 +266,15 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
         record_model = load_model(out / "checkpoints" / f"{model}.pt")[1]["model"]
         assert all(record_model[key] is False for key in off), model
 
-    # The ablation table counts each rollout's execution failures as judged from its env states.
+    # The ablation table counts each rollout's execution failures as judged from its env states,
+    # for each ablation alone and with pi_B(2), beside pi_A(1) alone and with pi_B(2); Table 1
+    # keeps to the three pipelines and the scripted pair.
     report = (out / "report.md").read_text()
     table = report.split("## Policy ablations (the paper's Table 2)")[1].split("##")[0]
-    for pipeline in (SOLO[0], *ABLATED):
+    table1 = report.split("## Table 1")[1].split("##")[0]
+    assert not any(p.method in table1 for p in ABLATED)
+    assert {p.partner_for for p in ABLATED} == {"B", ""}
+    for pipeline in (SOLO[0], PIPELINES[1], *ABLATED):
         judged = [
             execution_failures(i.path, "painting")
             for i in list_episodes(out / "dataset")[0]
@@ -238,7 +283,7 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
         assert len(judged) == 2
         released = sum("A" in f.premature_release for f in judged), sum("A" in f.held_lifted for f in judged)
         lowered = sum(f.premature_lowering for f in judged), sum(f.lifted for f in judged)
-        row = next(line for line in table.splitlines() if line.startswith(f"| {pipeline.title} |"))
+        row = next(line for line in table.splitlines() if line.startswith(f"| {pipeline.title} | {pipeline.method} |"))
         for part, whole in (released, lowered):
             assert f"({part}/{whole})" in row, (row, released, lowered)
 
@@ -297,7 +342,7 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
             variations.setdefault(int(info.meta["seed"]), set()).add(info.meta["variation"])
         else:  # a Stage-1 policy alone: the compliant partner in the other robot's place
             assert {info.channels.get(f"/robot/{r}/state", 0) > 0 for r in "AB"} == {True, False}
-    assert len(seeds) == 8 and all(sorted(s) == [1000, 1001] for s in seeds.values()), seeds
+    assert len(seeds) == 10 and all(sorted(s) == [1000, 1001] for s in seeds.values()), seeds
     assert all(len(v) == 1 for v in variations.values()), "every pipeline met the same variation per seed"
 
     # Run again: every step is reused, nothing is collected, trained or evaluated twice.
@@ -305,14 +350,14 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
     files = sorted(p.name for p in (out / "dataset").rglob("*.mcap"))
     again = subprocess.run(argv, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr[-4000:]
-    assert again.stderr.count("done before, reused") == 18
+    assert again.stderr.count("done before, reused") == 20
     assert sorted(p.name for p in (out / "dataset").rglob("*.mcap")) == files
     assert json.loads((out / "report.json").read_text()) == record
 
     # Redo Stage 3: it and what was built on it are forgotten and their files moved aside, nothing
     # else; the report says so, with the code each step ran.
     redo = Experiment(ExperimentConfig(out=out, preset="tiny", ablations=True, lockstep=True, redo=["stage3"]))
-    redo._redo({name: needs for name, needs, _ in redo.plan(True)})
+    redo._redo(["stage3"], built_on(["stage3"], {name: needs for name, needs, _ in redo.plan(True)}))
     stale = {"stage3", "train pi_A3", "eval sai"}
     left = json.loads((out / "experiment.json").read_text())["steps"]
     assert set(left) == set(steps_before) - stale and all(left[step] == steps_before[step] for step in left)

@@ -65,7 +65,8 @@ class ExperimentConfig:
     backbone: Literal["act", "diffusion"] = "act"
     preset: Literal["tiny", "small", "paper"] = "small"
     stage1_episodes: int | None = None
-    """Override the preset's demonstrations per robot."""
+    """Override the preset's demonstrations per robot. Each stage's episodes may grow on a
+    finished run: the stage goes on from its episodes, and what was built on it is done again."""
     stage2_episodes: int | None = None
     stage3_episodes: int | None = None
     train_steps: int | None = None
@@ -97,8 +98,9 @@ class ExperimentConfig:
     """Also evaluate the scripted pair (the demonstrators' policies) as a reference row."""
     ablations: bool = False
     """Also the paper's policy ablations (its Table 2): pi_A(1) trained again without the history
-    token and with a flat head, each evaluated with the compliant partner on the eval seeds, with
-    premature release and premature lowering judged from the simulator's state."""
+    token and with a flat head, each evaluated on the eval seeds alone with the compliant partner
+    and with pi_B(2) and the eval's pauses, with premature release and premature lowering judged
+    from the simulator's state."""
     redo: list[str] = field(default_factory=list)
     """Steps to do again, as the progress and experiment.json name them ("stage3", "train pi_A3",
     "eval sai"), after a fix to the code they ran: each is forgotten with every step built on it

@@ -50,7 +50,9 @@ SOLO = (
     Pipeline("solo-A", "pi_A(1) with the compliant partner", "pi_A1.pt", ""),
     Pipeline("solo-B", "pi_B(1) with the compliant partner", "", "pi_B1.pt"),
 )
-# The paper's policy ablations (its Table 2): pi_A(1) retrained with one component off, solo.
+# The paper's policy ablations (its Table 2): pi_A(1) retrained with one component off, each
+# evaluated alone with the compliant partner (as pi_A(1) was trained) and with pi_B(2) and the
+# eval's pauses (as the Partner-Conditioned pipeline is), where A has to react to its partner.
 ABLATIONS = {
     "pi_A1_no_history": {"history_token": False},
     "pi_A1_flat_head": {"cascaded_head": False},
@@ -58,6 +60,10 @@ ABLATIONS = {
 ABLATED = (
     Pipeline("ablation-no-history", "pi_A(1) without the history token", "pi_A1_no_history.pt", ""),
     Pipeline("ablation-flat-head", "pi_A(1) with a flat head", "pi_A1_flat_head.pt", ""),
+    Pipeline(
+        "ablation-no-history-partner", "pi_A(1) without the history token + pi_B(2)", "pi_A1_no_history.pt", "pi_B2.pt"
+    ),
+    Pipeline("ablation-flat-head-partner", "pi_A(1) with a flat head + pi_B(2)", "pi_A1_flat_head.pt", "pi_B2.pt"),
 )
 METRICS = (("success", "Success"), ("phase_sync", "Phase Sync."), ("yield_wait", "Yield/Wait"))
 
@@ -168,9 +174,10 @@ def write_report(
     sections: list[tuple[str, list[str]]],
 ) -> dict[str, object]:
     """report.md, report.json, metrics.csv and one SVG per metric under `out`; returns the JSON.
-    Table 1 and the charts show the pairs; the JSON and CSV hold every evaluated pipeline."""
+    Table 1 and the charts show the three pipelines and the scripted pair; the JSON and CSV hold
+    every evaluated pipeline."""
     keyed = by_pipeline(rows, task, evaluated)
-    pairs = [p for p in evaluated if not p.partner_for]
+    pairs = [p for p in evaluated if p in (*PIPELINES, SCRIPTED)]
     lines = [*header, "", "## Table 1: the three pipelines", ""]
     lines.append("| Pipeline | Policies | " + " | ".join(f"{name} ↑" for _, name in METRICS) + " |")
     lines.append("|---|---|" + "---|" * len(METRICS))

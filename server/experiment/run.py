@@ -65,6 +65,8 @@ from .report import (
 from .step_graph import built_on, needed_for
 
 STATE_FILE = "experiment.json"
+# The preset's episode counts that may grow on a finished run, and the collection steps they size.
+GROWABLE = {"stage1_episodes": ("stage1-A", "stage1-B"), "stage2_episodes": ("stage2",), "stage3_episodes": ("stage3",)}
 SEED_OFFSET = {"stage1-A": 0, "stage1-B": 100, "stage2": 200, "stage3": 300}
 # checkpoint -> (robot, stages, outcomes, fine-tuned from). Stage-1 demonstrations that failed are
 # the demonstrator's own mistakes and are left out of pi_A1 and pi_B1; in Stage 2 and 3 the pair
@@ -96,6 +98,7 @@ class Experiment:
         self.out = out or Console(stderr=True)
         self.variation = config.variation
         self.root.mkdir(parents=True, exist_ok=True)
+        self._grown: dict[str, int] = {}  # preset field -> the episodes this folder's stages had
         self.state = self._load_state()
         # Wall time: what earlier sessions counted, plus this one's so far at every save, so a
         # session that is killed keeps the time it ran up to its last finished step.
@@ -119,11 +122,16 @@ class Experiment:
         state.setdefault("lockstep", False)  # written before lockstep existed
         state.setdefault("cameras", [])  # before cameras: state only
         state.get("preset", {}).setdefault("patience", 0)  # before early stopping: every step trained
-        # More rollouts extend the evals of a finished run; fewer would not undo the recorded ones.
-        had = state.get("preset", {}).get("rollouts", self.settings.rollouts)
-        if self.settings.rollouts < had:
-            raise ValueError(f"{self.root} holds {had} rollouts per pipeline; --rollouts may grow, not shrink")
-        state.get("preset", {})["rollouts"] = self.settings.rollouts
+        # More rollouts extend the evals of a finished run, more episodes a collection stage (and
+        # what was built on it is done again, run()); fewer would not undo the recorded ones.
+        for name in ("rollouts", *GROWABLE):
+            had, now = state.get("preset", {}).get(name, getattr(self.settings, name)), getattr(self.settings, name)
+            if now < had:
+                what = "rollouts per pipeline" if name == "rollouts" else name.replace("_", " ")
+                raise ValueError(f"{self.root} holds {had} {what}; --{name.replace('_', '-')} may grow, not shrink")
+            if now > had and name in GROWABLE:
+                self._grown[name] = had
+            state.get("preset", {})[name] = now
         mismatched = [key for key, value in record.items() if json.loads(json.dumps(value)) != state.get(key)]
         if mismatched:
             raise ValueError(
@@ -187,8 +195,17 @@ class Experiment:
         return steps
 
     def run(self) -> dict[str, object]:
-        if self.config.redo:  # over every step this folder may hold, ablations included
-            self._redo({name: needs for name, needs, _ in self.plan(ablations=True)})
+        every_step = {name: needs for name, needs, _ in self.plan(ablations=True)}  # all this folder may hold
+        if self.config.redo:
+            self._redo(list(self.config.redo), built_on(list(self.config.redo), every_step))
+        if self._grown:  # a grown stage goes on from its episodes; what was built on it is redone
+            grown = [step for name in self._grown for step in GROWABLE[name]]
+            asked = [f"{name} {had} -> {getattr(self.settings, name)}" for name, had in self._grown.items()]
+            self._redo(asked, [step for step in built_on(grown, every_step) if step not in grown])
+            for step in grown:
+                self.state["steps"].pop(step, None)
+            self._grown = {}
+            self._save()
         plan = self.plan()
         if self.config.only:
             wanted = set(needed_for(list(self.config.only), {name: needs for name, needs, _ in plan}))
@@ -198,9 +215,8 @@ class Experiment:
         self._save()
         return self.report()
 
-    def _redo(self, needs: dict[str, tuple[str, ...]]) -> None:
-        """Forget the asked steps and those built on them; their files move aside (redo.py)."""
-        stale = built_on(list(self.config.redo), needs)
+    def _redo(self, asked: list[str], stale: list[str]) -> None:
+        """Forget the `stale` steps (asked for as `asked`); their files move aside (redo.py)."""
         evals = {pipeline.method: f"eval {pipeline.key}" for pipeline in self.evaluated(ablations=True)}
 
         def belongs_to(info: EpisodeInfo) -> str | None:
@@ -214,7 +230,7 @@ class Experiment:
         moved = supersede(self.root, stale, self.state, self._episodes(), belongs_to, checkpoint_of)
         self.state.setdefault("redone", []).append(
             {
-                "asked": list(self.config.redo),
+                "asked": asked,
                 "steps": moved.steps,
                 "at": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                 "code": code_version(),
@@ -536,19 +552,25 @@ class Experiment:
     def _ablation_table(
         self, rows: list[MetricRow], episodes: list[tuple[EpisodeInfo, EpisodeLabels, str]]
     ) -> list[str]:
-        """pi_A(1) and its ablations with the compliant partner: success, and each execution
-        failure over the rollouts whose phase occurred (premature release: robot A's)."""
-        keyed = by_pipeline(rows, self.config.task, [SOLO[0], *ABLATED])
+        """pi_A(1) and its ablations, alone with the compliant partner and with pi_B(2) and the
+        eval's pauses: the paper's metrics, and each execution failure over the rollouts whose
+        phase occurred (premature release: robot A's)."""
+        partner = next(p for p in PIPELINES if p.key == "partner")  # pi_A(1) + pi_B(2)
+        alone = [SOLO[0], *(p for p in ABLATED if p.partner_for)]
+        compared = [*alone, partner, *(p for p in ABLATED if not p.partner_for)]
+        keyed = by_pipeline(rows, self.config.task, compared)
         lines = [
-            "| Policy | Success | Premature release | Premature lowering |",
-            "|---|---|---|---|",
+            "| Pipeline | Policies | Success | Phase Sync. | Yield/Wait | Premature release | Premature lowering |",
+            "|---|---|---|---|---|---|---|",
         ]
-        for pipeline in (SOLO[0], *ABLATED):
+        for pipeline in compared:
             found = self.execution_failures(pipeline, episodes)
             released = sum("A" in f.premature_release for f in found), sum("A" in f.held_lifted for f in found)
             lowered = sum(f.premature_lowering for f in found), sum(f.lifted for f in found)
+            row = keyed.get(pipeline.key)
+            metrics = " | ".join(cell(row, metric) for metric in ("success", "phase_sync", "yield_wait"))
             lines.append(
-                f"| {pipeline.title} | {cell(keyed.get(pipeline.key), 'success')} | {fraction_cell(*released)} "
+                f"| {pipeline.title} | {pipeline.method} | {metrics} | {fraction_cell(*released)} "
                 f"| {fraction_cell(*lowered)} |"
             )
         return lines
