@@ -14,6 +14,7 @@ from rich.console import Console
 from rich.table import Table
 
 from .catalog import DatasetError, EpisodeInfo, check_file, list_episodes, read_info
+from .file_locks import abandoned
 from .layout import PARTIAL, DatasetLayout
 from .recover import RecoveryError, recover_file, recover_partial
 
@@ -160,7 +161,10 @@ def _check(console: Console, paths: list[Path]) -> None:
 def _recover(console: Console, command: DataRecover) -> None:
     path = command.path
     if path.name.endswith(PARTIAL):
-        report = recover_partial(path)
+        with abandoned(path) as left_by_a_crash:
+            if path.exists() and not left_by_a_crash:
+                raise RecoveryError(f"{path} is being recorded by a running console; it is finished when that stops")
+            report = recover_partial(path)
     else:
         report = recover_file(path, command.out or path.with_name(path.stem + ".recovered.mcap"))
     console.print(report.summary())

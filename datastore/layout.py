@@ -39,9 +39,11 @@ class DatasetLayout:
     def episode_path(self, index: int) -> Path:
         return self.episodes / f"episode_{index:06d}.mcap"
 
-    def session_path(self, pid: int, now: float | None = None) -> Path:
+    def session_path(self, pid: int, now: float | None = None, attempt: int = 0) -> Path:
+        """The session log of process `pid` started at `now`; a second recorder of one process
+        within the same second takes attempt 1 (`_PID-1`), and so on."""
         stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(now))
-        return self.sessions / f"session_{stamp}_{pid}.mcap"
+        return self.sessions / f"session_{stamp}_{pid}{f'-{attempt}' if attempt else ''}.mcap"
 
     def episode_files(self) -> list[Path]:
         """Finished episode files, in index order."""

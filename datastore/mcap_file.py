@@ -16,6 +16,7 @@ from mcap.writer import CompressionType, Writer
 from server.protocol import messages as m
 
 from . import channels as ch
+from .file_locks import create_locked
 from .layout import partial_path
 
 CHUNK_SIZE = 1024 * 1024  # a chunk is also closed by every flush (the recorder flushes on a timer)
@@ -33,10 +34,16 @@ def describe_os_error(error: OSError, path: Path) -> str:
 
 class McapFile:
     def __init__(self, path: Path, opener: Any = open) -> None:
-        """`path` is the finished name; data goes to `path`.partial until finish()."""
+        """`path` is the finished name; data goes to `path`.partial until finish(), which this
+        process holds locked while it writes (file_locks.py). FileExistsError if that is taken."""
         self.path = path
         self.partial = partial_path(path)
-        self._stream: IO[bytes] = self.guard(lambda: opener(self.partial, "wb"))
+        try:
+            self._stream: IO[bytes] = create_locked(self.partial, opener)
+        except FileExistsError:
+            raise
+        except OSError as error:
+            raise RecordingError(describe_os_error(error, self.partial)) from error
         self._writer = Writer(self._stream, chunk_size=CHUNK_SIZE, compression=CompressionType.LZ4)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -110,8 +117,8 @@ class McapFile:
             self._writer.finish()
             self._stream.flush()
             os.fsync(self._stream.fileno())
+            os.replace(self.partial, self.path)  # still locked: no console takes it for a crash's
             self._stream.close()
-            os.replace(self.partial, self.path)
 
         self.guard(close)
         return self.path

@@ -12,7 +12,6 @@ A disk error ends the episode with a clear message; its .partial file stays for 
 
 from __future__ import annotations
 
-import fcntl
 import json
 import logging
 import os
@@ -22,13 +21,14 @@ from collections import deque
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import msgspec
 
 from server.protocol import messages as m
 
 from . import channels as ch
+from .file_locks import abandoned
 from .layout import DatasetLayout
 from .mcap_file import McapFile, RecordingError
 from .offline import METADATA_KEY, OfflineTracker
@@ -38,7 +38,6 @@ log = logging.getLogger("sai.recorder")
 
 FLUSH_S = 0.1
 CRASH_LOSS_BOUND_S = 0.25  # what README and docs/datastore.md promise a SIGKILL loses at most
-LOCK_FILE = ".lock"
 FRAME_QUEUE = 64  # camera frames waiting for the disk before new ones are dropped
 CONTROL_QUEUE_LIMIT = 200_000  # ~10 minutes of control messages: past this the disk cannot keep up
 ACK_TIMEOUT_S = 5.0
@@ -121,17 +120,19 @@ class Recorder:
             self.layout.create()
         except OSError as error:
             raise RecordingError(f"cannot use {dataset} as a dataset directory: {error.strerror or error}") from None
-        self._lock_file = self._lock_dataset()
         self.model = model
         self._opener = opener
         self.recovered: list[RecoverReport] = []
-        for partial in self.layout.partial_files():  # left by a crash: nothing else writes here
-            try:
-                self.recovered.append(recover_partial(partial))
-                log.warning("recovered %s", self.recovered[-1].summary())
-            except RecoveryError as error:
-                log.error("could not recover %s: %s", partial, error)
-        self._next_index = self.layout.next_index()
+        for partial in self.layout.partial_files():
+            with abandoned(partial) as left_by_a_crash:  # not those another console is writing
+                if not left_by_a_crash:
+                    continue
+                try:
+                    self.recovered.append(recover_partial(partial))
+                    log.warning("recovered %s", self.recovered[-1].summary())
+                except RecoveryError as error:
+                    log.error("could not recover %s: %s", partial, error)
+        self._next_index = 1
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
         self._control: deque[tuple[Any, ...]] = deque()
@@ -143,7 +144,7 @@ class Recorder:
         self.frames_dropped = 0
         self.overflowed = False
         started_ns = time.time_ns()
-        self._session: McapFile | None = McapFile(self.layout.session_path(os.getpid()), opener)
+        self._session: McapFile | None = self._new_session_file(started_ns / 1e9)
         self._session.metadata(
             ch.SESSION_METADATA,
             {"pid": str(os.getpid()), "started_ns": str(started_ns), "software_version": software_version()}
@@ -152,25 +153,6 @@ class Recorder:
         self._session.flush()
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
-
-    def _lock_dataset(self) -> IO[str]:
-        """One recorder per dataset: a second would take the first one's open files for a
-        crash's and "recover" them. The OS drops the lock when the process dies."""
-        lock = open(self.layout.root / LOCK_FILE, "a+")  # noqa: SIM115  held until close()
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            lock.seek(0)
-            owner = lock.read().strip() or "another process"
-            lock.close()
-            raise RecordingError(
-                f"{self.layout.root} is in use by another console ({owner}); give this one another --dataset"
-            ) from None
-        lock.seek(0)
-        lock.truncate()
-        lock.write(f"pid {os.getpid()}\n")
-        lock.flush()
-        return lock
 
     # ------------------------------------------------------------------ callers' side (never blocks on disk)
     def record(self, topic: str, message: msgspec.Struct, log_ns: int | None = None) -> None:
@@ -233,7 +215,6 @@ class Recorder:
             self._stop = True
             self._wake.notify()
         self._thread.join(timeout=30.0)
-        self._lock_file.close()
 
     # ------------------------------------------------------------------ the writer thread
     def _run(self) -> None:
@@ -332,9 +313,8 @@ class Recorder:
     def _start_episode(self, meta: EpisodeMeta) -> int:
         if self._episode is not None:
             raise RecordingError(f"episode {self._episode.index} is still recording: stop it first")
-        index = self._next_index
         started_ns = time.time_ns()
-        file = McapFile(self.layout.episode_path(index), self._opener)
+        file, index = self._claim_episode_file()
         try:
             file.metadata(ch.EPISODE_METADATA, meta.record(index, started_ns))
             if self.model is not None:
@@ -354,6 +334,33 @@ class Recorder:
             self.episode_index = index
             self.error = ""
         return index
+
+    def _new_session_file(self, now: float) -> McapFile:
+        for attempt in range(100):
+            path = self.layout.session_path(os.getpid(), now, attempt)
+            try:
+                file = McapFile(path, self._opener)
+            except FileExistsError:
+                continue
+            if not path.exists():  # not one this process finished in the same second
+                return file
+            file.discard()
+        raise RecordingError(f"{self.layout.sessions}: 100 session logs of process {os.getpid()} in one second")
+
+    def _claim_episode_file(self) -> tuple[McapFile, int]:
+        """The next free episode number and its new file. Another console recording into this
+        dataset may take a number between the scan and the claim: then the next one is tried."""
+        index = max(self.layout.next_index(), self._next_index)  # none this console used, even if moved away
+        while True:
+            try:
+                file = McapFile(self.layout.episode_path(index), self._opener)
+            except FileExistsError:  # its .partial file: another console is recording it
+                index += 1
+                continue
+            if not self.layout.episode_path(index).exists():
+                return file, index
+            file.discard()  # another console finished this number between the scan and the claim
+            index += 1
 
     def _stop_episode(self, outcome: str, notes: str) -> EpisodeResult:
         episode = self._episode

@@ -121,16 +121,101 @@ def test_starting_the_next_episode_is_fast_and_numbering_continues(tmp_path: Pat
         reopened.close()
 
 
-def test_a_second_console_cannot_record_into_a_dataset_in_use(tmp_path: Path) -> None:
+def test_two_consoles_record_into_one_dataset_and_neither_takes_the_others_open_files(tmp_path: Path) -> None:
+    """A second recorder on a dataset where the first is recording leaves the first's open episode
+    and session log alone (they are locked while written), numbers its own episode past them, and
+    both finish complete files; a third, started after both closed, finds nothing to recover."""
     first = Recorder(tmp_path)
     try:
-        first.start_episode(EpisodeMeta(stage="stage1", task="painting"))
-        with pytest.raises(RecordingError, match="in use by another console"):
-            Recorder(tmp_path)  # it would take the open episode for a crash's and "recover" it
-        assert first.stop_episode("success").path.exists()
+        first.start_episode(EpisodeMeta(stage="stage1", task="painting", teleoperated="A"))
+        first.record(ch.STATE.key("A"), state(0))
+        open_files = set(DatasetLayout(tmp_path).partial_files())
+        second = Recorder(tmp_path)
+        try:
+            assert second.recovered == [] and open_files <= set(DatasetLayout(tmp_path).partial_files())
+            assert record_episode(second).name == "episode_000002.mcap"
+        finally:
+            second.close()
+        assert first.stop_episode("success").path.name == "episode_000001.mcap"
     finally:
         first.close()
-    Recorder(tmp_path).close()  # free again once the first is closed
+    third = Recorder(tmp_path)
+    third.close()
+    assert third.recovered == []
+    for path in DatasetLayout(tmp_path).episode_files():
+        check_file(path)
+        assert read_info(path).index == int(path.stem.split("_")[1])
+
+
+WRITER = """
+import sys, time
+from datastore import channels as ch
+from datastore.recorder import EpisodeMeta, Recorder
+from tests.test_datastore import state
+recorder = Recorder(sys.argv[1])
+for n in range(int(sys.argv[2])):
+    recorder.start_episode(EpisodeMeta(stage="eval", task="painting", notes=sys.argv[3]))
+    for seq in range(20):
+        recorder.record(ch.STATE.key("A"), state(seq))
+    if sys.argv[4] == "hang":  # killed here, mid-episode
+        time.sleep(0.5)  # the recorder flushes every 0.1 s
+        print("recording", flush=True)
+        time.sleep(60)
+    recorder.stop_episode("success")
+recorder.close()
+"""
+
+
+def test_consoles_starting_episodes_at_once_never_share_a_number_and_a_dead_ones_episode_is_recovered(
+    tmp_path: Path,
+) -> None:
+    """Four processes record 5 episodes each into one dataset at the same time: 20 complete files
+    with 20 distinct numbers, each file's own index its name's. A process killed mid-episode
+    leaves a .partial file that the next recorder rebuilds (its lock died with it), while a
+    living one's stays untouched, and `data recover` refuses to take it."""
+    import signal
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+
+    def writer(count: int, tag: str, mode: str) -> subprocess.Popen[str]:
+        argv = [sys.executable, "-c", WRITER, str(tmp_path), str(count), tag, mode]
+        return subprocess.Popen(argv, cwd=root, stdout=subprocess.PIPE, text=True)
+
+    writers = [writer(5, f"writer-{n}", "finish") for n in range(4)]
+    assert [w.wait(timeout=120) for w in writers] == [0, 0, 0, 0]
+    files = DatasetLayout(tmp_path).episode_files()
+    assert [int(p.stem.split("_")[1]) for p in files] == list(range(1, 21))
+    infos = [read_info(p) for p in files]
+    assert [i.index for i in infos] == list(range(1, 21))
+    assert sorted(i.meta["notes"] for i in infos) == sorted(f"writer-{n}" for n in range(4) for _ in range(5))
+
+    dead, living = writer(1, "killed", "hang"), writer(1, "living", "hang")
+    try:
+        for process in (dead, living):
+            assert process.stdout is not None and process.stdout.readline() == "recording\n"
+        dead.send_signal(signal.SIGKILL)
+        dead.wait(timeout=10)
+        recorder = Recorder(tmp_path)
+        recorder.close()
+        (recovered,) = [r.path for r in recorder.recovered if r.path.parent.name == "episodes"]
+        assert (read_info(recovered).meta["notes"], read_info(recovered).outcome) == ("killed", "interrupted")
+        assert [r.path.parent.name for r in recorder.recovered] == ["episodes", "sessions"]  # the dead one's
+        (open_episode,) = [p for p in DatasetLayout(tmp_path).partial_files() if p.parent.name == "episodes"]
+        assert open_episode.name != recovered.name + ".partial"  # the living writer's, untouched
+        assert living.poll() is None
+        refused = subprocess.run(
+            [sys.executable, "-m", "server.cli", "data", "recover", str(open_episode)],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert refused.returncode != 0 and "is being recorded by a running console" in refused.stderr
+        assert open_episode.exists()
+    finally:
+        living.kill()
+        living.wait(timeout=10)
 
 
 class FillingDisk:
