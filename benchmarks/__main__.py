@@ -1,5 +1,5 @@
 """Run the benchmarks: `python -m benchmarks [sim] [latency] [console] [recording] [policy] [review]
-[crash]` (default: all)."""
+[crash] [fanout]` (default: all)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from benchmarks import console, crash, latency, policy, recording, review, sim_speed
+from benchmarks import console, crash, fan_out, latency, policy, recording, review, sim_speed
 
 SUITES = {
     "sim": sim_speed.run,
@@ -18,6 +18,7 @@ SUITES = {
     "policy": policy.run,
     "review": review.run,
     "crash": crash.run,
+    "fanout": fan_out.run,
 }
 
 

@@ -39,6 +39,7 @@ class AsyncPolicyRunner:
         self.last_error = ""
         self._generation = 0  # bumped by restart(): answers of an older generation are dropped
         self._reset_pending = False
+        self._reset_seed = 0  # the deployment's, for the policy's reset
         self._thread = threading.Thread(target=self._run, name="policy-inference", daemon=True)
         self._thread.start()
 
@@ -55,7 +56,7 @@ class AsyncPolicyRunner:
             self._done.clear()
             return done
 
-    def restart(self, reset_policy: bool = True) -> None:
+    def restart(self, reset_policy: bool = True, seed: int = 0) -> None:
         """Start afresh: discard what is waiting or being computed (an answer still being
         computed is dropped) and, with `reset_policy`, reset the policy on the inference thread
         before its next prediction (never while one runs)."""
@@ -64,6 +65,8 @@ class AsyncPolicyRunner:
             self._done.clear()
             self._generation += 1
             self._reset_pending = self._reset_pending or reset_policy
+            if reset_policy:
+                self._reset_seed = seed
 
     def close(self) -> None:
         with self._lock:
@@ -99,7 +102,7 @@ class AsyncPolicyRunner:
         started = time.perf_counter()
         try:
             if reset:
-                self.policy.reset()
+                self.policy.reset(self._reset_seed)
             chunk = check_chunk(self.policy.predict(observation), self.policy.chunk)
         except Exception as error:
             self.failures += 1

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .diffusion import DiffusionPolicyModel
 from .interface import Observation
 from .training import file_sha256, load_model
 
@@ -19,9 +20,11 @@ class CheckpointPolicy:
         self.cameras = self.model.config.cameras
         self.checkpoint = Path(checkpoint)
         self.sha256 = file_sha256(self.checkpoint)  # recorded with every episode it drives
+        self._noise = torch.Generator()  # a diffusion model's sampling noise
 
-    def reset(self) -> None:
-        pass  # the model is stateless between calls: its history comes in the observation
+    def reset(self, seed: int = 0) -> None:
+        # Otherwise stateless between calls: the model's history comes in the observation.
+        self._noise.manual_seed(seed)
 
     def predict(self, observation: Observation) -> np.ndarray:
         batch = {
@@ -34,4 +37,6 @@ class CheckpointPolicy:
             if name not in observation.images:
                 raise ValueError(f"the policy needs camera {name!r}; the observation has {sorted(observation.images)}")
             batch[f"image_{name}"] = torch.from_numpy(observation.images[name])[None]
+        if isinstance(self.model, DiffusionPolicyModel):
+            return self.model.predict_actions(batch, generator=self._noise)[0].double().numpy()
         return self.model.predict_actions(batch)[0].double().numpy()

@@ -34,8 +34,10 @@ class Policy(Protocol):
     chunk: int  # K
     history_start: HistoryStart  # how its history reads before the episode's first tick
 
-    def reset(self) -> None:
-        """Forget internal state (a new episode, or control handed back from a person)."""
+    def reset(self, seed: int = 0) -> None:
+        """Forget internal state (a new episode, or control handed back from a person). `seed`:
+        the deployment's variation seed, from which a policy that samples (diffusion) draws its
+        noise, so that a rollout repeats whatever ran before it on the node."""
         ...
 
     def predict(self, observation: Observation) -> np.ndarray:

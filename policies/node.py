@@ -124,7 +124,7 @@ class PolicyNode:
             self.variation.configure(variation)
             self.history.reset()
             self.ensembler.reset()
-        self.runner.restart()
+        self.runner.restart(seed=variation.seed)
 
     def _seen(self, key: str) -> None:
         self.received_keys.add(key)

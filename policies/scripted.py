@@ -92,7 +92,8 @@ class ScriptedPolicy:
         self.phases: tuple[Phase, ...] = PHASES[task]
         self.reset()
 
-    def reset(self) -> None:
+    def reset(self, seed: int = 0) -> None:
+        del seed  # the script samples nothing
         self._home: np.ndarray | None = None
         self._held_torques: np.ndarray | None = None  # the steady load of the shared object
         self._clock_s = -self.delay_s * self.speed  # script time; a cooperative robot stops it while it waits

@@ -226,3 +226,11 @@ def test_the_compliant_partner_stands_in_for_either_robot(task: str, human_for: 
     for tick in run_in_world(world, {robot: ScriptedPolicy(task, robot)}, 14.0):
         reached += [r.name for r in tracker.update(env_state_of(world, tick, tick))]
     assert reached == [c.name for c in checkpoints(task)]
+
+
+def test_explicit_seeds_replace_the_first_seed_and_count_and_must_be_distinct() -> None:
+    assert EvalConfig(policy_a="a", policy_b="b", rollouts=3, first_seed=10).seed_list() == [10, 11, 12]
+    assert EvalConfig(policy_a="a", policy_b="b", rollouts=3, seeds=[1007, 1003]).seed_list() == [1007, 1003]
+    for seeds in ([4, 4], [-1]):
+        with pytest.raises(ValueError, match="seeds must be distinct and not negative"):
+            EvalConfig(policy_a="a", policy_b="b", seeds=seeds)

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from datastore.catalog import list_episodes
@@ -232,6 +233,53 @@ def test_only_runs_the_asked_steps_and_what_they_need(tmp_path: Path) -> None:
     with pytest.raises(StepError, match=r"no step .eval solo-C. to run"):
         wrong.run()
     assert len(ran) == 6
+
+
+def test_collection_and_evals_fanned_out_over_two_backends_record_what_one_records(tmp_path: Path) -> None:
+    """--backends 2: two simulator stacks share each step's seeds and record into one dataset, in
+    parallel; in lockstep every episode is the same, tick for tick, as one stack's. A step cut off
+    with a seed missing in the middle (a share that was stopped) runs just that seed again."""
+    from rich.console import Console
+
+    from datastore.episode_arrays import EpisodeArrays, load_episode
+
+    def run(out: Path, backends: int) -> dict[tuple[str, int], EpisodeArrays]:
+        config = ExperimentConfig(
+            out=out, preset="tiny", lockstep=True, backends=backends, rollouts=3, only=["stage1-A", "eval scripted"]
+        )
+        experiment = Experiment(config, out=Console(stderr=True, quiet=True))
+        experiment.report = dict  # type: ignore[method-assign]  # the recordings are compared below
+        experiment.run()
+        infos, problems = list_episodes(out / "dataset")
+        assert not problems
+        return {(info.stage, int(info.meta["seed"])): load_episode(info.path) for info in infos}
+
+    fanned, alone = run(tmp_path / "two", 2), run(tmp_path / "one", 1)
+    assert (
+        sorted(fanned)
+        == sorted(alone)
+        == [("eval", 1000), ("eval", 1001), ("eval", 1002), ("stage1", 0), ("stage1", 1)]
+    )
+    for key, episode in alone.items():
+        assert set(fanned[key].robots) == set(episode.robots), key
+        for robot, theirs in episode.robots.items():
+            mine = fanned[key].robots[robot]
+            assert len(mine.action) == len(theirs.action), key
+            np.testing.assert_array_equal(mine.action, theirs.action)
+        assert len(episode.robots["A"].action) > 100
+    logs = {path.name for path in (tmp_path / "two" / "logs").iterdir()}
+    assert {"eval-scripted-1-sim.log", "eval-scripted-2-sim.log", "stage1-A-1-console.log"} <= logs
+
+    # Rollout 1001 moved aside as if its share had stopped before it: the eval runs it alone again.
+    dataset = tmp_path / "two" / "dataset"
+    (gone,) = [i.path for i in list_episodes(dataset)[0] if i.stage == "eval" and i.meta["seed"] == "1001"]
+    gone.rename(tmp_path / gone.name)
+    state = json.loads((tmp_path / "two" / "experiment.json").read_text())
+    del state["steps"]["eval scripted"]
+    (tmp_path / "two" / "experiment.json").write_text(json.dumps(state))
+    again = run(tmp_path / "two", 2)
+    assert sorted(seed for stage, seed in again if stage == "eval") == [1000, 1001, 1002]
+    np.testing.assert_array_equal(again[("eval", 1001)].robots["A"].action, alone[("eval", 1001)].robots["A"].action)
 
 
 def _episodes_by_stage(dataset: Path) -> dict[str, list]:

@@ -20,6 +20,7 @@ from policies.diffusion import DiffusionConfig, DiffusionPolicyModel, squared_co
 from policies.distributed import weights_digest
 from policies.encoders import MinMaxNormalizer, Normalizer, masked_mean
 from policies.history import HistoryBuffer
+from policies.interface import Observation
 from policies.training import TrainConfig, heldout_by_stage, heldout_episodes, heldout_loss, load_model, train
 from server.protocol.layout import BASE
 from tests.support import read_log, spawn_cli
@@ -273,6 +274,20 @@ def test_a_small_diffusion_model_overfits_a_tiny_recorded_dataset(tiny_dataset: 
         predicted = policy.model.predict_actions(batch, generator=torch.Generator().manual_seed(0))[0].numpy()
         error = np.abs(predicted - sample["target"])[sample["loss_mask"]].mean()
         assert error < 0.03, f"sample {index}: predicted actions are off by {error:.3f}"
+    # Deployed, its sampling noise comes from the deployment's seed: a rollout repeats whatever the
+    # node ran before it, and another seed samples other noise.
+    sample = reader.sample(25)
+    observation = Observation(
+        int(sample["tick"]), sample["state"], sample["torques"], sample["prev_actions"], sample["history_valid"]
+    )
+    policy.reset(7)
+    first_chunks = [policy.predict(observation) for _ in range(2)]
+    assert not np.array_equal(first_chunks[0], first_chunks[1]), "each prediction draws new noise"
+    policy.reset(3)
+    other = policy.predict(observation)
+    policy.reset(7)
+    assert all(np.array_equal(policy.predict(observation), chunk) for chunk in first_chunks)
+    assert not np.array_equal(other, first_chunks[0])
 
 
 def test_a_frozen_pretrained_backbone_loads_from_a_local_file_and_never_trains(tmp_path: Path) -> None:

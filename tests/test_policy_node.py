@@ -43,7 +43,7 @@ class TurnLeftWaist:
     def __init__(self) -> None:
         self.start: np.ndarray | None = None
 
-    def reset(self) -> None:
+    def reset(self, seed: int = 0) -> None:
         self.start = None
 
     def predict(self, observation: Observation) -> np.ndarray:

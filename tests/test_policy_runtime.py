@@ -92,7 +92,7 @@ class SlowModel:
     chunk = 20
     history_start: HistoryStart = "invalid"
 
-    def reset(self) -> None:
+    def reset(self, seed: int = 0) -> None:
         pass
 
     def predict(self, observation: Observation) -> np.ndarray:
@@ -162,7 +162,7 @@ class StatefulModel(SlowModel):
         self.reset_threads: list[str] = []
         self.busy = False
 
-    def reset(self) -> None:
+    def reset(self, seed: int = 0) -> None:
         assert not self.busy, "reset while a prediction runs"
         self.reset_threads.append(threading.current_thread().name)
         self.first = None

@@ -39,7 +39,7 @@ class TurnWaist:
     def __init__(self) -> None:
         self.start: np.ndarray | None = None
 
-    def reset(self) -> None:
+    def reset(self, seed: int = 0) -> None:
         pass
 
     def predict(self, observation: Observation) -> np.ndarray:

@@ -105,7 +105,7 @@ class SweepWaist:
     def __init__(self) -> None:
         self.start: np.ndarray | None = None
 
-    def reset(self) -> None:
+    def reset(self, seed: int = 0) -> None:
         pass
 
     def predict(self, observation: Observation) -> np.ndarray:

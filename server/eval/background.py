@@ -60,7 +60,7 @@ class BackgroundEval:
             if self._thread is not None and self._thread.is_alive():
                 raise EvalError("an eval run is already under way: stop it first")
             self._runner = EvalRunner(config, self.bus, out=Console(stderr=True))
-            self._planned, self._error = config.rollouts, ""
+            self._planned, self._error = len(config.seed_list()), ""
             self._thread = threading.Thread(target=self._run, args=(self._runner,), name="eval", daemon=True)
             self._thread.start()
 

@@ -52,6 +52,9 @@ class EvalConfig:
     rollouts: int = 10
     first_seed: int = 0
     """Rollout i resets the scene with seed first_seed + i."""
+    seeds: list[int] = field(default_factory=list)
+    """Exactly these seeds instead, in this order (--rollouts and --first-seed then unused): to run
+    a rollout again, or a share of an eval that several backends run."""
     perturbation: float = 1.0
     """Scale of the seeded object-pose perturbation at each reset (0 = none)."""
     pause: list[str] = field(default_factory=list)
@@ -77,11 +80,17 @@ class EvalConfig:
     """The console's operator token, when it needs one to deploy policies."""
     bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))
 
+    def seed_list(self) -> list[int]:
+        """The seed of each rollout, in order."""
+        return list(self.seeds) or [self.first_seed + i for i in range(self.rollouts)]
+
     def __post_init__(self) -> None:
         if not (self.policy_a or self.policy_b):
             raise ValueError("name a policy node for robot A, B or both")
         if self.rollouts < 1:
             raise ValueError("rollouts must be at least 1")
+        if len(set(self.seeds)) != len(self.seeds) or any(seed < 0 for seed in self.seeds):
+            raise ValueError("seeds must be distinct and not negative")
         if not (self.timeout_s > 0 and self.settle_s >= 0):
             raise ValueError("timeout_s must be positive and settle_s not negative")
 

@@ -70,15 +70,18 @@ class EvalRunner:
     """One eval run on `bus` (its own session for the CLI, the console's for the Eval panel).
     `results` grows as rollouts end; `cancel()` ends the current rollout as aborted."""
 
-    def __init__(self, config: EvalConfig, bus: Bus, out: Console | None = None) -> None:
+    def __init__(
+        self, config: EvalConfig, bus: Bus, out: Console | None = None, cancel: threading.Event | None = None
+    ) -> None:
         self.config = config
+        self.seeds = config.seed_list()
         self.bus = bus
         self.out = out or Console(stderr=True)
         self.operator = OperatorClient(bus, config.client, config.console)
         self._env: queue.Queue[m.EnvState] = queue.Queue(maxsize=1000)
         self._events = bus.publisher(t.EVENTS, source=config.client)
         self._env_sub = bus.subscribe(t.ENV_STATE, self._on_env)
-        self._cancelled = threading.Event()
+        self._cancelled = cancel or threading.Event()  # cancel(), or an event shared with other runners
         self.task = ""
         self.pauses: list[PausePlan] = []
         self.results: list[RolloutResult] = []
@@ -148,8 +151,8 @@ class EvalRunner:
     def run(self) -> list[RolloutResult]:
         self.prepare()
         with Progress(console=self.out, transient=True) as progress:
-            bar = progress.add_task(f"eval {self.task}", total=self.config.rollouts)
-            for i in range(self.config.rollouts):
+            bar = progress.add_task(f"eval {self.task}", total=len(self.seeds))
+            for i in range(len(self.seeds)):
                 if self._cancelled.is_set():
                     break
                 self.results.append(self.rollout(i))
@@ -163,7 +166,7 @@ class EvalRunner:
 
     def rollout(self, i: int) -> RolloutResult:
         config = self.config
-        seed = config.first_seed + i
+        seed = self.seeds[i]
         self._stop_policies()
         if config.lockstep:
             self._deploy(seed)
@@ -171,7 +174,7 @@ class EvalRunner:
         if not config.lockstep:
             self._drain()  # lockstep: the reset's own state may be in the queue, and must be acked
             self._deploy(seed)
-        notes = f"eval rollout {i + 1}/{config.rollouts}"
+        notes = f"eval rollout {i + 1}/{len(self.seeds)}"
         episode = self._call("episode_start", stage="eval", seed=seed, notes=notes).status.episode
         result = self.current = RolloutResult(i, seed, episode)
         tracker = CheckpointTracker(self.task)

@@ -111,6 +111,11 @@ class ExperimentConfig:
     experiment.json use: `--only "eval solo-A" "eval solo-B"` collects Stage 1 of both robots,
     trains pi_A1 and pi_B1 and evaluates each alone with the compliant partner. The report shows
     what has been evaluated; the same command without it goes on with the rest."""
+    backends: int = 1
+    """Simulator stacks (a simulator, a console and the step's policy nodes each, on this machine)
+    that every collection and eval step shares its episodes among, round-robin by seed, in
+    parallel. The episodes are the same as with one (in lockstep exactly); only the wall time
+    changes."""
     lockstep: bool = False
     """Run every step in lockstep (docs/protocol.md section 10): the simulator advances tick by
     tick once the console, policy nodes and scripted operators have all answered, on simulated
@@ -122,6 +127,8 @@ class ExperimentConfig:
                 value = getattr(self, f.name)
                 if value is not None and value < 1:
                     raise ValueError(f"{f.name} must be at least 1")
+        if not 1 <= self.backends <= 16:
+            raise ValueError("backends must be 1 to 16")
         if self.patience is not None and self.patience < 0:
             raise ValueError("patience must be 0 (off) or more")
         low, high = self.stage3_pause_s
@@ -145,6 +152,10 @@ class ExperimentConfig:
         if self.patience is not None:
             overrides["patience"] = self.patience
         return replace(PRESETS[self.preset], **overrides)
+
+    def eval_seeds(self, rollouts: int) -> list[int]:
+        """Rollout i of every pipeline resets with eval_seed + i."""
+        return [self.eval_seed + i for i in range(rollouts)]
 
     def eval_pauses(self) -> list[str]:
         return list(self.pause) or list(EVAL_PAUSES[self.task])

@@ -20,6 +20,7 @@ import os
 import platform
 import shlex
 import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -64,6 +65,8 @@ from .report import (
 )
 from .step_graph import built_on, needed_for
 
+# One stack's share of a fanned-out step: (rig, simulator endpoint, bus, its seeds, its output, cancel).
+ShareWork = Callable[[ProcessRig, str, Bus, list[int], Console, threading.Event], None]
 STATE_FILE = "experiment.json"
 # The preset's episode counts that may grow on a finished run, and the collection steps they size.
 GROWABLE = {"stage1_episodes": ("stage1-A", "stage1-B"), "stage2_episodes": ("stage2",), "stage3_episodes": ("stage3",)}
@@ -276,6 +279,45 @@ class Experiment:
                 bus.close()
             rig.close()
 
+    def _fan_out(self, name: str, human_for: str, seeds: list[int], work: ShareWork) -> None:
+        """`work` over `seeds`, shared round-robin among --backends stacks (each a simulator, a
+        console recording into the one dataset, and the policy nodes `work` starts), each stack in
+        its own thread. Ctrl-C (or SIGTERM) cancels every share: the rollout under way in each ends
+        as aborted, a collected episode is finished first."""
+        shares = [share for k in range(self.config.backends) if (share := seeds[k :: self.config.backends])]
+        cancel = threading.Event()
+        if len(shares) <= 1:
+            with self._stack(name, human_for) as (rig, endpoint, bus):
+                work(rig, endpoint, bus, seeds, self.out, cancel)
+            return
+        errors: list[BaseException] = []
+
+        def run_share(k: int, share: list[int]) -> None:
+            try:
+                with self._stack(f"{name}-{k + 1}", human_for) as (rig, endpoint, bus):
+                    work(rig, endpoint, bus, share, Console(stderr=True), cancel)  # one live display each
+            except BaseException as error:  # the others stop too; the first error is raised
+                errors.append(error)
+                cancel.set()
+
+        threads = [
+            threading.Thread(target=run_share, args=(k, share), name=f"{name}-{k + 1}", daemon=True)
+            for k, share in enumerate(shares)
+        ]
+        for thread in threads:
+            thread.start()
+        try:
+            for thread in threads:
+                while thread.is_alive():
+                    thread.join(0.2)
+        except KeyboardInterrupt:
+            cancel.set()
+            for thread in threads:
+                thread.join(timeout=120)
+            raise
+        if errors:
+            raise errors[0]
+
     def _checkpoint(self, model: str) -> Path:
         return self.checkpoints / f"{model}.pt"
 
@@ -303,16 +345,45 @@ class Experiment:
             and (not robot or info.teleoperated == robot)
         ]
 
-    def _collect(self, key: str, total: int, collect: Callable[[int], CollectedEpisode]) -> dict[str, Any]:
-        for i in range(len(self._finished(key)), total):
-            seed = self.config.collect_seed + SEED_OFFSET[key] + i
-            started = time.monotonic()
-            episode = collect(seed)
-            extra = f", corrections: {', '.join(episode.corrections) or 'none'}" if key == "stage3" else ""
-            self.out.print(
-                f"{key}: episode {i + 1}/{total} (#{episode.index}, seed {seed}) {episode.outcome}, "
-                f"{len(episode.reached)} checkpoints{extra}, {time.monotonic() - started:.1f} s"
+    def _collect(
+        self,
+        key: str,
+        total: int,
+        human_for: str,
+        models: dict[str, str],
+        collect: Callable[[Collector, dict[str, str], int], CollectedEpisode],
+    ) -> dict[str, Any]:
+        """Episodes of a collection step for the seeds it has not recorded yet: its policy nodes
+        (robot -> model) and a collector on each stack, `collect(collector, nodes, seed)` each."""
+        base = self.config.collect_seed + SEED_OFFSET[key]
+        done = {int(info.meta["seed"]) for info in self._finished(key) if "seed" in info.meta}
+        pending = [base + i for i in range(total) if base + i not in done]
+
+        def share(
+            rig: ProcessRig, endpoint: str, bus: Bus, seeds: list[int], out: Console, cancel: threading.Event
+        ) -> None:
+            nodes = {robot: node_name(model) for robot, model in models.items()}
+            for robot, model in models.items():
+                self._start_policy(rig, endpoint, robot, nodes[robot], model)
+            collector = self._collector(
+                bus, ("A", "B") if models else (key.removeprefix("stage1-"),), tuple(nodes.values())
             )
+            try:
+                for seed in seeds:
+                    if cancel.is_set():
+                        return
+                    started = time.monotonic()
+                    episode = collect(collector, nodes, seed)
+                    extra = f", corrections: {', '.join(episode.corrections) or 'none'}" if key == "stage3" else ""
+                    out.print(
+                        f"{key}: episode {seed - base + 1}/{total} (#{episode.index}, seed {seed}) {episode.outcome}, "
+                        f"{len(episode.reached)} checkpoints{extra}, {time.monotonic() - started:.1f} s"
+                    )
+            finally:
+                collector.close()
+
+        if pending:
+            self._fan_out(key, human_for, pending, share)
         kept = self._finished(key)
         return {"episodes": len(kept), "successes": sum(i.outcome == "success" for i in kept)}
 
@@ -324,35 +395,22 @@ class Experiment:
 
     def _collect_stage1(self, robot: str, total: int) -> dict[str, Any]:
         other = "B" if robot == "A" else "A"
-        with self._stack(f"stage1-{robot}", human_for=other) as (_rig, _endpoint, bus):
-            collector = self._collector(bus, (robot,))
-            try:
-                return self._collect(f"stage1-{robot}", total, lambda seed: collector.stage1(robot, seed))
-            finally:
-                collector.close()
+        return self._collect(f"stage1-{robot}", total, other, {}, lambda c, _nodes, seed: c.stage1(robot, seed))
 
     def _collect_policy_stage(self, stage: str, total: int) -> dict[str, Any]:
         v = self.variation
-        with self._stack(stage) as (rig, endpoint, bus):
-            nodes = {robot: node_name(model) for robot, model in DEPLOYED[stage].items()}
-            for robot, model in DEPLOYED[stage].items():
-                self._start_policy(rig, endpoint, robot, nodes[robot], model)
-            collector = self._collector(bus, ("A", "B"), tuple(nodes.values()))
 
-            def collect(seed: int) -> CollectedEpisode:
-                vary_a = draw_variation(seed, "A", v.speed_spread, v.max_delay_ticks, v.noise_std)
-                if stage == "stage2":
-                    return collector.stage2(seed, nodes["A"], vary_a)
-                vary_b = draw_variation(seed, "B", v.speed_spread, v.max_delay_ticks, v.noise_std)
-                schedule = self.config.stage3_pause_checkpoints()
-                pause_at = schedule[(seed - self.config.collect_seed - SEED_OFFSET[stage]) % len(schedule)]
-                policies, variations = (nodes["A"], nodes["B"]), (vary_a, vary_b)
-                return collector.stage3(seed, policies, variations, pause_at, self.config.stage3_pause_s)
+        def collect(collector: Collector, nodes: dict[str, str], seed: int) -> CollectedEpisode:
+            vary_a = draw_variation(seed, "A", v.speed_spread, v.max_delay_ticks, v.noise_std)
+            if stage == "stage2":
+                return collector.stage2(seed, nodes["A"], vary_a)
+            vary_b = draw_variation(seed, "B", v.speed_spread, v.max_delay_ticks, v.noise_std)
+            schedule = self.config.stage3_pause_checkpoints()
+            pause_at = schedule[(seed - self.config.collect_seed - SEED_OFFSET[stage]) % len(schedule)]
+            policies, variations = (nodes["A"], nodes["B"]), (vary_a, vary_b)
+            return collector.stage3(seed, policies, variations, pause_at, self.config.stage3_pause_s)
 
-            try:
-                return self._collect(stage, total, collect)
-            finally:
-                collector.close()
+        return self._collect(stage, total, "", DEPLOYED[stage], collect)
 
     # ------------------------------------------------------------------ training
     def _train(self, model: str, steps: int) -> dict[str, Any]:
@@ -398,43 +456,65 @@ class Experiment:
         }
 
     # ------------------------------------------------------------------ evaluation
-    def _eval_done(self, pipeline: Pipeline) -> int:
+    def _eval_seeds_done(self, pipeline: Pipeline) -> set[int]:
+        """The seeds of the pipeline's finished rollouts (an aborted one is run again)."""
         infos = self._episodes()
-        return sum(1 for i in infos if i.stage == "eval" and i.outcome in DECIDED and method_of(i) == pipeline.method)
+        return {
+            int(i.meta["seed"])
+            for i in infos
+            if i.stage == "eval" and i.outcome in DECIDED and method_of(i) == pipeline.method and "seed" in i.meta
+        }
 
     def _evaluate(self, pipeline: Pipeline) -> dict[str, Any]:
-        total = self.settings.rollouts
-        done = self._eval_done(pipeline)
-        if done >= total:
-            return {"rollouts": done}
-        v = self.variation
-        with self._stack(f"eval-{pipeline.key}", human_for=pipeline.partner_for) as (rig, endpoint, bus):
-            names = []
-            for robot, part in (("A", pipeline.policy_a), ("B", pipeline.policy_b)):
-                model = part.removesuffix(".pt") if part.endswith(".pt") else ""  # else a scripted policy's name
-                name = node_name(model) if model else part
-                if part:
-                    self._start_policy(rig, endpoint, robot, name, model)
-                names.append(name)
-            config = EvalConfig(
-                policy_a=names[0],
-                policy_b=names[1],
-                rollouts=total - done,
-                first_seed=self.config.eval_seed + done,
-                perturbation=self.config.perturbation,
-                pause=[] if pipeline.partner_for else self.config.eval_pauses(),  # the partner cannot be paused
-                speed_spread=v.speed_spread,
-                max_delay_ticks=v.max_delay_ticks,
-                noise_std=v.noise_std,
-                timeout_s=self.settings.timeout_s,
-                lockstep=self.config.lockstep,
+        done = self._eval_seeds_done(pipeline)
+        pending = [seed for seed in self.config.eval_seeds(self.settings.rollouts) if seed not in done]
+        if pending:
+            self._fan_out(
+                f"eval-{pipeline.key}",
+                pipeline.partner_for,
+                pending,
+                lambda rig, endpoint, bus, seeds, out, cancel: self._eval_share(
+                    pipeline, rig, endpoint, bus, seeds, out, cancel
+                ),
             )
-            runner = EvalRunner(config, bus, self.out)
-            try:
-                runner.run()
-            finally:
-                runner.close()
-        return {"rollouts": self._eval_done(pipeline)}
+        return {"rollouts": len(self._eval_seeds_done(pipeline))}
+
+    def _eval_share(
+        self,
+        pipeline: Pipeline,
+        rig: ProcessRig,
+        endpoint: str,
+        bus: Bus,
+        seeds: list[int],
+        out: Console,
+        cancel: threading.Event,
+    ) -> None:
+        """The rollouts of `seeds` on one stack: the pipeline's policy nodes, then the eval runner."""
+        v = self.variation
+        names = []
+        for robot, part in (("A", pipeline.policy_a), ("B", pipeline.policy_b)):
+            model = part.removesuffix(".pt") if part.endswith(".pt") else ""  # else a scripted policy's name
+            name = node_name(model) if model else part
+            if part:
+                self._start_policy(rig, endpoint, robot, name, model)
+            names.append(name)
+        config = EvalConfig(
+            policy_a=names[0],
+            policy_b=names[1],
+            seeds=seeds,
+            perturbation=self.config.perturbation,
+            pause=[] if pipeline.partner_for else self.config.eval_pauses(),  # the partner cannot be paused
+            speed_spread=v.speed_spread,
+            max_delay_ticks=v.max_delay_ticks,
+            noise_std=v.noise_std,
+            timeout_s=self.settings.timeout_s,
+            lockstep=self.config.lockstep,
+        )
+        runner = EvalRunner(config, bus, out, cancel=cancel)
+        try:
+            runner.run()
+        finally:
+            runner.close()
 
     # ------------------------------------------------------------------ report
     def report(self) -> dict[str, object]:
