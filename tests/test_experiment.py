@@ -135,7 +135,8 @@ def test_more_rollouts_extend_the_finished_evals_and_fewer_are_refused(tmp_path:
 def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp_path: Path) -> None:
     """--stage3-episodes 3 on a run that collected 1: Stage 3 goes on from its episode, pi_A(3) and
     the SAI eval are done again (the old checkpoint moved aside, recorded as redone), nothing else;
-    resuming then grows nothing, and fewer episodes are refused."""
+    resuming then grows nothing, and fewer episodes are refused. Another --intervention-weight
+    redoes pi_A(3) and the SAI eval."""
     first = Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
     first._step = lambda name, _: first.state["steps"].setdefault(name, {"done": True})  # type: ignore[method-assign]
     first.report = dict  # type: ignore[method-assign]  # nothing was recorded to report on
@@ -143,9 +144,12 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
     (tmp_path / "checkpoints").mkdir()
     (tmp_path / "checkpoints" / "pi_A3.pt").write_bytes(b"the first pi_A3")
 
-    def resumed(stage3_episodes: int | None = None) -> list[str]:
+    def resumed(stage3_episodes: int | None = None, intervention_weight: float | None = None) -> list[str]:
         ran: list[str] = []
-        more = Experiment(ExperimentConfig(out=tmp_path, preset="tiny", stage3_episodes=stage3_episodes))
+        config = ExperimentConfig(
+            out=tmp_path, preset="tiny", stage3_episodes=stage3_episodes, intervention_weight=intervention_weight
+        )
+        more = Experiment(config)
         real_step = more._step
         more._step = lambda name, action: real_step(name, lambda: ran.append(name) or {})  # type: ignore[method-assign]
         more.report = dict  # type: ignore[method-assign]
@@ -162,6 +166,14 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
     assert resumed(stage3_episodes=3) == []
     with pytest.raises(ValueError, match="holds 3 stage3 episodes; --stage3-episodes may grow, not shrink"):
         Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
+
+    # Another intervention weight trains pi_A(3) again, and evaluates SAI again, nothing else.
+    assert resumed(stage3_episodes=3, intervention_weight=1.0) == ["train pi_A3", "eval sai"]
+    state = json.loads((tmp_path / "experiment.json").read_text())
+    assert state["preset"]["intervention_weight"] == 1.0
+    assert state["redone"][-1]["asked"] == ["intervention_weight 5 -> 1"]
+    assert state["redone"][-1]["steps"] == ["train pi_A3", "eval sai"]
+    assert resumed(stage3_episodes=3, intervention_weight=1.0) == []
 
 
 def test_a_session_that_is_killed_keeps_its_wall_time(tmp_path: Path) -> None:

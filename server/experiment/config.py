@@ -24,6 +24,7 @@ class Preset:
     rollouts: int  # per pipeline
     timeout_s: float  # per rollout and per collected episode
     patience: int  # early stop after this many reports without a better held-out loss; 0: off
+    intervention_weight: float = 5.0  # pi_A(3)'s loss weight of a Stage-3 tick a person corrected
 
 
 # Stage 3 collects about 30% as many episodes as Stage 1 gave robot A (the paper's ratio).
@@ -76,6 +77,10 @@ class ExperimentConfig:
     held-out loss before a training step ends, keeping its best weights; 0 trains every step."""
     rollouts: int | None = None
     """Override the preset's rollouts per pipeline."""
+    intervention_weight: float | None = None
+    """Override the preset's weight (5) of a corrected Stage-3 tick in pi_A(3)'s loss, against 1
+    for a demonstration's tick. Changed on a finished run, pi_A(3) is trained again and SAI
+    evaluated again (the earlier ones moved aside, as by --redo)."""
     collect_seed: int = 0
     """Episode i of a stage resets the scene with collect_seed + i + the stage's offset
     (stage 1 A 0, stage 1 B 100, stage 2 200, stage 3 300)."""
@@ -129,6 +134,10 @@ class ExperimentConfig:
                     raise ValueError(f"{f.name} must be at least 1")
         if not 1 <= self.backends <= 16:
             raise ValueError("backends must be 1 to 16")
+        if self.intervention_weight is not None and not (
+            math.isfinite(self.intervention_weight) and 0 < self.intervention_weight <= 100
+        ):
+            raise ValueError("intervention_weight must be in (0, 100]")
         if self.patience is not None and self.patience < 0:
             raise ValueError("patience must be 0 (off) or more")
         low, high = self.stage3_pause_s
@@ -151,6 +160,8 @@ class ExperimentConfig:
             overrides["rollouts"] = self.rollouts
         if self.patience is not None:
             overrides["patience"] = self.patience
+        if self.intervention_weight is not None:
+            overrides["intervention_weight"] = self.intervention_weight
         return replace(PRESETS[self.preset], **overrides)
 
     def eval_seeds(self, rollouts: int) -> list[int]:

@@ -68,6 +68,9 @@ from .step_graph import built_on, needed_for
 # One stack's share of a fanned-out step: (rig, simulator endpoint, bus, its seeds, its output, cancel).
 ShareWork = Callable[[ProcessRig, str, Bus, list[int], Console, threading.Event], None]
 STATE_FILE = "experiment.json"
+# Training settings that may change on a finished run, and the training steps they set: those
+# steps and every step built on them are done again.
+RETRAINED = {"intervention_weight": ("train pi_A3",)}
 # The preset's episode counts that may grow on a finished run, and the collection steps they size.
 GROWABLE = {"stage1_episodes": ("stage1-A", "stage1-B"), "stage2_episodes": ("stage2",), "stage3_episodes": ("stage3",)}
 SEED_OFFSET = {"stage1-A": 0, "stage1-B": 100, "stage2": 200, "stage3": 300}
@@ -102,6 +105,7 @@ class Experiment:
         self.variation = config.variation
         self.root.mkdir(parents=True, exist_ok=True)
         self._grown: dict[str, int] = {}  # preset field -> the episodes this folder's stages had
+        self._changed: dict[str, float] = {}  # preset field (RETRAINED) -> the value its steps had
         self.state = self._load_state()
         # Wall time: what earlier sessions counted, plus this one's so far at every save, so a
         # session that is killed keeps the time it ran up to its last finished step.
@@ -125,6 +129,12 @@ class Experiment:
         state.setdefault("lockstep", False)  # written before lockstep existed
         state.setdefault("cameras", [])  # before cameras: state only
         state.get("preset", {}).setdefault("patience", 0)  # before early stopping: every step trained
+        state.get("preset", {}).setdefault("intervention_weight", 5.0)  # before it could be set: the default
+        for name in RETRAINED:
+            had, now = state.get("preset", {})[name], getattr(self.settings, name)
+            if now != had:
+                self._changed[name] = had
+                state["preset"][name] = now
         # More rollouts extend the evals of a finished run, more episodes a collection stage (and
         # what was built on it is done again, run()); fewer would not undo the recorded ones.
         for name in ("rollouts", *GROWABLE):
@@ -208,6 +218,12 @@ class Experiment:
             for step in grown:
                 self.state["steps"].pop(step, None)
             self._grown = {}
+            self._save()
+        if self._changed:  # a training setting changed: its steps and what was built on them redone
+            retrained = [step for name in self._changed for step in RETRAINED[name]]
+            asked = [f"{name} {had:g} -> {getattr(self.settings, name):g}" for name, had in self._changed.items()]
+            self._redo(asked, built_on(retrained, every_step))
+            self._changed = {}
             self._save()
         plan = self.plan()
         if self.config.only:
@@ -433,6 +449,7 @@ class Experiment:
             steps=steps,
             patience=self.settings.patience,
             d_model=self.settings.d_model,
+            intervention_weight=self.settings.intervention_weight,
             history_token=ablation.get("history_token", True),
             cascaded_head=ablation.get("cascaded_head", True),
             init=None if init is None else self._checkpoint(init),
