@@ -311,7 +311,9 @@ class Experiment:
         def run_share(k: int, share: list[int]) -> None:
             try:
                 with self._stack(f"{name}-{k + 1}", human_for) as (rig, endpoint, bus):
-                    work(rig, endpoint, bus, share, Console(stderr=True), cancel)  # one live display each
+                    work(
+                        rig, endpoint, bus, share, Console(stderr=True, quiet=self.out.quiet), cancel
+                    )  # one live display each
             except BaseException as error:  # the others stop too; the first error is raised
                 errors.append(error)
                 cancel.set()
