@@ -119,8 +119,10 @@ class ExperimentConfig:
     backends: int = 1
     """Simulator stacks (a simulator, a console and the step's policy nodes each, on this machine)
     that every collection and eval step shares its episodes among, round-robin by seed, in
-    parallel. The episodes are the same as with one (in lockstep exactly); only the wall time
-    changes."""
+    parallel. In lockstep each episode is the one a single stack records for its seed; only the
+    wall time and the episodes' numbers (the order they finish in) change. Training picks its
+    held-out episodes and batches by episode number, so a policy trained on a fanned-out
+    collection is an equally good draw, not the same weights."""
     lockstep: bool = False
     """Run every step in lockstep (docs/protocol.md section 10): the simulator advances tick by
     tick once the console, policy nodes and scripted operators have all answered, on simulated
