@@ -138,7 +138,9 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
     resuming then grows nothing, and fewer episodes are refused. Another --intervention-weight
     redoes pi_A(3) and the SAI eval."""
     first = Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
-    first._step = lambda name, _: first.state["steps"].setdefault(name, {"done": True})  # type: ignore[method-assign]
+    first._step = lambda name, _: first.state["steps"].setdefault(  # type: ignore[method-assign]
+        name, {"done": True, "code": "abc1234", "seconds": 60.0}
+    )
     first.report = dict  # type: ignore[method-assign]  # nothing was recorded to report on
     first.run()
     (tmp_path / "checkpoints").mkdir()
@@ -159,6 +161,8 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
     assert resumed(stage3_episodes=3) == ["stage3", "train pi_A3", "eval sai"]
     state = json.loads((tmp_path / "experiment.json").read_text())
     assert state["preset"]["stage3_episodes"] == 3
+    grown = state["steps"]["stage3"]  # the report's Code line and minutes cover both parts
+    assert grown["done"] and grown["code"].startswith("abc1234, then ") and grown["seconds"] >= 60.0
     (redone,) = state["redone"]
     assert redone["asked"] == ["stage3_episodes 1 -> 3"]
     assert redone["steps"] == ["train pi_A3", "eval sai"]

@@ -169,6 +169,10 @@ class Experiment:
         started, code = time.monotonic(), code_version()  # as the step's processes start
         result = run() or {}
         seconds = round(time.monotonic() - started, 1)
+        if step.get("grown"):  # a grown stage: its earlier episodes' code and time count too
+            earlier = step.get("code", "not recorded")
+            code = code if earlier == code else f"{earlier}, then {code}"
+            seconds = round(seconds + step.get("seconds", 0.0), 1)
         self.state["steps"][name] = {"done": True, "seconds": seconds, "code": code, **result}
         self._save()
 
@@ -215,8 +219,9 @@ class Experiment:
             grown = [step for name in self._grown for step in GROWABLE[name]]
             asked = [f"{name} {had} -> {getattr(self.settings, name)}" for name, had in self._grown.items()]
             self._redo(asked, [step for step in built_on(grown, every_step) if step not in grown])
-            for step in grown:
-                self.state["steps"].pop(step, None)
+            for step in grown:  # done again: it goes on from its episodes
+                if step in self.state["steps"]:
+                    self.state["steps"][step] |= {"done": False, "grown": True}
             self._grown = {}
             self._save()
         if self._changed:  # a training setting changed: its steps and what was built on them redone
