@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
@@ -134,3 +135,24 @@ class McapFile:
         """Close after a failure, leaving the .partial file for `data recover`."""
         with contextlib.suppress(OSError):
             self._stream.close()
+
+
+def claim_file(
+    path_of: Callable[[int], Path], first: int, opener: Any = open, tries: int | None = None
+) -> tuple[McapFile, int] | None:
+    """A new file at the first free `path_of(n)` from n = `first` on, and its n: free when neither
+    its .partial file (another writer's) nor the finished file exists, so two writers never
+    finish the same name. None when `tries` names in a row were taken."""
+    n = first
+    while tries is None or n < first + tries:
+        path = path_of(n)
+        try:
+            file = McapFile(path, opener)
+        except FileExistsError:  # its .partial file: another writer has it
+            n += 1
+            continue
+        if not path.exists():
+            return file, n
+        file.discard()  # finished by another writer between the choice of n and the claim
+        n += 1
+    return None

@@ -30,7 +30,7 @@ from server.protocol import messages as m
 from . import channels as ch
 from .file_locks import abandoned
 from .layout import DatasetLayout
-from .mcap_file import McapFile, RecordingError
+from .mcap_file import McapFile, RecordingError, claim_file
 from .offline import METADATA_KEY, OfflineTracker
 from .recover import RecoverReport, RecoveryError, recover_partial
 
@@ -336,31 +336,19 @@ class Recorder:
         return index
 
     def _new_session_file(self, now: float) -> McapFile:
-        for attempt in range(100):
-            path = self.layout.session_path(os.getpid(), now, attempt)
-            try:
-                file = McapFile(path, self._opener)
-            except FileExistsError:
-                continue
-            if not path.exists():  # not one this process finished in the same second
-                return file
-            file.discard()
-        raise RecordingError(f"{self.layout.sessions}: 100 session logs of process {os.getpid()} in one second")
+        """This process's session log; a second recorder of it within the same second takes _PID-1."""
+        claimed = claim_file(lambda attempt: self.layout.session_path(os.getpid(), now, attempt), 0, self._opener, 100)
+        if claimed is None:
+            raise RecordingError(f"{self.layout.sessions}: 100 session logs of process {os.getpid()} in one second")
+        return claimed[0]
 
     def _claim_episode_file(self) -> tuple[McapFile, int]:
         """The next free episode number and its new file. Another console recording into this
         dataset may take a number between the scan and the claim: then the next one is tried."""
-        index = max(self.layout.next_index(), self._next_index)  # none this console used, even if moved away
-        while True:
-            try:
-                file = McapFile(self.layout.episode_path(index), self._opener)
-            except FileExistsError:  # its .partial file: another console is recording it
-                index += 1
-                continue
-            if not self.layout.episode_path(index).exists():
-                return file, index
-            file.discard()  # another console finished this number between the scan and the claim
-            index += 1
+        first = max(self.layout.next_index(), self._next_index)  # none this console used, even if moved away
+        claimed = claim_file(self.layout.episode_path, first, self._opener)
+        assert claimed is not None  # unbounded: some number is always free
+        return claimed
 
     def _stop_episode(self, outcome: str, notes: str) -> EpisodeResult:
         episode = self._episode

@@ -157,8 +157,7 @@ for n in range(int(sys.argv[2])):
     recorder.start_episode(EpisodeMeta(stage="eval", task="painting", notes=sys.argv[3]))
     for seq in range(20):
         recorder.record(ch.STATE.key("A"), state(seq))
-    if sys.argv[4] == "hang":  # killed here, mid-episode
-        time.sleep(0.5)  # the recorder flushes every 0.1 s
+    if sys.argv[4] == "hang":  # killed here, mid-episode: its start is on disk (start_episode waits for it)
         print("recording", flush=True)
         time.sleep(60)
     recorder.stop_episode("success")

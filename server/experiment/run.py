@@ -227,9 +227,8 @@ class Experiment:
         if self._changed:  # a training setting changed: its steps and what was built on them redone
             retrained = [step for name in self._changed for step in RETRAINED[name]]
             asked = [f"{name} {had:g} -> {getattr(self.settings, name):g}" for name, had in self._changed.items()]
-            self._redo(asked, built_on(retrained, every_step))
+            self._redo(asked, built_on(retrained, every_step))  # saves the state
             self._changed = {}
-            self._save()
         plan = self.plan()
         if self.config.only:
             wanted = set(needed_for(list(self.config.only), {name: needs for name, needs, _ in plan}))
