@@ -307,6 +307,7 @@ def _episodes_by_stage(dataset: Path) -> dict[str, list]:
     return stages
 
 
+@pytest.mark.longest
 def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(tmp_path: Path) -> None:
     """Every stage through the console, all four models trained, all pipelines evaluated on the
     same seeds, and the report; the report's counts are `sai-console metrics`' counts, and a
