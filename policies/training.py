@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import pickle
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
@@ -344,7 +345,10 @@ def load_model(path: Path) -> tuple[Any, dict]:
     """A trained model (eval mode) and its checkpoint record. Raises ValueError on a wrong file."""
     if not Path(path).is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
-    record = torch.load(path, map_location="cpu", weights_only=False)
+    try:  # tensors and plain data only: a checkpoint from elsewhere (a host's upload) runs no code
+        record = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as error:
+        raise ValueError(f"{path} is not an SAI policy checkpoint: {str(error).splitlines()[0]}") from None
     if not isinstance(record, dict) or record.get("kind") != CHECKPOINT_KIND:
         raise ValueError(f"{path} is not an SAI policy checkpoint")
     config = config_from_record(record["backbone"], record["model"])

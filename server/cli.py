@@ -19,7 +19,7 @@ from policies.node_config import PolicyNodeConfig
 from policies.train_config import TrainConfig
 from server.console.config import ConsoleConfig, DemoConfig
 from server.eval.config import EvalConfig, MetricsConfig
-from server.experiment.config import ExperimentConfig
+from server.experiment.config import ExperimentConfig, HostConfig
 from server.review.config import ReviewConfig
 from server.router import RouterConfig, run_router
 from server.sim.config import ExportSceneConfig, SimConfig
@@ -121,6 +121,15 @@ def run_curriculum(config: ExperimentConfig) -> None:
     run_experiment(config)
 
 
+def run_experiment_host(config: HostConfig) -> None:
+    from server.experiment.host import StackHost
+
+    host = StackHost(config)
+    where = ", ".join(config.bus.connect) or "(zenoh config file)"
+    print(f"host: {config.name} runs experiment stacks, via {where}, files in {config.workdir}", flush=True)
+    _run_until_stopped(host.run, stop=host.stop, close=host.close)
+
+
 def run_export_dataset(config: ExportConfig) -> None:
     from datastore.lerobot_export import run_export
 
@@ -158,6 +167,7 @@ COMMANDS: dict[str, tuple[type, Callable[[Any], object], str]] = {
         run_curriculum,
         "the SAI curriculum end to end: stages 1-3, training, the three pipelines evaluated, a report",
     ),
+    "host": (HostConfig, run_experiment_host, "run experiment stacks on this machine for an experiment on another"),
 }
 
 

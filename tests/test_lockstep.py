@@ -12,7 +12,7 @@ from datastore.catalog import list_episodes
 from datastore.episode_arrays import load_episode
 from server.eval.config import EvalConfig
 from server.eval.runner import EvalRunner
-from server.experiment.processes import ConsoleArgs, ProcessRig, SimArgs, policy_argv
+from server.experiment.processes import ConsoleArgs, ProcessRig, SimArgs, connect_argv, policy_argv
 from server.protocol.bus import Bus
 from server.protocol.bus_config import BusConfig
 
@@ -24,9 +24,9 @@ def test_a_lockstep_rollout_repeated_with_the_same_seed_records_the_same_actions
     try:
         _, port = rig.spawn_on_port("sim", SimArgs("painting", lockstep=True), "sim: task")
         endpoint = f"tcp/127.0.0.1:{port}"
-        rig.spawn_on_port("console", ConsoleArgs(endpoint, dataset, lockstep=True), "console: open")
+        rig.spawn_on_port("console", ConsoleArgs(connect_argv(endpoint), dataset, lockstep=True), "console: open")
         for robot in ("A", "B"):
-            argv = policy_argv(endpoint, robot, f"scripted-{robot}", scripted="painting", lockstep=True)
+            argv = policy_argv(connect_argv(endpoint), robot, f"scripted-{robot}", scripted="painting", lockstep=True)
             rig.spawn(f"policy-{robot}", argv, "policy: ")
         bus = Bus(BusConfig(connect=[endpoint]))
         results = []
@@ -95,14 +95,14 @@ def test_lockstep_collection_by_the_scripted_operators_repeats_exactly(tmp_path:
         try:
             _, port = rig.spawn_on_port("sim", SimArgs("painting", human_for, lockstep=True), "sim: task")
             endpoint = f"tcp/127.0.0.1:{port}"
-            rig.spawn_on_port("console", ConsoleArgs(endpoint, dataset, lockstep=True), "console: open")
+            rig.spawn_on_port("console", ConsoleArgs(connect_argv(endpoint), dataset, lockstep=True), "console: open")
             policies: tuple[str, ...] = ()
             if stage == "stage2":
                 policies = ("scripted-A",)
                 for robot, name in zip(("A",), policies, strict=True):
                     rig.spawn(
                         f"policy-{robot}",
-                        policy_argv(endpoint, robot, name, scripted="painting", lockstep=True),
+                        policy_argv(connect_argv(endpoint), robot, name, scripted="painting", lockstep=True),
                         "policy: ",
                     )
             bus = Bus(BusConfig(connect=[endpoint]))

@@ -3,6 +3,7 @@ recipe, and each overfitting a tiny recorded dataset; `sai-console train`."""
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -428,3 +429,20 @@ def test_a_dim_that_barely_varies_in_training_is_not_amplified_at_deployment(kin
     assert float(varied[0, 1]) > 0.2 and float(varied[0, 2]) > 0.2, "dims that vary keep their own scale"
     restored = normalizer.inverse(normalizer(values[:5]))
     assert torch.allclose(restored, values[:5], atol=1e-5)
+
+
+class _RunsCode:
+    def __reduce__(self):
+        return (os.system, (f"touch {os.environ['SAI_TEST_MARK']}",))
+
+
+def test_a_checkpoint_that_would_run_code_when_loaded_is_refused(tmp_path, monkeypatch) -> None:
+    """Checkpoints may come from another machine (an experiment's host): loading one unpickles
+    only tensors and plain data, never an object that runs code."""
+    mark = tmp_path / "ran"
+    monkeypatch.setenv("SAI_TEST_MARK", str(mark))
+    path = tmp_path / "evil.pt"
+    torch.save({"kind": "x", "payload": _RunsCode()}, path)
+    with pytest.raises(ValueError, match="is not an SAI policy checkpoint"):
+        load_model(path)
+    assert not mark.exists()

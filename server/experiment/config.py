@@ -4,12 +4,15 @@ paper's protocol (30 rollouts per pipeline). Light: the CLI imports this on ever
 from __future__ import annotations
 
 import math
+import re
+import socket
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Literal
 
 from server.eval.checkpoints import checkpoints
 from server.eval.config import PausePlan
+from server.protocol.bus_config import DEFAULT_ENDPOINT, BusConfig
 
 
 @dataclass(frozen=True)
@@ -39,6 +42,29 @@ PRESETS: dict[str, Preset] = {
 EVAL_PAUSES = {"painting": ("enter_path:B:1.0",), "tablecloth": ("grasp:B:1.0",)}
 # The simulator's cameras a policy can learn from: the shared top view and each robot's wrists.
 CAMERAS = ("top", "left_wrist", "right_wrist")
+
+
+HOST_NAME = re.compile(r"[A-Za-z0-9_.-]+")  # a Zenoh key chunk without wildcards
+
+
+@dataclass
+class HostConfig:
+    """`sai-console host`: runs simulator stacks on this machine for experiments on others."""
+
+    name: str = field(default_factory=lambda: re.sub(r"[^A-Za-z0-9_.-]+", "-", socket.gethostname()))
+    """This host's name on the bus (an experiment's --hosts names it); default: the machine's."""
+    bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT], mode="client"))
+    """The Zenoh router the experiments are on."""
+    workdir: Path = Path("sai-host")
+    """Where the checkpoints sent here (under their sha256) and the logs of the stacks' nodes go."""
+    max_stacks: int = 4
+    """Stacks run at once; a request for one more is refused as busy."""
+
+    def __post_init__(self) -> None:
+        if not HOST_NAME.fullmatch(self.name):
+            raise ValueError(f"host name {self.name!r} must match {HOST_NAME.pattern}")
+        if self.max_stacks < 1:
+            raise ValueError("max_stacks must be at least 1")
 
 
 @dataclass(frozen=True)
@@ -123,6 +149,13 @@ class ExperimentConfig:
     wall time and the episodes' numbers (the order they finish in) change. Training picks its
     held-out episodes and batches by episode number, so a policy trained on a fanned-out
     collection is an equally good draw, not the same weights."""
+    hosts: list[str] = field(default_factory=list)
+    """`sai-console host` names to run stacks on as well, one stack per name (repeat a name for
+    more), beside the --backends stacks here: the simulator and the step's policy nodes run on
+    the host (checkpoints are sent to it over the bus), the stack's console here. Reached through
+    the Zenoh router given by --bus (docs/protocol.md section 11)."""
+    bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT], mode="client"))
+    """The Zenoh router the --hosts are on (used only with --hosts)."""
     lockstep: bool = False
     """Run every step in lockstep (docs/protocol.md section 10): the simulator advances tick by
     tick once the console, policy nodes and scripted operators have all answered, on simulated
@@ -134,8 +167,11 @@ class ExperimentConfig:
                 value = getattr(self, f.name)
                 if value is not None and value < 1:
                     raise ValueError(f"{f.name} must be at least 1")
-        if not 1 <= self.backends <= 16:
-            raise ValueError("backends must be 1 to 16")
+        if not 0 <= self.backends <= 16 or not 1 <= self.backends + len(self.hosts) <= 64:
+            raise ValueError("backends must be 0 to 16 (0 only with --hosts)")
+        for host in self.hosts:
+            if not HOST_NAME.fullmatch(host):
+                raise ValueError(f"host name {host!r} must match {HOST_NAME.pattern}")
         if self.intervention_weight is not None and not (
             math.isfinite(self.intervention_weight) and 0 < self.intervention_weight <= 100
         ):

@@ -122,6 +122,11 @@ class ProcessRig:
             self.stop(child)
 
 
+def connect_argv(endpoint: str) -> list[str]:
+    """The `--bus.*` options of a node joining a stack here through its simulator's endpoint."""
+    return ["--bus.connect", endpoint]
+
+
 @dataclass
 class SimArgs:
     task: str
@@ -130,7 +135,11 @@ class SimArgs:
     lockstep: bool = False
 
     def __call__(self, port: int) -> list[str]:
-        argv = ["sim", "--task", self.task, "--bus.listen", f"tcp/127.0.0.1:{port}", "--no-status-line"]
+        """On this machine: listening on a loopback port, the stack's endpoint."""
+        return self.argv(["--bus.listen", f"tcp/127.0.0.1:{port}"])
+
+    def argv(self, bus: list[str]) -> list[str]:
+        argv = ["sim", "--task", self.task, *bus, "--no-status-line"]
         if self.human_for:
             argv += ["--partner", "human", "--human-for", self.human_for]
         if not self.cameras:
@@ -140,17 +149,17 @@ class SimArgs:
 
 @dataclass
 class ConsoleArgs:
-    endpoint: str
+    bus: list[str]  # `--bus.*` options: how the console joins its stack
     dataset: Path
     lockstep: bool = False
 
     def __call__(self, port: int) -> list[str]:
-        argv = ["serve", "--bus.connect", self.endpoint, "--port", str(port), "--dataset", str(self.dataset)]
+        argv = ["serve", *self.bus, "--port", str(port), "--dataset", str(self.dataset)]
         return argv + (["--lockstep"] if self.lockstep else [])
 
 
 def policy_argv(
-    endpoint: str,
+    bus: list[str],
     robot: str,
     name: str,
     checkpoint: Path | None = None,
@@ -158,5 +167,5 @@ def policy_argv(
     lockstep: bool = False,
 ) -> list[str]:
     source = ["--checkpoint", str(checkpoint)] if checkpoint is not None else ["--scripted", scripted]
-    argv = ["policy", "--robot", robot, "--name", name, *source, "--bus.connect", endpoint]
+    argv = ["policy", "--robot", robot, "--name", name, *source, *bus]
     return argv + (["--lockstep"] if lockstep else [])

@@ -18,12 +18,14 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 import shlex
 import signal
+import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
@@ -49,7 +51,7 @@ from server.teleop.scripted_operator import OperatorError
 from .code_version import code_version
 from .collect import CollectedEpisode, Collector
 from .config import ExperimentConfig, Preset
-from .processes import ConsoleArgs, ProcessError, ProcessRig, SimArgs, policy_argv
+from .processes import ProcessError, SimArgs
 from .redo import supersede
 from .report import (
     ABLATED,
@@ -63,10 +65,11 @@ from .report import (
     fraction_cell,
     write_report,
 )
+from .stacks import HostError, HostLink, Stack, hosted_stack, local_stack
 from .step_graph import built_on, needed_for
 
-# One stack's share of a fanned-out step: (rig, simulator endpoint, bus, its seeds, its output, cancel).
-ShareWork = Callable[[ProcessRig, str, Bus, list[int], Console, threading.Event], None]
+# One stack's share of a fanned-out step: (the stack, its seeds, its output, cancel).
+ShareWork = Callable[[Stack, list[int], Console, threading.Event], None]
 STATE_FILE = "experiment.json"
 # Training settings that may change on a finished run, and the training steps they set: those
 # steps and every step built on them are done again.
@@ -111,6 +114,7 @@ class Experiment:
         # session that is killed keeps the time it ran up to its last finished step.
         self._wall_before_s = float(self.state.get("wall_s", 0.0))
         self._session_started = time.monotonic()
+        self._hosts: HostLink | None = None  # on the router while a run uses --hosts
 
     # ------------------------------------------------------------------ state (resume)
     def _load_state(self) -> dict[str, Any]:
@@ -233,8 +237,17 @@ class Experiment:
         if self.config.only:
             wanted = set(needed_for(list(self.config.only), {name: needs for name, needs, _ in plan}))
             plan = [step for step in plan if step[0] in wanted]
-        for name, _, action in plan:
-            self._step(name, action)
+        if self.config.hosts:
+            self._hosts = HostLink(self.config.bus, experiment_name())
+        try:
+            if self._hosts is not None:
+                self._hosts.wait_hosts(self.config.hosts)
+            for name, _, action in plan:
+                self._step(name, action)
+        finally:
+            if self._hosts is not None:
+                self._hosts.close()
+                self._hosts = None
         self._save()
         return self.report()
 
@@ -278,53 +291,41 @@ class Experiment:
         ]
 
     # ------------------------------------------------------------------ processes
-    @contextmanager
-    def _stack(self, name: str, human_for: str = "") -> Iterator[tuple[ProcessRig, str, Bus]]:
-        """The simulator (the compliant partner replacing `human_for`) and the console recording to
-        the dataset; yields the rig, the simulator's endpoint and a bus session on it."""
-        rig = ProcessRig(self.root / "logs")
-        bus: Bus | None = None
-        try:
-            lockstep = self.config.lockstep
-            sim = SimArgs(self.config.task, human_for, cameras=bool(self.config.cameras), lockstep=lockstep)
-            _, port = rig.spawn_on_port(f"{name}-sim", sim, "sim: task")
-            endpoint = f"tcp/127.0.0.1:{port}"
-            console = ConsoleArgs(endpoint, self.dataset, lockstep=lockstep)
-            _, console_port = rig.spawn_on_port(f"{name}-console", console, "console: open")
-            self.out.print(f"{name}: console at http://127.0.0.1:{console_port} (logs in {rig.logs})")
-            bus = Bus(BusConfig(connect=[endpoint]))
-            yield rig, endpoint, bus
-        finally:
-            if bus is not None:
-                bus.close()
-            rig.close()
+    def _stack(self, name: str, human_for: str, host: str = "") -> AbstractContextManager[Stack]:
+        """A stack for `name` (the compliant partner replacing `human_for`): here, or on `host`."""
+        c = self.config
+        sim = SimArgs(c.task, human_for, cameras=bool(c.cameras), lockstep=c.lockstep)
+        logs = self.root / "logs"
+        if not host:
+            return local_stack(name, sim, self.dataset, logs, self.out.print)
+        assert self._hosts is not None, "hosts are reached only while run() holds the link"
+        return hosted_stack(name, host, self._hosts, sim, self.dataset, logs, self.out.print)
 
     def _fan_out(self, name: str, human_for: str, seeds: list[int], work: ShareWork) -> None:
-        """`work` over `seeds`, shared round-robin among --backends stacks (each a simulator, a
-        console recording into the one dataset, and the policy nodes `work` starts), each stack in
-        its own thread. Ctrl-C (or SIGTERM) cancels every share: the rollout under way in each ends
-        as aborted, a collected episode is finished first."""
-        shares = [share for k in range(self.config.backends) if (share := seeds[k :: self.config.backends])]
+        """`work` over `seeds`, shared round-robin among the --backends stacks here and the --hosts
+        stacks (each a simulator, a console recording into the one dataset, and the policy nodes
+        `work` starts), each stack in its own thread. Ctrl-C (or SIGTERM) cancels every share: the
+        rollout under way in each ends as aborted, a collected episode is finished first."""
+        places = [""] * self.config.backends + list(self.config.hosts)
+        shares = [(place, share) for k, place in enumerate(places) if (share := seeds[k :: len(places)])]
         cancel = threading.Event()
-        if len(shares) <= 1:
-            with self._stack(name, human_for) as (rig, endpoint, bus):
-                work(rig, endpoint, bus, seeds, self.out, cancel)
+        if len(places) == 1:
+            with self._stack(name, human_for, places[0]) as stack:
+                work(stack, seeds, self.out, cancel)
             return
         errors: list[BaseException] = []
 
-        def run_share(k: int, share: list[int]) -> None:
+        def run_share(k: int, place: str, share: list[int]) -> None:
             try:
-                with self._stack(f"{name}-{k + 1}", human_for) as (rig, endpoint, bus):
-                    work(
-                        rig, endpoint, bus, share, Console(stderr=True, quiet=self.out.quiet), cancel
-                    )  # one live display each
+                with self._stack(f"{name}-{k + 1}", human_for, place) as stack:
+                    work(stack, share, Console(stderr=True, quiet=self.out.quiet), cancel)  # one live display each
             except BaseException as error:  # the others stop too; the first error is raised
                 errors.append(error)
                 cancel.set()
 
         threads = [
-            threading.Thread(target=run_share, args=(k, share), name=f"{name}-{k + 1}", daemon=True)
-            for k, share in enumerate(shares)
+            threading.Thread(target=run_share, args=(k, place, share), name=f"{name}-{k + 1}", daemon=True)
+            for k, (place, share) in enumerate(shares)
         ]
         for thread in threads:
             thread.start()
@@ -343,11 +344,9 @@ class Experiment:
     def _checkpoint(self, model: str) -> Path:
         return self.checkpoints / f"{model}.pt"
 
-    def _start_policy(self, rig: ProcessRig, endpoint: str, robot: str, name: str, model: str = "") -> None:
+    def _start_policy(self, stack: Stack, robot: str, name: str, model: str = "") -> None:
         checkpoint = self._checkpoint(model) if model else None
-        scripted = "" if model else self.config.task
-        argv = policy_argv(endpoint, robot, name, checkpoint, scripted, lockstep=self.config.lockstep)
-        rig.spawn(f"policy-{name}", argv, "policy: ")
+        stack.start_policy(robot, name, checkpoint, "" if model else self.config.task)
 
     # ------------------------------------------------------------------ collection
     def _episodes(self) -> list[EpisodeInfo]:
@@ -381,14 +380,12 @@ class Experiment:
         done = {int(info.meta["seed"]) for info in self._finished(key) if "seed" in info.meta}
         pending = [base + i for i in range(total) if base + i not in done]
 
-        def share(
-            rig: ProcessRig, endpoint: str, bus: Bus, seeds: list[int], out: Console, cancel: threading.Event
-        ) -> None:
+        def share(stack: Stack, seeds: list[int], out: Console, cancel: threading.Event) -> None:
             nodes = {robot: node_name(model) for robot, model in models.items()}
             for robot, model in models.items():
-                self._start_policy(rig, endpoint, robot, nodes[robot], model)
+                self._start_policy(stack, robot, nodes[robot], model)
             collector = self._collector(
-                bus, ("A", "B") if models else (key.removeprefix("stage1-"),), tuple(nodes.values())
+                stack.bus, ("A", "B") if models else (key.removeprefix("stage1-"),), tuple(nodes.values())
             )
             try:
                 for seed in seeds:
@@ -496,18 +493,14 @@ class Experiment:
                 f"eval-{pipeline.key}",
                 pipeline.partner_for,
                 pending,
-                lambda rig, endpoint, bus, seeds, out, cancel: self._eval_share(
-                    pipeline, rig, endpoint, bus, seeds, out, cancel
-                ),
+                lambda stack, seeds, out, cancel: self._eval_share(pipeline, stack, seeds, out, cancel),
             )
         return {"rollouts": len(self._eval_seeds_done(pipeline))}
 
     def _eval_share(
         self,
         pipeline: Pipeline,
-        rig: ProcessRig,
-        endpoint: str,
-        bus: Bus,
+        stack: Stack,
         seeds: list[int],
         out: Console,
         cancel: threading.Event,
@@ -519,7 +512,7 @@ class Experiment:
             model = part.removesuffix(".pt") if part.endswith(".pt") else ""  # else a scripted policy's name
             name = node_name(model) if model else part
             if part:
-                self._start_policy(rig, endpoint, robot, name, model)
+                self._start_policy(stack, robot, name, model)
             names.append(name)
         config = EvalConfig(
             policy_a=names[0],
@@ -533,7 +526,7 @@ class Experiment:
             timeout_s=self.settings.timeout_s,
             lockstep=self.config.lockstep,
         )
-        runner = EvalRunner(config, bus, out, cancel=cancel)
+        runner = EvalRunner(config, stack.bus, out, cancel=cancel)
         try:
             runner.run()
         finally:
@@ -728,11 +721,19 @@ def command_line(config: ExperimentConfig) -> str:
         flag = "--" + f.name.replace("_", "-")
         if isinstance(value, bool):
             argv.append(flag if value else f"--no-{f.name.replace('_', '-')}")
+        elif isinstance(value, BusConfig):
+            argv += value.cli_options()
         elif isinstance(value, list | tuple):
             argv += [flag, *map(str, value)]
         else:
             argv += [flag, str(value)]
     return shlex.join(argv)
+
+
+def experiment_name() -> str:
+    """This experiment on a router, as its hosts know it: machine and process."""
+    machine = re.sub(r"[^A-Za-z0-9_.-]+", "-", socket.gethostname()) or "host"
+    return f"exp-{machine}-{os.getpid()}"
 
 
 def _interrupt(*_: object) -> None:
@@ -744,7 +745,7 @@ def run_experiment(config: ExperimentConfig) -> None:
     experiment = Experiment(config)
     try:
         record = experiment.run()
-    except (OperatorError, EvalError, ProcessError, BusError) as error:
+    except (OperatorError, EvalError, ProcessError, BusError, HostError) as error:
         raise SystemExit(f"sai-console experiment: {error}\n(the same command resumes from here)") from None
     for key, row in record["pipelines"].items():  # type: ignore[union-attr]
         success = row["success"]

@@ -42,6 +42,10 @@ class BusConfig:
     peers notice after about this long (600 ms -> 0.59-0.62 s measured). 0: Zenoh's default (10 s)."""
     shared_memory: bool = True
     """Zenoh shared memory between processes of one host (large payloads such as camera frames)."""
+    namespace: str = ""
+    """A Zenoh namespace for this node: its session prefixes every key it sends with it and
+    strips it from every key it receives, so nodes hear only nodes of the same namespace (an
+    experiment's stacks sharing one router, docs/protocol.md section 11). Empty: none."""
     gossip: bool = True
     """Gossip scouting over existing links (multicast stays off): peers that met through a
     common peer (a script and the console, both connected to the simulator) learn to reach each
@@ -56,6 +60,8 @@ class BusConfig:
                 config.insert_json5("listen/endpoints", json.dumps(self.listen))
             if self.connect:
                 config.insert_json5("connect/endpoints", json.dumps(self.connect))
+            if self.namespace:
+                config.insert_json5("namespace", json.dumps(self.namespace))
             return config
         listen = self.listen
         if not listen and self.mode == "peer" and self.gossip:
@@ -69,4 +75,19 @@ class BusConfig:
         }
         if self.lease_ms > 0:
             doc["transport"]["link"] = {"tx": {"lease": self.lease_ms, "keep_alive": 4}}
+        if self.namespace:
+            doc["namespace"] = self.namespace
         return zenoh.Config.from_json5(json.dumps(doc))
+
+    def cli_options(self) -> list[str]:
+        """This config as the `--bus.*` options that make it (for a child process)."""
+        options = ["--bus.mode", self.mode, "--bus.lease-ms", str(self.lease_ms)]
+        # Both lists always, empty ones too: a command's own default (the simulator listens on
+        # tcp/127.0.0.1:7447) must not creep back in.
+        options += ["--bus.listen", *self.listen, "--bus.connect", *self.connect]
+        if self.config_file is not None:
+            options += ["--bus.config-file", str(self.config_file)]
+        if self.namespace:
+            options += ["--bus.namespace", self.namespace]
+        options += [] if self.shared_memory else ["--bus.no-shared-memory"]
+        return options + ([] if self.gossip else ["--bus.no-gossip"])

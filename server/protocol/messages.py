@@ -13,6 +13,7 @@ Error texts start with a reason tag (``wrong_size:``, ``non_finite:``, ``out_of_
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 
 import msgspec
@@ -24,6 +25,11 @@ ENV_ID = "env"  # Header.robot for messages that belong to no single robot
 LIMIT_TOLERANCE = 1e-9
 MAX_CAMERA_BYTES = 8 * 1024 * 1024
 CAMERA_ENCODINGS = ("jpeg", "png")
+MAX_CHECKPOINT_BYTES = 512 * 1024 * 1024
+NAME_CHUNK = r"[A-Za-z0-9_.-]+"
+NAME = re.compile(NAME_CHUNK)  # node, host, experiment, task and file names
+NAMESPACE = re.compile(rf"{NAME_CHUNK}(/{NAME_CHUNK})*")  # a stack's Zenoh namespace
+SHA256 = re.compile(r"[0-9a-f]{64}")
 EVENT_KINDS = (
     "backend_started",
     "backend_stopping",
@@ -434,3 +440,73 @@ class OperatorReply(_Base):
     ok: bool
     error: str  # "" on success, else "<code>: <explanation>"
     status: ConsoleStatus
+
+
+# ---------------------------------------------------------------- experiment hosts (section 11)
+def _check_pattern(field: str, value: str, pattern: re.Pattern[str]) -> None:
+    if not pattern.fullmatch(value) or value in (".", ".."):
+        raise ValueError(f"invalid: {field} {value!r} must match {pattern.pattern}")
+
+
+class _HostStart(_Base):
+    header: Header
+    stack: str  # the stack's Zenoh namespace: each of its nodes runs in it
+    owner: str  # the asking experiment's name (its liveliness token): its stacks stop when it goes
+    lockstep: bool = False
+
+    def __post_init__(self) -> None:
+        _check_pattern("stack", self.stack, NAMESPACE)
+        _check_pattern("owner", self.owner, NAME)
+
+
+class HostStartSim(_HostStart, kw_only=True):
+    task: str
+    human_for: str = ""  # "", "A" or "B": the compliant partner replaces that robot
+    cameras: bool = False
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_pattern("task", self.task, NAME)
+        if self.human_for:
+            _check_robot(self.human_for, allow_env=False)
+
+
+class HostStartPolicy(_HostStart, kw_only=True):
+    robot: str
+    name: str  # the policy node's bus name
+    checkpoint_sha256: str = ""  # an uploaded checkpoint ...
+    checkpoint_name: str = ""
+    scripted: str = ""  # ... or a task's scripted policy
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_robot(self.robot, allow_env=False)
+        _check_pattern("name", self.name, NAME)
+        if bool(self.checkpoint_sha256) == bool(self.scripted):
+            raise ValueError("invalid: exactly one of checkpoint_sha256 and scripted")
+        if self.checkpoint_sha256:
+            _check_pattern("checkpoint_sha256", self.checkpoint_sha256, SHA256)
+            _check_pattern("checkpoint_name", self.checkpoint_name, NAME)
+        else:
+            _check_pattern("scripted", self.scripted, NAME)
+
+
+class HostStop(_Base):
+    header: Header
+    stack: str
+
+    def __post_init__(self) -> None:
+        _check_pattern("stack", self.stack, NAMESPACE)
+
+
+class CheckpointUpload(_Base):
+    header: Header
+    sha256: str
+    filename: str
+    data: bytes
+
+    def __post_init__(self) -> None:
+        _check_pattern("sha256", self.sha256, SHA256)
+        _check_pattern("filename", self.filename, NAME)
+        if len(self.data) > MAX_CHECKPOINT_BYTES:
+            raise ValueError(f"out_of_limits: checkpoint of {len(self.data)} bytes, at most {MAX_CHECKPOINT_BYTES}")

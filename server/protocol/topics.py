@@ -216,9 +216,45 @@ OPERATOR_API = {
     for action in OPERATOR_ACTIONS
 }
 
+# Experiment hosts (`sai-console host`): outside any stack's namespace.
+HOST_UPLOAD = Query(
+    "host_upload",
+    f"{PREFIX}/host/{{host}}/query/upload",
+    m.CheckpointUpload,
+    m.Reply,
+    "keep a checkpoint on a host under its sha256",
+)
+HOST_START_SIM = Query(
+    "host_start_sim",
+    f"{PREFIX}/host/{{host}}/query/start_sim",
+    m.HostStartSim,
+    m.Reply,
+    "start a simulator in a stack's namespace on a host",
+)
+HOST_START_POLICY = Query(
+    "host_start_policy",
+    f"{PREFIX}/host/{{host}}/query/start_policy",
+    m.HostStartPolicy,
+    m.Reply,
+    "start a policy node in a stack's namespace on a host",
+)
+HOST_STOP = Query("host_stop", f"{PREFIX}/host/{{host}}/query/stop", m.HostStop, m.Reply, "stop a stack on a host")
+
 QUERIES: dict[str, Query[msgspec.Struct]] = {
     q.name: q  # type: ignore[misc]
-    for q in (RESET, STEP, STATUS_QUERY, DESCRIPTION, POLICY_CONFIGURE, POLICY_DESCRIBE, *OPERATOR_API.values())
+    for q in (
+        RESET,
+        STEP,
+        STATUS_QUERY,
+        DESCRIPTION,
+        POLICY_CONFIGURE,
+        POLICY_DESCRIBE,
+        *OPERATOR_API.values(),
+        HOST_UPLOAD,
+        HOST_START_SIM,
+        HOST_START_POLICY,
+        HOST_STOP,
+    )
 }
 
 
@@ -230,6 +266,8 @@ class Role(enum.Enum):
     TELEOP = "teleop"
     OPERATOR = "operator"  # an operator API client (script, test rig); its loss releases its control
     LOCKSTEP = "lockstep"  # a lockstep participant: a lockstep console waits for its ack of every tick
+    HOST = "host"  # `sai-console host`: runs experiment stacks on its machine
+    EXPERIMENT = "experiment"  # an experiment using hosts: its loss stops its stacks there
 
 
 def liveliness_key(role: Role, name: str) -> str:
