@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from policies.history import HistoryBuffer
-from policies.scripted import CARRY, Phase, ScriptedPolicy
+from policies.scripted import Phase, ScriptedPolicy
 from server.eval.checkpoints import PAINTING_TABLE_HALF_M, CheckpointTracker, checkpoints
 from server.eval.execution_failures import ExecutionFailures, ExecutionFailureTracker
 from server.protocol import messages as m
@@ -22,16 +22,13 @@ from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
 from server.teleop.corrector import (
     ARMS,
-    CARRYING_S,
     CAUGHT_UP_M,
     GIVE_UP_S,
     GRIPPERS,
     HAND_BACK_S,
     HELD_ALONE,
-    LEAD_M,
     PLACED_SHOULDER,
     SHOULDERS,
-    STUCK_S,
     Correction,
     Corrector,
 )
@@ -652,55 +649,3 @@ def test_a_correction_that_takes_the_grippers_on_grows_the_recorded_mask(tmp_pat
     grown_rows = [i for i, row in enumerate(rows) if {*ARMS, *GRIPPERS} <= row]
     assert arms_rows and grown_rows and min(grown_rows) > min(arms_rows), "the arms first, then the grippers too"
     assert not load_episode(path, ("A", "B")).robots["B"].mask.any()
-
-
-def test_a_pair_standing_still_with_the_board_up_is_led_on_until_the_partner_follows() -> None:
-    """Both hold the board up and stand still, each waiting for the other (pi_A(3) beside
-    pi_B(2)): after STUCK_S the corrector carries A's base on at the demonstrators' speed, and
-    hands back once B follows. Paused, B is not waited on; with the board carried about as far
-    as the demonstrators carry it, the pair stands to settle it before lowering."""
-    lifted = np.zeros(ACTION_DIM)
-    lifted[list(SHOULDERS)] = -0.5
-    still = np.zeros(ACTION_DIM)
-
-    def standstill(corrector: Corrector, seconds: float, paused: bool = False, y: float = 0.0) -> Correction | None:
-        found = None
-        for _ in range(round(seconds / TICK_S)):
-            a, b = _robot("A", lifted, still), _robot("B", lifted, still)
-            found = corrector.decide(a, b, _board(0.72, y=y), paused=paused)
-        return found
-
-    for paused, y in ((True, 0.0), (False, 0.2)):  # the demonstrators carry it 0.264 m
-        waiting = Corrector("painting")
-        waiting.decide(_robot("A", lifted, still), _robot("B", lifted, still), _board(0.62))  # at rest, y 0
-        assert standstill(waiting, 3.0, paused=paused, y=y) is None, (paused, y)
-    corrector = Corrector("painting")
-    corrector.decide(_robot("A", lifted, still), _robot("B", lifted, still), _board(0.62))
-    assert standstill(corrector, STUCK_S - 0.1) is None
-    found = standstill(corrector, 0.2)
-    assert found is not None and found.reason == "stuck_together" and found.dims == BASE
-    np.testing.assert_allclose(corrector.target()[list(BASE)], CARRY["painting"]["A"])
-    a, b = lifted.copy(), lifted.copy()
-    carrying = np.zeros(ACTION_DIM)
-    carrying[1] = CARRY["painting"]["A"][1]
-    ticks = 0
-    while corrector.active is not None:  # A led on; B follows, and A hands back
-        a[1] += carrying[1] * TICK_S
-        following = ticks >= 5
-        b[1] += carrying[1] * TICK_S if following else 0.0
-        own = _robot("A", a, carrying)
-        corrector.decide(own, _robot("B", b, carrying if following else still), _board(0.72))
-        ticks += 1
-        assert ticks < 5 + round((CARRYING_S + HAND_BACK_S) / TICK_S) + 3, "still leading while B follows"
-    assert [c.reason for c, _ in corrector.corrections] == ["stuck_together"]
-
-    # B does not follow: the lead ends once A has gone LEAD_M (then the stall rule holds A).
-    alone = Corrector("painting")
-    alone.decide(_robot("A", lifted, still), _robot("B", lifted, still), _board(0.62))
-    assert standstill(alone, STUCK_S + 0.1) is not None
-    a = lifted.copy()
-    while alone.active is not None:
-        a[1] += carrying[1] * TICK_S
-        alone.decide(_robot("A", a, carrying), _robot("B", lifted, still), _board(0.72))
-        assert a[1] < LEAD_M + (HAND_BACK_S + 0.1) * carrying[1], "led on without the partner"
-    assert a[1] >= LEAD_M

@@ -10,13 +10,6 @@ intervenes on one robot only near a coordination failure, on only the dims that 
   and the policy takes the base back. Moving with the partner from its first step instead ran
   away with a partner that follows (pi_B(2) learned to): each followed the other, and a Stage-3
   episode carried the board 0.87 m, off the table.
-- Both robots stand still, unpaused, for STUCK_S with the lifted painting held by both, carried
-  less far than the demonstrators carry it, by SHORT_OF_PLACE_M or more (there they stand still
-  to settle it before lowering): each is waiting for the other (pi_A(3) beside pi_B(2) in every
-  SAI rollout of docs/experiments/painting-act-stage3x10, and Stage 3's seeds 308-309):
-  the base (dims 0-2) carries on at the demonstrators' speed until the partner follows (its
-  base moving for CARRYING_S), the watched robot has led LEAD_M, or the board is near the edge.
-  Not on the tablecloth, whose pair never stood so.
 - The watched robot's base carries the painting on with the board's centre within
   TABLE_EDGE_STOP_M of the table's edge (where the Stage-2 demonstrator stops: a board let go
   past the edge falls; pi_A(1) against a partner that follows carried it 0.4 m and more, past the
@@ -67,7 +60,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from policies.scripted import CARRY, LIFT_RAD, PHASES
+from policies.scripted import LIFT_RAD, PHASES
 from server.eval.checkpoints import DOWN_M, OBJECT_PREFIX, board_tilt, holding_sides, table_edge_margin
 from server.protocol import messages as m
 from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
@@ -87,10 +80,6 @@ GIVE_UP_S = 1.0  # unpaused and still this long: the partner will not move on, h
 CAUGHT_UP_M = 0.01  # the partner within this of making up the distance the watched robot went on
 MOVED_M, MOVED_RAD = 0.02, 0.05  # the partner's base or any arm joint this far from where it stood: it moved
 CARRYING_S = 0.1  # the watched robot's base moving this long: it is carrying on (not a jolt)
-STUCK_S = 1.0  # both robots still this long, unpaused, the object up between them: waiting on each other
-LEAD_M = 0.05  # a lead out of a standstill ends once the watched robot has gone this far
-SHORT_OF_PLACE_M = 0.1  # a standstill this far short of the demonstrators' carry is not their settle
-LEADS_OUT_OF_STANDSTILL = {"painting": True, "tablecloth": False}
 LIFTING = 0.05  # rad/s of shoulder lift
 LIFTED_M = 0.02  # the board this far above where it rested: off the table
 OPENING = 0.5  # /s of gripper closure falling: opening (it lets go below 0.4, ~0.25 s later)
@@ -106,8 +95,7 @@ LEADS_LOWERING = {"painting": True, "tablecloth": False}
 @dataclass(frozen=True)
 class Correction:
     dims: tuple[int, ...]
-    reason: str  # partner_stalled, stuck_together, at_table_edge, tilt, release_early, lower_alone, held_alone,
-    # lift_alone
+    reason: str  # partner_stalled, at_table_edge, tilt, release_early, lower_alone, held_alone, lift_alone
 
 
 RELEASE_EARLY = Correction(tuple(sorted((*ARMS, *GRIPPERS))), "release_early")
@@ -139,13 +127,8 @@ class Corrector:
         self._caught_up = False
         self._lifted_together = False
         self._own_moving_s = 0.0
-        self._own_still_s = 0.0  # the watched robot's base and arms still
-        self._partner_follows_s = 0.0  # the partner's base moving, during a lead out of a standstill
         self._own_lowering_s = 0.0
         self._rest_z: float | None = None  # the object's height when the corrector started watching
-        self._rest_y = 0.0  # ... and the painting's y (it is carried along y)
-        carry = next(phase.seconds for phase in PHASES[task] if phase.name == "carry")
-        self._carried_m = abs(CARRY[task][robot][1]) * carry  # how far the demonstrators carry the painting
         self._edge_margin = np.inf  # the board's centre to the table's edge, the tick before
         self._nearing_edge = False  # ... and it is within TABLE_EDGE_STOP_M, closer than then
         self._alone_up_s = 0.0  # the watched robot alone holds the object up, after lifting it together
@@ -161,9 +144,6 @@ class Corrector:
         """Advance the motion timers, every tick whether or not a correction is active."""
         own_speed = float(np.hypot(own.velocity[0], own.velocity[1]))
         self._own_moving_s = self._own_moving_s + TICK_S if own_speed > MOVING else 0.0
-        own_arms = float(np.abs(np.asarray(own.velocity)[list(ARMS)]).max())
-        own_still = own_speed < MOVING / 3 and own_arms < STILL_JOINTS
-        self._own_still_s = self._own_still_s + TICK_S if own_still else 0.0
         lowering = min(own.velocity[i] for i in SHOULDERS) > LIFTING
         self._own_lowering_s = self._own_lowering_s + TICK_S if lowering else 0.0
         partner_base = float(np.hypot(partner.velocity[0], partner.velocity[1]))
@@ -206,14 +186,10 @@ class Corrector:
         holders = self._holders(env)
         if self._rest_z is None:
             self._rest_z = object_height(env)
-            self._rest_y = env.object_pose[1] if len(env.object_pose) == 7 else 0.0
         lifted = self._lifted(env)
         both_hold = {self.robot, self.partner} <= holders
         if lifted and both_hold and (paused or partner_still) and self._own_moving_s >= CARRYING_S:
             return Correction(BASE, "partner_stalled")
-        stuck = not paused and min(self._own_still_s, self._partner_still_s) >= STUCK_S
-        if LEADS_OUT_OF_STANDSTILL[self.task] and lifted and both_hold and stuck and self._short_of_place(env):
-            return Correction(BASE, "stuck_together")
         if self._carrying_to_edge(env):
             return AT_TABLE_EDGE
         if self._alone_up_s >= GIVE_UP_S:
@@ -230,12 +206,6 @@ class Corrector:
             return Correction(ARMS, "lift_alone")
         self._lifted_together |= lifting and both_hold
         return None
-
-    def _short_of_place(self, env: m.EnvState) -> bool:
-        """The painting is short of where the demonstrators carry it, by SHORT_OF_PLACE_M or more,
-        and of the table's edge."""
-        carried = abs(env.object_pose[1] - self._rest_y) if len(env.object_pose) == 7 else 0.0
-        return carried <= self._carried_m - SHORT_OF_PLACE_M and self._edge_margin >= TABLE_EDGE_STOP_M
 
     def _made_up_distance(self, own: m.RobotState, partner: m.RobotState) -> bool:
         """The partner has moved, in the direction the watched robot went on without it (mirrored
@@ -264,14 +234,6 @@ class Corrector:
         if correction.reason == "tilt":
             return board_tilt(env.object_pose) < TILT_RAD / 2
         holders = self._holders(env)
-        if correction.reason == "stuck_together":
-            partner_moving = float(np.hypot(partner.velocity[0], partner.velocity[1])) > MOVING / 3
-            self._partner_follows_s = self._partner_follows_s + TICK_S if partner_moving else 0.0
-            assert self._frozen is not None
-            led = float(np.hypot(*(np.asarray(own.position[:2]) - self._frozen[:2])))
-            near_edge = self._edge_margin < TABLE_EDGE_STOP_M
-            let_go = not {self.robot, self.partner} <= holders
-            return self._partner_follows_s >= CARRYING_S or led >= LEAD_M or near_edge or let_go
         if correction.reason == "at_table_edge":
             return self._down(object_height(env)) or self.robot not in holders
         if correction.reason in PLACING:
@@ -394,7 +356,6 @@ class Corrector:
         self._partner_resumed = False
         self._base_still_s = 0.0
         self._caught_up = False
-        self._partner_follows_s = 0.0
 
     def _lead_down(self, partner: m.RobotState, paused: bool, partner_holds: bool) -> None:
         """Lead a held release down to the placing pose while the partner is free to follow (not
@@ -416,16 +377,13 @@ class Corrector:
 
     def target(self) -> np.ndarray:
         """The teleop action while correcting: the base stopped until the partner has caught up
-        and moving with it after (carrying on, out of a standstill), the arms held where they
-        were (lifting and lowering with the partner's shoulders around a release or a lowering
-        out of phase), the grippers closed (only the corrected dims count; the policy keeps the
-        others)."""
+        and moving with it after, the arms held where they were (lifting and lowering with
+        the partner's shoulders around a release or a lowering out of phase), the grippers
+        closed (only the corrected dims count; the policy keeps the others)."""
         assert self._frozen is not None, "no correction is active"
         action = self._frozen.copy()
         base_follows = self.active is not None and self.active.reason == "partner_stalled" and self._caught_up
         action[list(BASE)] = self._follow if base_follows else 0.0
-        if self.active is not None and self.active.reason == "stuck_together":
-            action[list(BASE)] = CARRY[self.task][self.robot]  # lead on, at the demonstrators' speed
         action[list(GRIPPERS)] = 0.0 if self._letting_go else 1.0
         if self.active and self.active.reason in PLACING:
             # Lift or lower with the partner (its shoulders' change since the correction began),
