@@ -314,10 +314,11 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
     second run reuses everything."""
     out = tmp_path / "run"
     # In lockstep, as the committed runs are made (the real-time paths of each stage have their own
-    # tests): deterministic, and about 2 minutes faster. Every collection and eval fanned out over
-    # two simulator stacks, as a user with cores to spare runs it.
+    # tests): deterministic, and about 2 minutes faster. On one simulator stack: a lockstep stack
+    # keeps about one core busy, and the suite's other worker (pytest -n 2) needs the second for its
+    # real-time tests (the fan-out over stacks and hosts has tests of its own).
     argv = [sys.executable, "-m", "server.cli", "experiment", "--out", str(out), "--preset", "tiny", "--ablations"]
-    argv += ["--lockstep", "--backends", "2"]
+    argv += ["--lockstep"]
     first = subprocess.run(argv, capture_output=True, text=True, timeout=TINY_TIMEOUT_S)
     assert first.returncode == 0, first.stderr[-4000:]
     record = json.loads((out / "report.json").read_text())

@@ -91,7 +91,8 @@ def test_every_documented_refusal_arrives_at_once_with_the_garbage_collector_off
             refused(alice, "select_source", "unknown_source", source="nowhere")
             refused(alice, "episode_stop", "recording_failed", outcome="success")
             refused(alice, "episode_stop", "invalid", outcome="interrupted")
-            assert wait_until(lambda: alice.call("episode_start").ok, 30.0, 0.1)  # once the scene arrived
+            assert alice.wait_console(robots=("A",)).status.task == "painting"  # the scene has arrived
+            assert alice.call("episode_start").ok
             refused(alice, "episode_start", "recording_failed")
             refused(alice, "set_stage", "recording", stage="stage3")
             assert alice.call("episode_stop", outcome="aborted").ok
@@ -99,7 +100,7 @@ def test_every_documented_refusal_arrives_at_once_with_the_garbage_collector_off
             refused(alice, "take_control", "estopped", robot="A", operator="Alice", token=TOKEN)
             refused(alice, "reset_estop", "bad_token", operator="Alice")
             assert alice.call("reset_estop", token=TOKEN, operator="Alice").ok
-            ghost.wait_console(robots=("A",))
+            assert ghost.wait_console(robots=("A",), scene=False).status.task == ""  # its backend has no scene
             assert ghost.call("set_stage", stage="stage1").ok
             refused(ghost, "episode_start", "no_scene")
             plain.wait_console(robots=("A",))

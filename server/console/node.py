@@ -208,6 +208,7 @@ class ConsoleNode:
             stage=core.stage_name,
             override=bool(holder and holder.override),
             lockstep=self.barrier.joined() if self.barrier is not None else [],
+            task=self.episodes.task,
         )
 
     def _publish_commands(self, commands: dict[str, TickedCommand]) -> dict[str, int]:

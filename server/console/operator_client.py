@@ -49,19 +49,24 @@ class OperatorClient:
         )
         return self.bus.request(t.OPERATOR_API[action], request, m.OperatorReply, timeout_s=5.0, console=self.console)
 
-    def wait_console(self, timeout_s: float = START_TIMEOUT_S, robots: tuple[str, ...] = ("A", "B")) -> m.OperatorReply:
-        """Wait until the console answers and can hand out control of `robots`."""
+    def wait_console(
+        self, timeout_s: float = START_TIMEOUT_S, robots: tuple[str, ...] = ("A", "B"), scene: bool = True
+    ) -> m.OperatorReply:
+        """Wait until the console answers, can hand out control of `robots` and (unless `scene` is
+        False) has the backend's scene description, without which an episode cannot start
+        (`no_scene`): the console asks for it once it sees the backend, so under load it may come
+        after the robots' states."""
         deadline = time.monotonic() + timeout_s
         while True:
             try:
                 reply = self.call("status")
-                if set(robots) <= set(reply.status.robots_online):
+                if set(robots) <= set(reply.status.robots_online) and (reply.status.task or not scene):
                     return reply
             except Exception:
                 if time.monotonic() > deadline:
                     raise
             if time.monotonic() > deadline:
-                raise TimeoutError(f"console {self.console!r} never had robots {', '.join(robots)} ready")
+                raise TimeoutError(f"console {self.console!r} never had robots {', '.join(robots)} and the scene ready")
             time.sleep(0.1)
 
     def wait_lockstep(self, names: tuple[str, ...], timeout_s: float = 30.0) -> None:

@@ -406,6 +406,7 @@ class ConsoleStatus(_Base):
     stage: str = ""  # the collection stage chosen (stage1, stage2, stage3, eval); "" before one is
     override: bool = False  # the holder took a robot the stage does not teleoperate (safety override)
     lockstep: list[str] = []  # a lockstep console: the participants each tick waits for
+    task: str = ""  # the backend's scene task once its description has arrived ("": episodes cannot start yet)
 
 
 class OperatorRequest(_Base):
