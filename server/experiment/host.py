@@ -67,11 +67,12 @@ class StackHost:
         if digest != request.sha256:
             return _reply(f"invalid: the data's sha256 is {digest}, the request says {request.sha256}")
         path = self._checkpoint_path(request.sha256, request.filename)
-        if not path.exists():
-            path.parent.mkdir(parents=True, exist_ok=True)
-            partial = path.with_suffix(".partial")
-            partial.write_bytes(request.data)
-            partial.replace(path)  # whole or absent: a policy never loads half a checkpoint
+        with self._lock:  # two stacks of one experiment may send the same checkpoint at once
+            if not path.exists():
+                path.parent.mkdir(parents=True, exist_ok=True)
+                partial = path.with_suffix(".partial")
+                partial.write_bytes(request.data)
+                partial.replace(path)  # whole or absent: a policy never loads half a checkpoint
         return _reply()
 
     def _checkpoint_path(self, sha256: str, filename: str) -> Path:

@@ -103,6 +103,8 @@ class HostLink:
         missing = sorted(set(hosts))
         while missing and time.monotonic() < deadline:
             missing = [host for host in missing if not self.bus.alive(t.Role.HOST, host, timeout_s=1.0)]
+            if missing:
+                time.sleep(0.2)
         if missing:
             raise HostError(
                 f"no `sai-console host` named {', '.join(missing)} on the bus via {self._where()} "
