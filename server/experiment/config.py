@@ -4,7 +4,6 @@ paper's protocol (30 rollouts per pipeline). Light: the CLI imports this on ever
 from __future__ import annotations
 
 import math
-import re
 import socket
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -13,6 +12,7 @@ from typing import Literal
 from server.eval.checkpoints import checkpoints
 from server.eval.config import PausePlan
 from server.protocol.bus_config import DEFAULT_ENDPOINT, BusConfig
+from server.protocol.messages import NAME, as_name
 
 
 @dataclass(frozen=True)
@@ -44,14 +44,11 @@ EVAL_PAUSES = {"painting": ("enter_path:B:1.0",), "tablecloth": ("grasp:B:1.0",)
 CAMERAS = ("top", "left_wrist", "right_wrist")
 
 
-HOST_NAME = re.compile(r"[A-Za-z0-9_.-]+")  # a Zenoh key chunk without wildcards
-
-
 @dataclass
 class HostConfig:
     """`sai-console host`: runs simulator stacks on this machine for experiments on others."""
 
-    name: str = field(default_factory=lambda: re.sub(r"[^A-Za-z0-9_.-]+", "-", socket.gethostname()))
+    name: str = field(default_factory=lambda: as_name(socket.gethostname()))
     """This host's name on the bus (an experiment's --hosts names it); default: the machine's."""
     bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT], mode="client"))
     """The Zenoh router the experiments are on."""
@@ -61,8 +58,8 @@ class HostConfig:
     """Stacks run at once; a request for one more is refused as busy."""
 
     def __post_init__(self) -> None:
-        if not HOST_NAME.fullmatch(self.name):
-            raise ValueError(f"host name {self.name!r} must match {HOST_NAME.pattern}")
+        if not NAME.fullmatch(self.name):
+            raise ValueError(f"host name {self.name!r} must match {NAME.pattern}")
         if self.max_stacks < 1:
             raise ValueError("max_stacks must be at least 1")
 
@@ -170,8 +167,8 @@ class ExperimentConfig:
         if not 0 <= self.backends <= 16 or not 1 <= self.backends + len(self.hosts) <= 64:
             raise ValueError("backends must be 0 to 16 (0 only with --hosts)")
         for host in self.hosts:
-            if not HOST_NAME.fullmatch(host):
-                raise ValueError(f"host name {host!r} must match {HOST_NAME.pattern}")
+            if not NAME.fullmatch(host):
+                raise ValueError(f"host name {host!r} must match {NAME.pattern}")
         if self.intervention_weight is not None and not (
             math.isfinite(self.intervention_weight) and 0 < self.intervention_weight <= 100
         ):

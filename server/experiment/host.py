@@ -140,10 +140,6 @@ class StackHost:
             threading.Thread(target=rig.close, name=f"stop-{stack}", daemon=True).start()
 
     # ------------------------------------------------------------------ lifetime
-    def stacks(self) -> list[str]:
-        with self._lock:
-            return sorted(self._stacks)
-
     def wait(self, timeout_s: float | None = None) -> None:
         self._stopped.wait(timeout_s)
 

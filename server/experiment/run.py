@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import os
 import platform
-import re
 import shlex
 import signal
 import socket
@@ -46,6 +45,7 @@ from server.eval.runner import EvalError, EvalRunner
 from server.eval.variation import draw_variation
 from server.protocol.bus import Bus, BusError
 from server.protocol.bus_config import BusConfig
+from server.protocol.messages import as_name
 from server.teleop.scripted_operator import OperatorError
 
 from .code_version import code_version
@@ -732,8 +732,7 @@ def command_line(config: ExperimentConfig) -> str:
 
 def experiment_name() -> str:
     """This experiment on a router, as its hosts know it: machine and process."""
-    machine = re.sub(r"[^A-Za-z0-9_.-]+", "-", socket.gethostname()) or "host"
-    return f"exp-{machine}-{os.getpid()}"
+    return f"exp-{as_name(socket.gethostname())}-{os.getpid()}"
 
 
 def _interrupt(*_: object) -> None:

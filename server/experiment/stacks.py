@@ -8,7 +8,6 @@ A step's work sees only `Stack`: a bus session in the stack and a way to start p
 from __future__ import annotations
 
 import contextlib
-import re
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -167,7 +166,7 @@ class HostedStack:
 
 def stack_namespace(owner: str, name: str) -> str:
     """The Zenoh namespace of one hosted stack: the experiment's, then the stack's name."""
-    return f"{owner}/{re.sub(r'[^A-Za-z0-9_.-]+', '-', name)}"
+    return f"{owner}/{m.as_name(name)}"
 
 
 @contextmanager

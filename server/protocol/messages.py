@@ -30,6 +30,13 @@ NAME_CHUNK = r"[A-Za-z0-9_.-]+"
 NAME = re.compile(NAME_CHUNK)  # node, host, experiment, task and file names
 NAMESPACE = re.compile(rf"{NAME_CHUNK}(/{NAME_CHUNK})*")  # a stack's Zenoh namespace
 SHA256 = re.compile(r"[0-9a-f]{64}")
+
+
+def as_name(text: str) -> str:
+    """`text` made a NAME: every run of other characters becomes "-" ("-" if nothing is left)."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", text) or "-"
+
+
 EVENT_KINDS = (
     "backend_started",
     "backend_stopping",
