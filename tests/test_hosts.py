@@ -113,9 +113,6 @@ def test_a_host_runs_stacks_apart_refuses_bad_requests_and_stops_a_vanished_expe
             other.declare_alive(t.Role.EXPERIMENT, "exp-other")
             theirs = m.HostStartSim(header=_header(), stack="exp-other/s1", owner="exp-other", task="painting")
             other.request(t.HOST_START_SIM, theirs, m.Reply, timeout_s=80.0, host="lab-2")
-            nobody = m.HostStartSim(header=_header(), stack="exp-nobody/s1", owner="exp-nobody", task="painting")
-            with pytest.raises(HostError, match="experiment exp-nobody has no liveliness token"):
-                link.ask(t.HOST_START_SIM, nobody, "lab-2", 10.0)
             taken = m.HostStartSim(header=_header(), stack="exp-other/s1", owner="exp-test", task="painting")
             with pytest.raises(HostError, match="belongs to experiment exp-other"):
                 link.ask(t.HOST_START_SIM, taken, "lab-2", 10.0)

@@ -107,8 +107,6 @@ class StackHost:
                 return _reply(f"invalid: stack {stack} belongs to experiment {self._stacks[stack][0]}")
             if stack not in self._stacks and len(self._stacks) >= self.config.max_stacks:
                 return _reply(f"busy: this host runs {self.config.max_stacks} stacks (--max-stacks)")
-            if not self.bus.alive(t.Role.EXPERIMENT, owner):  # gone already: nobody would stop it
-                return _reply(f"invalid: experiment {owner} has no liveliness token on the bus")
             new = stack not in self._stacks
             rig = self._stacks.setdefault(stack, (owner, ProcessRig(self.logs)))[1]
             try:
