@@ -241,10 +241,15 @@ def run_policy_node(config: PolicyNodeConfig) -> None:
 
     policy: Policy
     if config.checkpoint is not None:
+        import torch
+
+        if config.threads:
+            torch.set_num_threads(config.threads)
         trained = CheckpointPolicy(config.checkpoint)
         policy, cameras = trained, trained.cameras
         identity = (str(config.checkpoint.resolve()), trained.sha256, str(trained.record["backbone"]))
-        source = f"{config.checkpoint} (sha256 {trained.sha256[:12]})"
+        threads = torch.get_num_threads()
+        source = f"{config.checkpoint} (sha256 {trained.sha256[:12]}, {threads} torch thread{'s' * (threads > 1)})"
     else:
         knobs = {
             "speed": config.script_speed,

@@ -35,6 +35,9 @@ class PolicyNodeConfig:
     inference runs on each tick and the tick waits for it)."""
     duration_s: float = 0.0
     """Stop after this long; 0 runs until interrupted."""
+    threads: int = 0
+    """torch's CPU threads for inference; 0 keeps torch's default (one per core). A machine that
+    runs several nodes beside a simulator gives each fewer (`sai-console experiment` gives 1)."""
     bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))
 
     def __post_init__(self) -> None:
@@ -42,3 +45,5 @@ class PolicyNodeConfig:
             raise ValueError(f"unknown robot {self.robot!r}; robots: {', '.join(ROBOT_IDS)}")
         if (self.checkpoint is None) == (not self.scripted):
             raise ValueError("give either --checkpoint PATH or --scripted TASK")
+        if self.threads < 0:
+            raise ValueError(f"--threads must be 0 (torch's default) or more, not {self.threads}")

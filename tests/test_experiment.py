@@ -441,6 +441,25 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
     assert "- Code: " in header and "not recorded" not in header
 
 
+def test_nodes_started_together_are_all_stopped_when_one_does_not_start(tmp_path: Path) -> None:
+    """A stack's policy nodes start in parallel; one that exits before it is ready stops the
+    others too, and the error names it with its log."""
+    from server.experiment.processes import ProcessError, ProcessRig, free_port, policy_argv
+
+    rig = ProcessRig(tmp_path / "logs")
+    good = policy_argv(["--bus.listen", f"tcp/127.0.0.1:{free_port()}"], "A", "good", scripted="painting")
+    bad = policy_argv(["--bus.listen", f"tcp/127.0.0.1:{free_port()}"], "B", "bad", tmp_path / "missing.pt")
+    with pytest.raises(ProcessError, match=r"(?s)policy-bad did not start .*missing\.pt"):
+        rig.spawn_all([("policy-good", good, "policy: "), ("policy-bad", bad, "policy: ")])
+    assert rig.children == [], "the node that was starting fine is stopped too"
+    assert "--threads 1" in (tmp_path / "logs" / "policy-good.log").read_text(), "experiment nodes: one torch thread"
+
+    (child,) = rig.spawn_all([("policy-good", good, "policy: ")])
+    assert child.process.poll() is None
+    rig.close()
+    assert child.process.poll() is not None
+
+
 def test_a_killed_experiment_leaves_no_child_running(tmp_path: Path) -> None:
     """The experiment's simulator, console and policy nodes get SIGTERM from the kernel when the
     experiment dies, even by SIGKILL (a session limit, an OOM kill)."""

@@ -133,6 +133,8 @@ def test_sai_console_policy_runs_a_trained_checkpoint_on_the_bus(tmp_path: Path)
                 str(checkpoint),
                 "--name",
                 "cli-a",
+                "--threads",
+                "1",
                 "--bus.connect",
                 backend.endpoint,
             ],
@@ -142,6 +144,7 @@ def test_sai_console_policy_runs_a_trained_checkpoint_on_the_bus(tmp_path: Path)
             robots.wait_ready()
             assert wait_until(lambda: len(proposals) > 20, 60.0), read_log(log_path)
             assert "policy: cli-a drives robot A" in read_log(log_path)
+            assert "1 torch thread)" in read_log(log_path)
             assert all(p.header.robot == "A" for p in proposals)
             stamps = [p.header.stamp_ns for p in proposals]
             assert stamps == sorted(stamps), "each answers a newer state"

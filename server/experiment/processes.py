@@ -74,6 +74,29 @@ class ProcessRig:
 
     def spawn(self, name: str, argv: list[str], ready: str) -> Child:
         """`sai-console ARGV`; waits until its log shows `ready` (raises if it exits first)."""
+        return self.spawn_all([(name, argv, ready)])[0]
+
+    def spawn_all(self, specs: list[tuple[str, list[str], str]]) -> list[Child]:
+        """Each (name, ARGV, ready) started at once, then waited for: the children import and
+        connect in parallel (a policy node's torch import alone takes about a second). If one
+        does not start, all of them are stopped and the error names it."""
+        started = [self._start(name, argv) for name, argv, _ in specs]
+        deadline = time.monotonic() + START_TIMEOUT_S
+        try:
+            for (child, offset), (name, _, ready) in zip(started, specs, strict=True):
+                while ready not in child.log(offset):
+                    if child.process.poll() is not None or time.monotonic() > deadline:
+                        tail = child.log(offset)[-2000:]
+                        raise ProcessError(f"{name} did not start (see {child.log_path}):\n{tail}")
+                    time.sleep(0.05)
+        except ProcessError:
+            for child, _ in started:
+                self.stop(child)
+            raise
+        return [child for child, _ in started]
+
+    def _start(self, name: str, argv: list[str]) -> tuple[Child, int]:
+        """The child and the offset its log starts at."""
         log_path = self.logs / f"{name}.log"
         env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
         with open(log_path, "ab") as log:
@@ -89,16 +112,7 @@ class ProcessRig:
             )
         child = Child(name, process, log_path)
         self.children.append(child)
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while time.monotonic() < deadline:
-            if ready in child.log(offset):
-                return child
-            if process.poll() is not None:
-                break
-            time.sleep(0.05)
-        self.stop(child)
-        tail = child.log(offset)[-2000:]
-        raise ProcessError(f"{name} did not start (see {log_path}):\n{tail}")
+        return child, offset
 
     def spawn_on_port(self, name: str, argv_for: Callable[[int], list[str]], ready: str) -> tuple[Child, int]:
         """Spawn with a free port; another process may take the port between the pick and the
@@ -167,5 +181,7 @@ def policy_argv(
     lockstep: bool = False,
 ) -> list[str]:
     source = ["--checkpoint", str(checkpoint)] if checkpoint is not None else ["--scripted", scripted]
-    argv = ["policy", "--robot", robot, "--name", name, *source, *bus]
+    # One torch thread: a stack's two nodes, its simulator and its console share the cores, and on
+    # 2 cores torch's default (one thread per core in each node) made a tiny eval 20% slower.
+    argv = ["policy", "--robot", robot, "--name", name, *source, "--threads", "1", *bus]
     return argv + (["--lockstep"] if lockstep else [])

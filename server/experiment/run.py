@@ -65,7 +65,7 @@ from .report import (
     fraction_cell,
     write_report,
 )
-from .stacks import HostError, HostLink, Stack, hosted_stack, local_stack
+from .stacks import HostError, HostLink, PolicySpec, Stack, hosted_stack, local_stack
 from .step_graph import built_on, needed_for
 
 # One stack's share of a fanned-out step: (the stack, its seeds, its output, cancel).
@@ -344,9 +344,14 @@ class Experiment:
     def _checkpoint(self, model: str) -> Path:
         return self.checkpoints / f"{model}.pt"
 
-    def _start_policy(self, stack: Stack, robot: str, name: str, model: str = "") -> None:
-        checkpoint = self._checkpoint(model) if model else None
-        stack.start_policy(robot, name, checkpoint, "" if model else self.config.task)
+    def _start_policies(self, stack: Stack, nodes: dict[str, tuple[str, str]]) -> None:
+        """robot -> (node name, model); no model: the task's scripted policy."""
+        stack.start_policies(
+            [
+                PolicySpec(robot, name, self._checkpoint(model) if model else None, "" if model else self.config.task)
+                for robot, (name, model) in nodes.items()
+            ]
+        )
 
     # ------------------------------------------------------------------ collection
     def _episodes(self) -> list[EpisodeInfo]:
@@ -382,8 +387,7 @@ class Experiment:
 
         def share(stack: Stack, seeds: list[int], out: Console, cancel: threading.Event) -> None:
             nodes = {robot: node_name(model) for robot, model in models.items()}
-            for robot, model in models.items():
-                self._start_policy(stack, robot, nodes[robot], model)
+            self._start_policies(stack, {robot: (nodes[robot], model) for robot, model in models.items()})
             collector = self._collector(
                 stack.bus, ("A", "B") if models else (key.removeprefix("stage1-"),), tuple(nodes.values())
             )
@@ -508,12 +512,14 @@ class Experiment:
         """The rollouts of `seeds` on one stack: the pipeline's policy nodes, then the eval runner."""
         v = self.variation
         names = []
+        nodes: dict[str, tuple[str, str]] = {}
         for robot, part in (("A", pipeline.policy_a), ("B", pipeline.policy_b)):
             model = part.removesuffix(".pt") if part.endswith(".pt") else ""  # else a scripted policy's name
             name = node_name(model) if model else part
             if part:
-                self._start_policy(stack, robot, name, model)
+                nodes[robot] = (name, model)
             names.append(name)
+        self._start_policies(stack, nodes)
         config = EvalConfig(
             policy_a=names[0],
             policy_b=names[1],

@@ -36,10 +36,20 @@ class Stack(Protocol):
     name: str
     bus: Bus  # a session in the stack: operators, collectors and the eval runner use it
 
-    def start_policy(self, robot: str, name: str, checkpoint: Path | None, scripted: str) -> None:
-        """A policy node for `robot` serving the checkpoint (or the scripted policy of a task),
-        started and on the bus when this returns."""
+    def start_policies(self, nodes: list[PolicySpec]) -> None:
+        """The policy nodes, started and on the bus when this returns."""
         ...
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A policy node of a stack: it drives `robot` from the checkpoint, or from the scripted
+    policy of a task when there is none."""
+
+    robot: str
+    name: str
+    checkpoint: Path | None
+    scripted: str
 
 
 @dataclass
@@ -50,9 +60,18 @@ class LocalStack:
     endpoint: str
     lockstep: bool
 
-    def start_policy(self, robot: str, name: str, checkpoint: Path | None, scripted: str) -> None:
-        argv = policy_argv(connect_argv(self.endpoint), robot, name, checkpoint, scripted, lockstep=self.lockstep)
-        self.rig.spawn(f"policy-{name}", argv, "policy: ")
+    def start_policies(self, nodes: list[PolicySpec]) -> None:
+        bus = connect_argv(self.endpoint)
+        self.rig.spawn_all(
+            [
+                (
+                    f"policy-{n.name}",
+                    policy_argv(bus, n.robot, n.name, n.checkpoint, n.scripted, lockstep=self.lockstep),
+                    "policy: ",
+                )
+                for n in nodes
+            ]
+        )
 
 
 @contextmanager
@@ -148,7 +167,11 @@ class HostedStack:
     namespace: str
     lockstep: bool
 
-    def start_policy(self, robot: str, name: str, checkpoint: Path | None, scripted: str) -> None:
+    def start_policies(self, nodes: list[PolicySpec]) -> None:
+        for node in nodes:  # the host starts each and answers when it is on the bus
+            self._start_policy(node.robot, node.name, node.checkpoint, node.scripted)
+
+    def _start_policy(self, robot: str, name: str, checkpoint: Path | None, scripted: str) -> None:
         sha = self.link.send_checkpoint(self.host, checkpoint) if checkpoint is not None else ""
         request = m.HostStartPolicy(
             header=_header(),
