@@ -358,6 +358,8 @@ def test_a_correction_mask_and_a_partner_pause_chosen_in_the_page(stack: Stack, 
         assert wait_until(lambda: "B" in stack.operator.call("status").status.paused, 10.0, 0.05)
         page.get_by_text("B paused").wait_for(timeout=30_000)
         assert wait_until(lambda: not stack.operator.call("status").status.paused, 10.0, 0.1)
+        # The core ends the pause and the console then publishes its event: a status can come first.
+        assert wait_until(lambda: any(e.kind == "pause_ended" for e in events), 5.0, 0.02)
         ended = [e for e in events if e.kind == "pause_ended"]
         assert ended and ended[-1].detail["robot"] == "B" and ended[-1].detail["planned_s"] == "1.000"
         assert round(abs(float(ended[-1].detail["actual_s"]) - 1.0), 3) <= 0.020  # one 20 ms tick, at ms resolution

@@ -5,6 +5,7 @@ a glance (stage, who holds what, the dims corrected, pauses)."""
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 
 import viser
 
@@ -68,7 +69,9 @@ def _dims(core: ConsoleCore) -> set[int]:
 class InterventionPanel:
     def __init__(self, server: viser.ViserServer, core: ConsoleCore) -> None:
         self.core = core
-        self._edit = threading.Lock()  # viser runs callbacks concurrently: one read-modify-write at a time
+        # viser runs callbacks concurrently with each other and with the UI loop's refresh: one
+        # read-modify-write of the boxes and the core at a time (re-entered by _call's refresh).
+        self._edit = threading.RLock()
         gui = server.gui
         self.glance = gui.add_markdown(session_line(core), order=-1)
         with gui.add_folder("Intervention", order=1.8):
@@ -81,6 +84,10 @@ class InterventionPanel:
             self.pause = gui.add_button("Pause")
             self.resume = gui.add_button("Resume")
             self.message = gui.add_markdown("")
+        # What the panel last showed in each box. A box whose value differs was clicked in a page
+        # (viser has set it) and its callback has not run yet: refresh leaves it alone, or the
+        # click would be undone before the callback reads it.
+        self._shown: dict[int, bool] = {id(box): True for box in self._boxes()}
         for group, box in self.groups.items():
             box.on_update(lambda event, g=group: self._group_changed(event.client, g))
         for dim, box in zip(DIMS, self.dims, strict=True):
@@ -97,21 +104,26 @@ class InterventionPanel:
         self.refresh()
 
     def _group_changed(self, client: viser.ClientHandle | None, group: str) -> None:
-        if client is None:
-            return  # set from the server side (refresh), not by an operator
         members = set(GROUPS[group])
-        with self._edit:
-            dims = _dims(self.core)
-            dims = dims | members if self.groups[group].value else dims - members
-            self._call(lambda c: self.core.set_correction(c, sorted(dims)), client)
+        self._box_changed(client, self.groups[group], lambda dims, on: dims | members if on else dims - members)
 
     def _dim_changed(self, client: viser.ClientHandle | None, dim: int) -> None:
+        self._box_changed(client, self.dims[dim], lambda dims, on: dims | {dim} if on else dims - {dim})
+
+    def _box_changed(
+        self,
+        client: viser.ClientHandle | None,
+        box: viser.GuiCheckboxHandle,
+        change: Callable[[set[int], bool], set[int]],
+    ) -> None:
         if client is None:
-            return
+            return  # set from the server side (refresh), not by an operator
         with self._edit:
-            dims = _dims(self.core)
-            dims = dims | {dim} if self.dims[dim].value else dims - {dim}
-            self._call(lambda c: self.core.set_correction(c, sorted(dims)), client)
+            on = box.value
+            if on == self._shown[id(box)]:
+                return  # clicked back before this ran: nothing to change
+            self._shown[id(box)] = on  # the click is applied (or refused, and refresh reverts it)
+            self._call(lambda c: self.core.set_correction(c, sorted(change(_dims(self.core), on))), client)
 
     def _pause(self, client: str) -> None:
         seconds = float(self.pause_s.value)
@@ -121,16 +133,22 @@ class InterventionPanel:
         self.core.resume(client, self.pause_robot.value)
 
     def refresh(self) -> None:
-        """Checkboxes follow the core (a new holder, the API, a refused change); the glance line
-        and the pause countdown follow the session."""
-        dims = _dims(self.core)
-        for group, box in self.groups.items():
-            checked = set(GROUPS[group]) <= dims
-            if box.value != checked:
-                box.value = checked
-        for dim, box in zip(DIMS, self.dims, strict=True):
-            if box.value != (dim.index in dims):
-                box.value = dim.index in dims
+        """Checkboxes follow the core (a new holder, the API, a refused change), except one whose
+        click has not been applied yet; the glance line and the pause countdown follow the session."""
+        with self._edit:
+            dims = _dims(self.core)
+            wanted = [(box, set(GROUPS[group]) <= dims) for group, box in self.groups.items()]
+            wanted += [(box, dim.index in dims) for dim, box in zip(DIMS, self.dims, strict=True)]
+            for box, checked in wanted:
+                showing = box.value  # read once: a click can land between two reads
+                if showing != self._shown[id(box)]:
+                    continue
+                if showing != checked:
+                    box.value = checked
+                self._shown[id(box)] = checked
         text = session_line(self.core)
         if self.glance.content != text:
             self.glance.content = text
+
+    def _boxes(self) -> list[viser.GuiCheckboxHandle]:
+        return [*self.groups.values(), *self.dims]
