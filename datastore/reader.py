@@ -11,7 +11,10 @@ A sample at tick t of one robot:
   on that tick (every dim of the teleoperated robot in a demonstration, the corrected dims of a
   stage 3 intervention), whatever the stage: zero where a policy or nobody drove, on ticks a
   safety override drove, and past the episode end. A policy's own rollout is never a label;
-- weight: `intervention_weight` when a person corrected any dim at t, else 1.
+- weight: `intervention_weight` when a person corrected any dim at t in stage 3, else 1. With
+  `intervention_ticks` N > 0, an intervention (a run of such ticks) longer than N shares
+  `intervention_weight` x N among its ticks, so one long hold weighs no more than a short
+  correction (a tick of it may then weigh less than a demonstration's).
 Neither the history nor the chunk crosses an offline gap of the robot (datastore/offline.py):
 each stretch of ticks between gaps is treated like an episode of its own.
 Episodes are chosen by stage, robot, task and outcome from their metadata (no full scan).
@@ -78,6 +81,7 @@ class ReaderConfig:
     "held" (as if the robot had stood still there, holding: valid, prev action the hold)."""
     chunk: int = 100  # K
     intervention_weight: float = 5.0
+    intervention_ticks: int = 0  # > 0: an intervention longer than this shares weight x this many ticks
     stages: tuple[str, ...] = ()  # empty: all
     robots: tuple[str, ...] = ("A", "B")
     tasks: tuple[str, ...] = ()
@@ -88,6 +92,10 @@ class ReaderConfig:
 
     def __post_init__(self) -> None:
         check_history_start(self.history_start)
+        if self.intervention_ticks < 0:
+            raise ValueError(
+                f"intervention_ticks must be 0 (every tick weighs alike) or more, not {self.intervention_ticks}"
+            )
 
 
 @dataclass
@@ -99,6 +107,7 @@ class _Track:
     arrays: RobotArrays
     loss_mask: np.ndarray  # (T, 17)
     stretch_end: np.ndarray  # (T,) one past the last tick of each tick's stretch
+    weight: np.ndarray  # (T,) each tick's loss weight
     camera_topics: list[str] = field(default_factory=list)
 
 
@@ -115,6 +124,18 @@ def loss_mask_for(recorded: np.ndarray, override: np.ndarray) -> np.ndarray:
     override drove. The stage is not consulted: an episode labelled stage1 whose robot a policy
     drove has an all-false mask, so training on a policy's own rollout cannot happen by accident."""
     return recorded.astype(bool) & ~override[:, None]
+
+
+def tick_weights(intervening: np.ndarray, weight: float, share_ticks: int) -> np.ndarray:
+    """Each tick's loss weight: `weight` where `intervening`, else 1; with share_ticks N > 0, a
+    run of intervening ticks longer than N spreads weight x N evenly over its ticks."""
+    out = np.where(intervening, weight, 1.0)
+    if share_ticks > 0:
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], intervening.astype(np.int8), [0]])))
+        for start, end in zip(edges[::2], edges[1::2], strict=True):
+            if end - start > share_ticks:
+                out[start:end] = weight * share_ticks / (end - start)
+    return out
 
 
 def _decode(data: bytes, flags: int, what: str) -> np.ndarray:
@@ -136,7 +157,9 @@ class DatasetReader:
             episode = load_episode(info.path, self.config.robots, images=bool(self.config.cameras))
             for robot, arrays in episode.robots.items():
                 ends = segment_ends(arrays.stretch_start)
-                track = _Track(episode, robot, arrays, loss_mask_for(arrays.mask, arrays.override), ends)
+                intervening = (info.stage == INTERVENTION_STAGE) & arrays.mask.any(axis=1) & ~arrays.override
+                weight = tick_weights(intervening, self.config.intervention_weight, self.config.intervention_ticks)
+                track = _Track(episode, robot, arrays, loss_mask_for(arrays.mask, arrays.override), ends, weight)
                 track.camera_topics = [self._camera_topic(episode, robot, name) for name in self.config.cameras]
                 number = len(self._tracks)
                 self._tracks.append(track)
@@ -186,9 +209,6 @@ class DatasetReader:
         inside = future < steps
         target = np.where(inside[:, None], arrays.action[np.clip(future, None, steps - 1)], 0.0)
         loss_mask = np.where(inside[:, None], track.loss_mask[np.clip(future, None, steps - 1)], False)
-        intervening = (
-            track.episode.info.stage == INTERVENTION_STAGE and bool(arrays.mask[t].any()) and not arrays.override[t]
-        )
         out = {
             "state": np.concatenate([arrays.position[at], arrays.velocity[at]], axis=1).astype(np.float32),
             "torques": arrays.torques[at].astype(np.float32),
@@ -196,7 +216,7 @@ class DatasetReader:
             "history_valid": valid,
             "target": target.astype(np.float32),
             "loss_mask": loss_mask,
-            "weight": np.float32(self.config.intervention_weight if intervening else 1.0),
+            "weight": np.float32(track.weight[t]),
             "episode": np.int64(track.episode.info.index),
             "tick": np.int64(t),
             "robot": np.array(track.robot),

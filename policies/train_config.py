@@ -36,6 +36,11 @@ class TrainConfig:
     lr: float = 1e-4
     weight_decay: float = 1e-4
     intervention_weight: float = 5.0
+    """Loss weight of a Stage-3 tick a person corrected, against 1 for any other label."""
+    intervention_ticks: int = 0
+    """> 0: an intervention (a run of corrected Stage-3 ticks) longer than this many ticks shares
+    intervention_weight x this among its ticks, so a long hold weighs as much as a short
+    correction; 0: every corrected tick weighs intervention_weight (the SAI paper)."""
     seed: int = 0
     val_fraction: float = 0.1
     """Episodes held out (chosen by seed) for a held-out loss: floor(episodes x fraction) of each

@@ -143,6 +143,7 @@ def _train(config: TrainConfig, progress: bool, workers: Workers) -> TrainResult
             history_start=model_config.history_start,
             chunk=config.chunk,
             intervention_weight=config.intervention_weight,
+            intervention_ticks=config.intervention_ticks,
             stages=config.stages,
             robots=(config.robot,),
             tasks=config.tasks,

@@ -146,10 +146,18 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
     (tmp_path / "checkpoints").mkdir()
     (tmp_path / "checkpoints" / "pi_A3.pt").write_bytes(b"the first pi_A3")
 
-    def resumed(stage3_episodes: int | None = None, intervention_weight: float | None = None) -> list[str]:
+    def resumed(
+        stage3_episodes: int | None = None,
+        intervention_weight: float | None = None,
+        intervention_ticks: int | None = None,
+    ) -> list[str]:
         ran: list[str] = []
         config = ExperimentConfig(
-            out=tmp_path, preset="tiny", stage3_episodes=stage3_episodes, intervention_weight=intervention_weight
+            out=tmp_path,
+            preset="tiny",
+            stage3_episodes=stage3_episodes,
+            intervention_weight=intervention_weight,
+            intervention_ticks=intervention_ticks,
         )
         more = Experiment(config)
         real_step = more._step
@@ -178,6 +186,14 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
     assert state["redone"][-1]["asked"] == ["intervention_weight 5 -> 1"]
     assert state["redone"][-1]["steps"] == ["train pi_A3", "eval sai"]
     assert resumed(stage3_episodes=3, intervention_weight=1.0) == []
+    # So does a weight shared per intervention.
+    assert resumed(3, 1.0, intervention_ticks=25) == ["train pi_A3", "eval sai"]
+    state = json.loads((tmp_path / "experiment.json").read_text())
+    assert state["preset"]["intervention_ticks"] == 25
+    assert state["redone"][-1]["asked"] == ["intervention_ticks 0 -> 25"]
+    assert resumed(3, 1.0, intervention_ticks=25) == []
+    with pytest.raises(ValueError, match="intervention_ticks must be 0"):
+        ExperimentConfig(out=tmp_path, intervention_ticks=-1)
 
 
 def test_a_session_that_is_killed_keeps_its_wall_time(tmp_path: Path) -> None:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from datastore import channels as ch
-from datastore.reader import DatasetReader, ReaderConfig, log_offsets
+from datastore.reader import DatasetReader, ReaderConfig, log_offsets, tick_weights
 from datastore.recorder import EpisodeMeta, Recorder
 from server.protocol import messages as m
 from server.protocol.layout import BASE
@@ -130,6 +130,19 @@ def test_an_intervention_sample_has_its_history_chunk_mask_and_weight(dataset: P
     assert s["weight"] == 3.0
     s = find(reader, 1, "A", 0)
     assert s["weight"] == 1.0 and s["loss_mask"][3, list(BASE)].all() and not s["loss_mask"][:3].any()
+
+
+def test_an_intervention_longer_than_intervention_ticks_shares_their_weight(dataset: Path) -> None:
+    """Episode 1's correction of A runs over ticks 3 and 4: with intervention_ticks 1 the two
+    share the weight of one tick; with 2 or more each keeps the whole weight."""
+    for ticks, each in ((1, 1.5), (2, 3.0), (0, 3.0)):
+        config = ReaderConfig(**{**CONFIG.__dict__, "stages": ("stage3",), "intervention_ticks": ticks})
+        reader = DatasetReader(dataset, config)
+        assert [float(find(reader, 1, "A", t)["weight"]) for t in range(5)] == [1.0, 1.0, 1.0, each, each], ticks
+    with pytest.raises(ValueError, match="intervention_ticks must be 0"):
+        ReaderConfig(intervention_ticks=-1)
+    weights = tick_weights(np.array([1, 1, 1, 1, 0, 1, 0, 1, 1], dtype=bool), 4.0, 2)
+    np.testing.assert_allclose(weights, [2.0, 2.0, 2.0, 2.0, 1.0, 4.0, 1.0, 4.0, 4.0])
 
 
 def test_a_demonstration_is_supervised_everywhere_and_zero_past_its_end(dataset: Path) -> None:

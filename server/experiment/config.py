@@ -28,6 +28,7 @@ class Preset:
     timeout_s: float  # per rollout and per collected episode
     patience: int  # early stop after this many reports without a better held-out loss; 0: off
     intervention_weight: float = 5.0  # pi_A(3)'s loss weight of a Stage-3 tick a person corrected
+    intervention_ticks: int = 0  # > 0: a longer intervention shares weight x this many ticks; 0: per tick
 
 
 # Stage 3 collects about 30% as many episodes as Stage 1 gave robot A (the paper's ratio).
@@ -104,6 +105,10 @@ class ExperimentConfig:
     """Override the preset's weight (5) of a corrected Stage-3 tick in pi_A(3)'s loss, against 1
     for a demonstration's tick. Changed on a finished run, pi_A(3) is trained again and SAI
     evaluated again (the earlier ones moved aside, as by --redo)."""
+    intervention_ticks: int | None = None
+    """Override the preset's per-tick weighting (0): with N > 0 an intervention longer than N ticks
+    shares the weight of N among its ticks, so a long hold weighs no more than a short
+    correction. Changed on a finished run, pi_A(3) is trained again and SAI evaluated again."""
     collect_seed: int = 0
     """Episode i of a stage resets the scene with collect_seed + i + the stage's offset
     (stage 1 A 0, stage 1 B 100, stage 2 200, stage 3 300)."""
@@ -173,6 +178,8 @@ class ExperimentConfig:
             math.isfinite(self.intervention_weight) and 0 < self.intervention_weight <= 100
         ):
             raise ValueError("intervention_weight must be in (0, 100]")
+        if self.intervention_ticks is not None and not 0 <= self.intervention_ticks <= 100_000:
+            raise ValueError("intervention_ticks must be 0 (every corrected tick weighs alike) to 100000")
         if self.patience is not None and self.patience < 0:
             raise ValueError("patience must be 0 (off) or more")
         low, high = self.stage3_pause_s
@@ -197,6 +204,8 @@ class ExperimentConfig:
             overrides["patience"] = self.patience
         if self.intervention_weight is not None:
             overrides["intervention_weight"] = self.intervention_weight
+        if self.intervention_ticks is not None:
+            overrides["intervention_ticks"] = self.intervention_ticks
         return replace(PRESETS[self.preset], **overrides)
 
     def eval_seeds(self, rollouts: int) -> list[int]:

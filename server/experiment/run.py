@@ -73,7 +73,7 @@ ShareWork = Callable[[Stack, list[int], Console, threading.Event], None]
 STATE_FILE = "experiment.json"
 # Training settings that may change on a finished run, and the training steps they set: those
 # steps and every step built on them are done again.
-RETRAINED = {"intervention_weight": ("train pi_A3",)}
+RETRAINED = {"intervention_weight": ("train pi_A3",), "intervention_ticks": ("train pi_A3",)}
 # The preset's episode counts that may grow on a finished run, and the collection steps they size.
 GROWABLE = {"stage1_episodes": ("stage1-A", "stage1-B"), "stage2_episodes": ("stage2",), "stage3_episodes": ("stage3",)}
 SEED_OFFSET = {"stage1-A": 0, "stage1-B": 100, "stage2": 200, "stage3": 300}
@@ -134,6 +134,7 @@ class Experiment:
         state.setdefault("cameras", [])  # before cameras: state only
         state.get("preset", {}).setdefault("patience", 0)  # before early stopping: every step trained
         state.get("preset", {}).setdefault("intervention_weight", 5.0)  # before it could be set: the default
+        state.get("preset", {}).setdefault("intervention_ticks", 0)  # before it could be set: per tick
         for name in RETRAINED:
             had, now = state.get("preset", {})[name], getattr(self.settings, name)
             if now != had:
@@ -457,6 +458,7 @@ class Experiment:
             patience=self.settings.patience,
             d_model=self.settings.d_model,
             intervention_weight=self.settings.intervention_weight,
+            intervention_ticks=self.settings.intervention_ticks,
             history_token=ablation.get("history_token", True),
             cascaded_head=ablation.get("cascaded_head", True),
             init=None if init is None else self._checkpoint(init),
