@@ -507,6 +507,28 @@ def test_a_killed_experiment_leaves_no_child_running(tmp_path: Path) -> None:
     raise AssertionError("the simulator outlived the experiment that started it")
 
 
+def test_a_stopped_experiment_says_it_resumes_without_a_traceback(tmp_path: Path) -> None:
+    """SIGTERM (a session's end, `kill`) or Ctrl-C mid-stage: exit 130 with one line, no trace."""
+    import signal
+
+    argv = [sys.executable, "-m", "server.cli", "experiment", "--out", str(tmp_path / "run"), "--preset", "tiny"]
+    process = subprocess.Popen([*argv, "--lockstep"], stderr=subprocess.PIPE, text=True)
+    try:
+        assert process.stderr is not None
+        seen = ""
+        while "stage1-A: console at" not in seen:
+            line = process.stderr.readline()
+            assert line, f"the experiment ended before its first stage: {seen[-2000:]}"
+            seen += line
+        process.send_signal(signal.SIGTERM)
+        rest = process.stderr.read()
+        assert process.wait(timeout=60) == 130
+    finally:
+        process.kill()
+    assert "sai-console experiment: stopped (the same command resumes from here)" in rest
+    assert "Traceback" not in rest, rest[-3000:]
+
+
 def test_an_eval_names_at_least_one_policy() -> None:
     from server.eval.config import EvalConfig
 

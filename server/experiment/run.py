@@ -21,6 +21,7 @@ import platform
 import shlex
 import signal
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -754,6 +755,9 @@ def run_experiment(config: ExperimentConfig) -> None:
         record = experiment.run()
     except (OperatorError, EvalError, ProcessError, BusError, HostError) as error:
         raise SystemExit(f"sai-console experiment: {error}\n(the same command resumes from here)") from None
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: a stop asked for, not a crash to trace
+        print("sai-console experiment: stopped (the same command resumes from here)", file=sys.stderr, flush=True)
+        raise SystemExit(130) from None
     for key, row in record["pipelines"].items():  # type: ignore[union-attr]
         success = row["success"]
         print(f"experiment: {key}: success {success['count']}/{success['total']}", flush=True)
