@@ -27,13 +27,16 @@ from tests.support import wait_until
 
 
 @contextmanager
-def router_and_host(tmp_path: Path, name: str = "lab-2") -> Iterator[tuple[BusConfig, ProcessRig]]:
+def router_and_host(
+    tmp_path: Path, name: str = "lab-2", owner_wait_s: float = 10.0
+) -> Iterator[tuple[BusConfig, ProcessRig]]:
     """A router and a host on it; yields the bus config a node on the router uses."""
     rig = ProcessRig(tmp_path / "rig-logs")
     try:
         _, port = rig.spawn_on_port("router", lambda p: ["router", "--bus.listen", f"tcp/127.0.0.1:{p}"], "listening")
         bus = BusConfig(connect=[f"tcp/127.0.0.1:{port}"], mode="client")
-        host_argv = ["host", "--name", name, "--workdir", str(tmp_path / name), *bus.cli_options()]
+        host_argv = ["host", "--name", name, "--workdir", str(tmp_path / name), "--owner-wait-s", str(owner_wait_s)]
+        host_argv += bus.cli_options()
         rig.spawn("host", host_argv, "host: ")
         yield bus, rig
     finally:
@@ -66,7 +69,7 @@ def _header() -> m.Header:
 
 
 def test_a_host_runs_stacks_apart_refuses_bad_requests_and_stops_a_vanished_experiments_stack(tmp_path) -> None:
-    with router_and_host(tmp_path) as (bus, _):
+    with router_and_host(tmp_path, owner_wait_s=3.0) as (bus, _):
         link = HostLink(bus, owner="exp-test")
         other = Bus(BusConfig(connect=bus.connect, mode="client"))  # a second experiment's session
         try:
@@ -143,6 +146,17 @@ def test_a_host_runs_stacks_apart_refuses_bad_requests_and_stops_a_vanished_expe
                 finally:
                     killed.kill()
                     killed.wait()
+
+                # A start from an experiment whose token never shows up (it died while its
+                # request was on the way): the stack runs, and is stopped after --owner-wait-s.
+                ghost = m.HostStartSim(header=_header(), stack="exp-ghost/s1", owner="exp-ghost", task="painting")
+                assert other.request(t.HOST_START_SIM, ghost, m.Reply, timeout_s=80.0, host="lab-2").ok
+                watch = Bus(BusConfig(connect=bus.connect, mode="client", namespace="exp-ghost/s1"))
+                try:
+                    assert watch.alive(t.Role.BACKEND, "sim")
+                    assert wait_until(lambda: not watch.alive(t.Role.BACKEND, "sim", timeout_s=0.5), 20.0, 0.1)
+                finally:
+                    watch.close()
                 assert views["exp-test/s1"].alive(t.Role.BACKEND, "sim"), "the living experiment's stack stays"
             finally:
                 for view in views.values():

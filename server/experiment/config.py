@@ -57,12 +57,17 @@ class HostConfig:
     """Where the checkpoints sent here (under their sha256) and the logs of the stacks' nodes go."""
     max_stacks: int = 4
     """Stacks run at once; a request for one more is refused as busy."""
+    owner_wait_s: float = 10.0
+    """A stack whose experiment's liveliness token this host has not seen within this long of
+    the stack's start is stopped: the experiment died while its start was on the way."""
 
     def __post_init__(self) -> None:
         if not NAME.fullmatch(self.name):
             raise ValueError(f"host name {self.name!r} must match {NAME.pattern}")
         if self.max_stacks < 1:
             raise ValueError("max_stacks must be at least 1")
+        if not (math.isfinite(self.owner_wait_s) and self.owner_wait_s > 0):
+            raise ValueError("owner_wait_s must be a positive number of seconds")
 
 
 @dataclass(frozen=True)

@@ -5,9 +5,10 @@ The experiment asks over the bus: upload a checkpoint, start a simulator or a po
 stack, stop a stack. Each stack's nodes join the router in a Zenoh namespace of their own, so
 stacks never hear each other; the experiment's console for the stack joins the same namespace
 from its machine. A stack whose experiment has gone (its liveliness token vanished: killed,
-frozen past its lease, or its link cut) is stopped here, and so is every stack when the host
-stops. Only these two commands with their validated fields are ever run: no request carries a
-command line.
+frozen past its lease, or its link cut) is stopped here, and so is a stack whose experiment's
+token this host has not seen within --owner-wait-s of its start (the experiment died while its
+start was on the way), and every stack when the host stops. Only these two commands with their
+validated fields are ever run: no request carries a command line.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ class StackHost:
         self.logs = config.workdir / "logs"
         self.checkpoints.mkdir(parents=True, exist_ok=True)
         self._stacks: dict[str, tuple[str, ProcessRig]] = {}
+        self._owners_alive: set[str] = set()  # experiments whose liveliness token is up
         self._lock = threading.Lock()
         self._stopped = threading.Event()
         self.bus = Bus(config.bus)
@@ -116,6 +118,10 @@ class StackHost:
                     del self._stacks[stack]
                 return _reply(f"start_failed: {error}")
             log.info("stack %s (experiment %s): %s started", stack, owner, node)
+            if new and owner not in self._owners_alive:
+                timer = threading.Timer(self.config.owner_wait_s, self._stop_if_owner_unseen, (owner,))
+                timer.daemon = True
+                timer.start()
             return _reply()
 
     def _stop(self, request: m.HostStop) -> m.Reply:
@@ -127,14 +133,26 @@ class StackHost:
         return _reply()
 
     def _experiment_seen(self, key: str, alive: bool) -> None:
-        if alive:
-            return
         owner = key.rsplit("/", 1)[-1]
+        with self._lock:
+            if alive:
+                self._owners_alive.add(owner)
+                return
+            self._owners_alive.discard(owner)
+        self._stop_stacks_of(owner, "is gone")
+
+    def _stop_if_owner_unseen(self, owner: str) -> None:
+        with self._lock:
+            if owner in self._owners_alive:
+                return
+        self._stop_stacks_of(owner, f"has no liveliness token {self.config.owner_wait_s:g} s after its start")
+
+    def _stop_stacks_of(self, owner: str, why: str) -> None:
         with self._lock:
             gone = [stack for stack, (asker, _) in self._stacks.items() if asker == owner]
             rigs = [self._stacks.pop(stack)[1] for stack in gone]
         for stack, rig in zip(gone, rigs, strict=True):
-            log.warning("experiment %s is gone: stopping its stack %s", owner, stack)
+            log.warning("experiment %s %s: stopping its stack %s", owner, why, stack)
             threading.Thread(target=rig.close, name=f"stop-{stack}", daemon=True).start()
 
     # ------------------------------------------------------------------ lifetime
