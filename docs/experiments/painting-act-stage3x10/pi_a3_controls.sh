@@ -7,16 +7,18 @@
 #     does, the fine-tuning fails, not the Stage-3 labels.
 #   scratch: pi_A(3)'s data (Stage 1 and Stage 3, weight 5) trained from scratch as pi_A1 is
 #     (3000 steps, no --init).
-# Run from the repository root: pi_a3_controls.sh MODE RUN_DIR CONTROL_DIR (the same command resumes).
+# Run from the repository root: pi_a3_controls.sh MODE RUN_DIR CONTROL_DIR [SEED] (SEED: the
+# training seed, default 0; the same command resumes).
 set -euo pipefail
-mode=$1 run=$2 control=$3
+mode=$1 run=$2 control=$3 seed=${4:-0}
 case $mode in
   stage1-finetune) train=(--stages stage1 --steps 1500 --init "$control/checkpoints/pi_A1.pt") ;;
   scratch) train=(--stages stage1 stage3 --steps 3000) ;;
   *) echo "MODE is stage1-finetune or scratch" >&2; exit 2 ;;
 esac
+train+=(--seed "$seed")
 [ -d "$control" ] || cp -a "$run" "$control"
-model="$control/pi_A3_$mode.pt"
+model="$control/pi_A3_$mode$([ "$seed" = 0 ] || echo "-seed$seed").pt"
 if [ ! -f "$model" ]; then
   .venv/bin/sai-console train --dataset "$control/dataset" --out "$model" --robot A --tasks painting \
     --outcomes success failure --chunk 100 --history-start held --image-downsample 1 "${train[@]}"
