@@ -169,22 +169,20 @@ class HostedStack:
 
     def start_policies(self, nodes: list[PolicySpec]) -> None:
         for node in nodes:  # the host starts each and answers when it is on the bus
-            self._start_policy(node.robot, node.name, node.checkpoint, node.scripted)
-
-    def _start_policy(self, robot: str, name: str, checkpoint: Path | None, scripted: str) -> None:
-        sha = self.link.send_checkpoint(self.host, checkpoint) if checkpoint is not None else ""
-        request = m.HostStartPolicy(
-            header=_header(),
-            stack=self.namespace,
-            owner=self.link.owner,
-            robot=robot,
-            name=name,
-            checkpoint_sha256=sha,
-            checkpoint_name=checkpoint.name if checkpoint is not None else "",
-            scripted=scripted,
-            lockstep=self.lockstep,
-        )
-        self.link.ask(t.HOST_START_POLICY, request, self.host, HOST_START_TIMEOUT_S)
+            checkpoint = node.checkpoint
+            sha = self.link.send_checkpoint(self.host, checkpoint) if checkpoint is not None else ""
+            request = m.HostStartPolicy(
+                header=_header(),
+                stack=self.namespace,
+                owner=self.link.owner,
+                robot=node.robot,
+                name=node.name,
+                checkpoint_sha256=sha,
+                checkpoint_name=checkpoint.name if checkpoint is not None else "",
+                scripted=node.scripted,
+                lockstep=self.lockstep,
+            )
+            self.link.ask(t.HOST_START_POLICY, request, self.host, HOST_START_TIMEOUT_S)
 
 
 def stack_namespace(owner: str, name: str) -> str:

@@ -26,7 +26,8 @@ LIMIT_TOLERANCE = 1e-9
 MAX_CAMERA_BYTES = 8 * 1024 * 1024
 CAMERA_ENCODINGS = ("jpeg", "png")
 MAX_CHECKPOINT_BYTES = 512 * 1024 * 1024
-NAME_CHUNK = r"[A-Za-z0-9_.-]+"
+NAME_CHARACTERS = "A-Za-z0-9_.-"  # a Zenoh key chunk's, without wildcards
+NAME_CHUNK = rf"[{NAME_CHARACTERS}]+"
 NAME = re.compile(NAME_CHUNK)  # node, host, experiment, task and file names
 NAMESPACE = re.compile(rf"{NAME_CHUNK}(/{NAME_CHUNK})*")  # a stack's Zenoh namespace
 SHA256 = re.compile(r"[0-9a-f]{64}")
@@ -34,7 +35,7 @@ SHA256 = re.compile(r"[0-9a-f]{64}")
 
 def as_name(text: str) -> str:
     """`text` made a NAME: every run of other characters becomes "-" ("-" if nothing is left)."""
-    return re.sub(r"[^A-Za-z0-9_.-]+", "-", text) or "-"
+    return re.sub(rf"[^{NAME_CHARACTERS}]+", "-", text) or "-"
 
 
 EVENT_KINDS = (
