@@ -119,6 +119,12 @@ class ExperimentConfig:
     (stage 1 A 0, stage 1 B 100, stage 2 200, stage 3 300)."""
     eval_seed: int = 1000
     """Rollout i of every pipeline resets with eval_seed + i: scenes no collection saw."""
+    train_seeds: list[int] = field(default_factory=lambda: [0])
+    """Seeds of the policies' training (initial weights, batches, dropout, held-out episodes).
+    One seed: OUT is the run. Several: the whole curriculum runs once per seed in
+    OUT/train-seed-K/ (its Stage 2 and 3 collected against that seed's policies, on the same
+    scenes), and OUT/report.md compares the pipelines over the seeds, with intervals that count
+    the spread between trainings, not only between rollouts."""
     perturbation: float = 1.0
     """Scale of the seeded object-pose perturbation at every reset."""
     pause: list[str] = field(default_factory=list)
@@ -192,6 +198,10 @@ class ExperimentConfig:
             raise ValueError("stage3_pause_s must be two seconds 0 < low <= high <= 60")
         for text in self.eval_pauses():
             PausePlan.parse(text, self.task)  # a clear error now rather than at the eval step
+        if not self.train_seeds or len(set(self.train_seeds)) != len(self.train_seeds):
+            raise ValueError("train_seeds must be one or more distinct seeds")
+        if any(not 0 <= seed < 2**31 for seed in self.train_seeds):
+            raise ValueError("train_seeds must be in [0, 2**31)")
         unknown = sorted(set(self.cameras) - set(CAMERAS))
         if unknown or len(set(self.cameras)) != len(self.cameras):
             raise ValueError(f"cameras must be distinct names from {', '.join(CAMERAS)}; got {' '.join(self.cameras)}")
@@ -212,6 +222,15 @@ class ExperimentConfig:
         if self.intervention_ticks is not None:
             overrides["intervention_ticks"] = self.intervention_ticks
         return replace(PRESETS[self.preset], **overrides)
+
+    @property
+    def over_seeds(self) -> bool:
+        """Several training seeds: one run per seed under OUT, and a report over them."""
+        return len(self.train_seeds) > 1
+
+    def replicate(self, seed: int) -> ExperimentConfig:
+        """The run of one training seed of an experiment over several: OUT/train-seed-K."""
+        return replace(self, out=self.out / f"train-seed-{seed}", train_seeds=[seed])
 
     def eval_seeds(self, rollouts: int) -> list[int]:
         """Rollout i of every pipeline resets with eval_seed + i."""

@@ -34,7 +34,7 @@ from mcap.reader import make_reader
 from rich.console import Console
 
 from datastore import channels as ch
-from datastore.catalog import EpisodeInfo, list_episodes
+from datastore.catalog import DatasetError, EpisodeInfo, list_episodes
 from datastore.labels import EpisodeLabels
 from server.eval.checkpoints import checkpoints
 from server.eval.config import EvalConfig, MetricsConfig
@@ -100,13 +100,18 @@ def node_name(model: str) -> str:
 
 class Experiment:
     def __init__(self, config: ExperimentConfig, out: Console | None = None) -> None:
+        if config.over_seeds:
+            raise ValueError("an Experiment is one training seed's run: give it config.replicate(seed)")
         self.config = config
+        self.train_seed = config.train_seeds[0]
         self.settings: Preset = config.settings()
         self.root = config.out
         self.dataset = self.root / "dataset"
         self.checkpoints = self.root / "checkpoints"
         self.out = out or Console(stderr=True)
         self.variation = config.variation
+        if not (self.root / STATE_FILE).exists() and any(self.root.glob("train-seed-*")):
+            raise ValueError(f"{self.root} holds an experiment over training seeds; give its --train-seeds")
         self.root.mkdir(parents=True, exist_ok=True)
         self._grown: dict[str, int] = {}  # preset field -> the episodes this folder's stages had
         self._changed: dict[str, float] = {}  # preset field (RETRAINED) -> the value its steps had
@@ -127,12 +132,14 @@ class Experiment:
             "variation": asdict(self.config.variation),
             "lockstep": self.config.lockstep,
             "cameras": list(self.config.cameras),
+            "train_seed": self.train_seed,
         }
         if not path.exists():
             return {**record, "steps": {}}
         state = json.loads(path.read_text())
         state.setdefault("lockstep", False)  # written before lockstep existed
         state.setdefault("cameras", [])  # before cameras: state only
+        state.setdefault("train_seed", 0)  # before it could be set: TrainConfig's default
         state.get("preset", {}).setdefault("patience", 0)  # before early stopping: every step trained
         state.get("preset", {}).setdefault("intervention_weight", 5.0)  # before it could be set: the default
         state.get("preset", {}).setdefault("intervention_ticks", 0)  # before it could be set: per tick
@@ -463,6 +470,7 @@ class Experiment:
             history_token=ablation.get("history_token", True),
             cascaded_head=ablation.get("cascaded_head", True),
             init=None if init is None else self._checkpoint(init),
+            seed=self.train_seed,
         )
         started = time.monotonic()
         result = train(config)
@@ -543,7 +551,12 @@ class Experiment:
 
     # ------------------------------------------------------------------ report
     def report(self) -> dict[str, object]:
-        episodes = dataset_episodes(MetricsConfig(self.dataset), self.out)
+        try:
+            evaluated = any(info.stage == "eval" for info in list_episodes(self.dataset)[0])
+        except DatasetError:  # nothing recorded yet
+            evaluated = False
+        # Nothing evaluated yet (--only without an eval): the report says so in its cells.
+        episodes = dataset_episodes(MetricsConfig(self.dataset), self.out) if evaluated else []
         rows = compute(episodes)
         sections = self._sections(rows, episodes)
         record = write_report(self.root, rows, self.config.task, self.evaluated(), self._header(), sections)
@@ -556,8 +569,7 @@ class Experiment:
             f"# SAI curriculum: {c.task}, {c.backbone}, preset {c.preset}",
             "",
             f"- Command: `{command_line(c)}`",
-            f"- Machine: {platform.machine()}, {os.cpu_count()} CPUs, {platform.system()} {platform.release()}, "
-            f"Python {platform.python_version()}",
+            f"- Machine: {machine()}",
             f"- Wall time: {self.state.get('wall_s', 0.0) / 60:.1f} min over all sessions of this run",
             "- Code: " + self._code_summary(),
             *(
@@ -567,7 +579,7 @@ class Experiment:
             ),
             f"- Settings: {json.dumps(asdict(s))}",
             "- Observation: state" + (f" and cameras {', '.join(c.cameras)}" if c.cameras else " only"),
-            "- Training: " + self._training_summary(),
+            f"- Training: seed {self.train_seed}; " + self._training_summary(),
             "- Pacing: "
             + ("lockstep (simulated time; every tick waits for every node)" if c.lockstep else "real time"),
             f"- Eval: {s.rollouts} rollouts per pipeline, seeds {c.eval_seed}..{c.eval_seed + s.rollouts - 1}, "
@@ -739,6 +751,13 @@ def command_line(config: ExperimentConfig) -> str:
     return shlex.join(argv)
 
 
+def machine() -> str:
+    return (
+        f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.system()} {platform.release()}, "
+        f"Python {platform.python_version()}"
+    )
+
+
 def experiment_name() -> str:
     """This experiment on a router, as its hosts know it: machine and process."""
     return f"exp-{as_name(socket.gethostname())}-{os.getpid()}"
@@ -750,9 +769,13 @@ def _interrupt(*_: object) -> None:
 
 def run_experiment(config: ExperimentConfig) -> None:
     signal.signal(signal.SIGTERM, _interrupt)
-    experiment = Experiment(config)
     try:
-        record = experiment.run()
+        if config.over_seeds:
+            from .over_seeds import run_over_seeds
+
+            run_over_seeds(config)
+            return
+        record = Experiment(config).run()
     except (OperatorError, EvalError, ProcessError, BusError, HostError) as error:
         raise SystemExit(f"sai-console experiment: {error}\n(the same command resumes from here)") from None
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: a stop asked for, not a crash to trace
