@@ -193,7 +193,9 @@ def _metric_table(runs: list[SeedRun], metric: str) -> list[str]:
             continue
         entry = summary[metric]
         cells = [
-            fraction_cell(c["count"], c["total"]).split(" [")[0] if (c := entry["per_seed"].get(str(run.seed))) else "-"
+            f"{100 * c['count'] / c['total']:.1f}% ({c['count']}/{c['total']})"
+            if (c := entry["per_seed"].get(str(run.seed)))
+            else "-"
             for run in runs
         ]
         mean = entry["mean_over_seeds"]
