@@ -150,6 +150,7 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
         stage3_episodes: int | None = None,
         intervention_weight: float | None = None,
         intervention_ticks: int | None = None,
+        finetune_lr: float | None = None,
     ) -> list[str]:
         ran: list[str] = []
         config = ExperimentConfig(
@@ -158,6 +159,7 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
             stage3_episodes=stage3_episodes,
             intervention_weight=intervention_weight,
             intervention_ticks=intervention_ticks,
+            finetune_lr=finetune_lr,
         )
         more = Experiment(config)
         real_step = more._step
@@ -194,6 +196,13 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
     assert resumed(3, 1.0, intervention_ticks=25) == []
     with pytest.raises(ValueError, match="intervention_ticks must be 0"):
         ExperimentConfig(out=tmp_path, intervention_ticks=-1)
+    # So does another learning rate of the fine-tuning.
+    assert resumed(3, 1.0, 25, finetune_lr=1e-5) == ["train pi_A3", "eval sai"]
+    state = json.loads((tmp_path / "experiment.json").read_text())
+    assert state["redone"][-1]["asked"] == ["finetune_lr 0.0001 -> 1e-05"]
+    assert resumed(3, 1.0, 25, finetune_lr=1e-5) == []
+    with pytest.raises(ValueError, match="finetune_lr must be in"):
+        ExperimentConfig(out=tmp_path, finetune_lr=float("nan"))
 
 
 def test_a_session_that_is_killed_keeps_its_wall_time(tmp_path: Path) -> None:
@@ -535,3 +544,28 @@ def test_an_eval_names_at_least_one_policy() -> None:
     with pytest.raises(ValueError, match="name a policy node"):
         EvalConfig(policy_a="", policy_b="")
     assert EvalConfig(policy_a="pi-A1", policy_b="").policy_b == ""
+
+
+def test_the_training_seed_and_the_fine_tuning_rate_reach_the_trainer(tmp_path: Path, monkeypatch) -> None:
+    """pi_A(3) fine-tunes at --finetune-lr, every other policy at the trainer's default; all of
+    them with the run's training seed."""
+    import policies.training
+    from policies.train_config import TrainConfig
+
+    seen: dict[str, TrainConfig] = {}
+
+    class Seen(Exception):
+        pass
+
+    def capture(config: TrainConfig) -> None:
+        seen[config.out.stem] = config
+        raise Seen
+
+    monkeypatch.setattr(policies.training, "train", capture)
+    experiment = Experiment(ExperimentConfig(out=tmp_path, preset="tiny", train_seeds=[7], finetune_lr=2e-5))
+    for model in ("pi_A1", "pi_A3"):
+        with pytest.raises(Seen):
+            experiment._train(model, 10)
+    assert seen["pi_A1"].lr == TrainConfig.lr and seen["pi_A3"].lr == 2e-5
+    assert seen["pi_A1"].seed == seen["pi_A3"].seed == 7
+    assert seen["pi_A3"].init == tmp_path / "checkpoints" / "pi_A1.pt"

@@ -29,6 +29,7 @@ class Preset:
     patience: int  # early stop after this many reports without a better held-out loss; 0: off
     intervention_weight: float = 5.0  # pi_A(3)'s loss weight of a Stage-3 tick a person corrected
     intervention_ticks: int = 0  # > 0: a longer intervention shares weight x this many ticks; 0: per tick
+    finetune_lr: float = 1e-4  # pi_A(3)'s learning rate, from pi_A(1)'s weights (the trainer's default)
 
 
 # Stage 3 collects about 30% as many episodes as Stage 1 gave robot A (the paper's ratio).
@@ -114,6 +115,10 @@ class ExperimentConfig:
     """Override the preset's per-tick weighting (0): with N > 0 an intervention longer than N ticks
     shares the weight of N among its ticks, so a long hold weighs no more than a short
     correction. Changed on a finished run, pi_A(3) is trained again and SAI evaluated again."""
+    finetune_lr: float | None = None
+    """Override the preset's learning rate of pi_A(3)'s fine-tuning from pi_A(1) (1e-4, what every
+    policy trains with). Changed on a finished run, pi_A(3) is trained again and SAI evaluated
+    again."""
     collect_seed: int = 0
     """Episode i of a stage resets the scene with collect_seed + i + the stage's offset
     (stage 1 A 0, stage 1 B 100, stage 2 200, stage 3 300)."""
@@ -191,6 +196,8 @@ class ExperimentConfig:
             raise ValueError("intervention_weight must be in (0, 100]")
         if self.intervention_ticks is not None and not 0 <= self.intervention_ticks <= 100_000:
             raise ValueError("intervention_ticks must be 0 (every corrected tick weighs alike) to 100000")
+        if self.finetune_lr is not None and not (math.isfinite(self.finetune_lr) and 0 < self.finetune_lr <= 1):
+            raise ValueError("finetune_lr must be in (0, 1]")
         if self.patience is not None and self.patience < 0:
             raise ValueError("patience must be 0 (off) or more")
         low, high = self.stage3_pause_s
@@ -221,6 +228,8 @@ class ExperimentConfig:
             overrides["intervention_weight"] = self.intervention_weight
         if self.intervention_ticks is not None:
             overrides["intervention_ticks"] = self.intervention_ticks
+        if self.finetune_lr is not None:
+            overrides["finetune_lr"] = self.finetune_lr
         return replace(PRESETS[self.preset], **overrides)
 
     @property

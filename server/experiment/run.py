@@ -74,7 +74,11 @@ ShareWork = Callable[[Stack, list[int], Console, threading.Event], None]
 STATE_FILE = "experiment.json"
 # Training settings that may change on a finished run, and the training steps they set: those
 # steps and every step built on them are done again.
-RETRAINED = {"intervention_weight": ("train pi_A3",), "intervention_ticks": ("train pi_A3",)}
+RETRAINED = {
+    "intervention_weight": ("train pi_A3",),
+    "intervention_ticks": ("train pi_A3",),
+    "finetune_lr": ("train pi_A3",),
+}
 # The preset's episode counts that may grow on a finished run, and the collection steps they size.
 GROWABLE = {"stage1_episodes": ("stage1-A", "stage1-B"), "stage2_episodes": ("stage2",), "stage3_episodes": ("stage3",)}
 SEED_OFFSET = {"stage1-A": 0, "stage1-B": 100, "stage2": 200, "stage3": 300}
@@ -143,6 +147,7 @@ class Experiment:
         state.get("preset", {}).setdefault("patience", 0)  # before early stopping: every step trained
         state.get("preset", {}).setdefault("intervention_weight", 5.0)  # before it could be set: the default
         state.get("preset", {}).setdefault("intervention_ticks", 0)  # before it could be set: per tick
+        state.get("preset", {}).setdefault("finetune_lr", 1e-4)  # before it could be set: the trainer's
         for name in RETRAINED:
             had, now = state.get("preset", {})[name], getattr(self.settings, name)
             if now != had:
@@ -470,6 +475,7 @@ class Experiment:
             history_token=ablation.get("history_token", True),
             cascaded_head=ablation.get("cascaded_head", True),
             init=None if init is None else self._checkpoint(init),
+            lr=TrainConfig.lr if init is None else self.settings.finetune_lr,  # the class default: training's
             seed=self.train_seed,
         )
         started = time.monotonic()
