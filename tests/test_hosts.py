@@ -149,12 +149,15 @@ def test_a_host_runs_stacks_apart_refuses_bad_requests_and_stops_a_vanished_expe
 
                 # A start from an experiment whose token never shows up (it died while its
                 # request was on the way): the stack runs, and is stopped after --owner-wait-s.
+                # Its simulator's token is watched from before the start, so that a loaded
+                # machine's slow check cannot miss the few seconds it is up.
                 ghost = m.HostStartSim(header=_header(), stack="exp-ghost/s1", owner="exp-ghost", task="painting")
-                assert other.request(t.HOST_START_SIM, ghost, m.Reply, timeout_s=80.0, host="lab-2").ok
                 watch = Bus(BusConfig(connect=bus.connect, mode="client", namespace="exp-ghost/s1"))
                 try:
-                    assert watch.alive(t.Role.BACKEND, "sim")
-                    assert wait_until(lambda: not watch.alive(t.Role.BACKEND, "sim", timeout_s=0.5), 20.0, 0.1)
+                    sim_alive: list[bool] = []
+                    watch.watch_alive(t.liveliness_key(t.Role.BACKEND, "sim"), lambda _, up: sim_alive.append(up))
+                    assert other.request(t.HOST_START_SIM, ghost, m.Reply, timeout_s=80.0, host="lab-2").ok
+                    assert wait_until(lambda: sim_alive[:2] == [True, False], 30.0, 0.1), sim_alive
                 finally:
                     watch.close()
                 assert views["exp-test/s1"].alive(t.Role.BACKEND, "sim"), "the living experiment's stack stays"
