@@ -19,16 +19,20 @@ def dataset_rows(config: MetricsConfig, out: Console) -> list[MetricRow]:
     return compute(dataset_episodes(config, out))
 
 
-def dataset_episodes(config: MetricsConfig, out: Console) -> list[tuple[EpisodeInfo, EpisodeLabels, str]]:
+def dataset_episodes(
+    config: MetricsConfig, out: Console, *, required: bool = True
+) -> list[tuple[EpisodeInfo, EpisodeLabels, str]]:
     """(info, merged labels, proposed outcome) of each of the dataset's rollouts: one pass. A
     rollout that did not finish (recorded aborted or recovered: stopped by hand, a process killed)
     is no trial and is left out, said so, unless a person labelled its outcome; the experiment
-    runs that seed again."""
+    runs that seed again. A dataset without rollouts is an error if `required`, else none."""
     infos, problems = list_episodes(config.dataset)
     for problem in problems:
         out.print(f"[yellow]skipped[/yellow] {problem}")
     rollouts = [info for info in infos if info.stage in config.stages]
     if not rollouts:
+        if not required:
+            return []
         raise ValueError(f"{config.dataset}: no episodes of stage {', '.join(config.stages)}")
     episodes = []
     unfinished = 0

@@ -557,12 +557,11 @@ class Experiment:
 
     # ------------------------------------------------------------------ report
     def report(self) -> dict[str, object]:
-        try:
-            evaluated = any(info.stage == "eval" for info in list_episodes(self.dataset)[0])
-        except DatasetError:  # nothing recorded yet
-            evaluated = False
         # Nothing evaluated yet (--only without an eval): the report says so in its cells.
-        episodes = dataset_episodes(MetricsConfig(self.dataset), self.out) if evaluated else []
+        try:
+            episodes = dataset_episodes(MetricsConfig(self.dataset), self.out, required=False)
+        except DatasetError:  # nothing recorded yet
+            episodes = []
         rows = compute(episodes)
         sections = self._sections(rows, episodes)
         record = write_report(self.root, rows, self.config.task, self.evaluated(), self._header(), sections)

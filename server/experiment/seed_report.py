@@ -92,7 +92,7 @@ def pipeline_summary(runs: list[SeedRun], key: str) -> dict[str, Any] | None:
     summary: dict[str, Any] = {}
     for metric, _ in METRICS:
         per_seed = {run.seed: c for run in runs if (c := _counts(run, key, metric)) is not None}
-        rates = _rates(runs, key, metric)
+        rates = {seed: 100 * c / t for seed, (c, t) in per_seed.items()}
         count, total = sum(c for c, _ in per_seed.values()), sum(t for _, t in per_seed.values())
         mean, interval = mean_interval(list(rates.values())) if rates else (None, None)
         summary[metric] = {
@@ -124,7 +124,8 @@ def ordering_over_seeds(runs: list[SeedRun], metric: str) -> dict[str, Any]:
     }
     measured, holds = [], []
     for run in runs:
-        rates = [rate for p in PIPELINES if (rate := _rates([run], p.key, metric).get(run.seed)) is not None]
+        counted = [c for p in PIPELINES if (c := _counts(run, p.key, metric)) is not None]
+        rates = [part / whole for part, whole in counted]
         if len(rates) == len(PIPELINES):
             measured.append(run.seed)
             if rates[0] < rates[1] < rates[2]:
