@@ -124,3 +124,55 @@ def test_lockstep_collection_by_the_scripted_operators_repeats_exactly(tmp_path:
                 bus.close()
             rig.close()
         _same_recordings(dataset, stage)
+
+
+def test_a_reset_during_a_step_under_way_leaves_the_first_tick_to_the_console(tmp_path: Path) -> None:
+    """A reset that lands while the console's step for the previous output is on its way (an
+    operator joining and resetting at once) must not let that step run on the new scene: the
+    tick after a reset's output executes the command the console sent for that output, never
+    the hold a stale step leaves (the reset clears the backend's commands). A scripted policy
+    node drives A, and the console steps as fast as it and the simulator answer."""
+    import random
+    import time
+
+    from server.console.operator_client import OperatorClient
+    from server.protocol import messages as m
+    from server.protocol import topics as t
+    from tests.support import wait_until
+
+    rig = ProcessRig(tmp_path / "logs")
+    bus: Bus | None = None
+    try:
+        _, port = rig.spawn_on_port("sim", SimArgs("painting", lockstep=True), "sim: task")
+        endpoint = f"tcp/127.0.0.1:{port}"
+        console = ConsoleArgs(connect_argv(endpoint), tmp_path / "data", lockstep=True)
+        rig.spawn_on_port("console", console, "console: open")
+        argv = policy_argv(connect_argv(endpoint), "A", "scripted-A", scripted="painting", lockstep=True)
+        rig.spawn("policy-A", argv, "policy: ")
+        bus = Bus(BusConfig(connect=[endpoint]))
+        executed: dict[int, m.ExecutedCommand] = {}
+        bus.subscribe(t.EXECUTED, lambda msg, _key: executed.__setitem__(msg.header.stamp_ns, msg), robot="A")
+        operator = OperatorClient(bus, "resetter")
+        operator.wait_console(robots=("A",))
+        operator.wait_lockstep(("scripted-A",))
+        reply = operator.call("run_policy", robot="A", source="scripted-A")
+        assert reply.ok, reply.error
+        assert wait_until(lambda: sum(e.command_seq >= 0 for e in executed.values()) > 10, 30.0), "A is not driven"
+        after_reset: list[int] = []
+        tick_ns = 20_000_000
+        for seed in range(30):
+            time.sleep(random.Random(seed).uniform(0.0, 0.02))
+            request = m.ResetRequest(header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID), seed=seed)
+            reply = bus.request(t.RESET, request, m.Reply, timeout_s=10.0, backend="sim")
+            assert reply.ok, reply.error
+            reset_ns = reply.header.stamp_ns
+            next_ns = reset_ns + tick_ns
+            assert wait_until(lambda n=next_ns: n in executed, 10.0), f"no tick after the reset of seed {seed}"
+            assert executed[reset_ns].command_seq == -1, "the reset's own output holds"
+            after_reset.append(executed[next_ns].command_seq)
+    finally:
+        if bus is not None:
+            bus.close()
+        rig.close()
+    stale = sum(seq < 0 for seq in after_reset)
+    assert stale == 0, f"{stale} of {len(after_reset)} resets were followed by a step sent before them: {after_reset}"

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 
 import cv2
 import numpy as np
 import pytest
 
+from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.layout import LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER, max_step
 from server.sim.scenes import GRASP_ARM
@@ -57,6 +59,27 @@ def test_reset_with_same_seed_gives_same_initial_state(lockstep: tuple[RobotClie
     np.testing.assert_array_equal(a_1, a_2)
     assert np.abs(board_1[:2] - board_3[:2]).max() > 1e-4, "a different seed must perturb the board"
     assert np.abs(board_1[:2]).max() <= 0.02 + 1e-6, "perturbation stays within its bound"
+
+
+def test_a_step_that_follows_an_output_a_reset_has_replaced_is_refused(
+    lockstep: tuple[RobotClient, LockstepDriver],
+) -> None:
+    client, _ = lockstep
+
+    def step(after_output_ns: int) -> m.Reply:
+        header = m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID)
+        request = m.StepRequest(header=header, after_output_ns=after_output_ns)
+        return client.bus.request(t.STEP, request, m.Reply, timeout_s=10.0, backend=client.backend.name)
+
+    first = client.reset(3).header.stamp_ns
+    second = client.reset(4).header.stamp_ns
+    assert second > first
+    stale = step(first)
+    assert not stale.ok and stale.error.startswith(m.STALE_STEP), stale.error
+    assert stale.tick == 0, "a refused step advances nothing"
+    current = step(second)
+    assert current.ok and current.tick == 1, current.error
+    assert step(0).ok, "0 names no output: not checked"
 
 
 @pytest.mark.parametrize("lockstep", [("--task", "painting"), ("--task", "tablecloth")], indirect=True)

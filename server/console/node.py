@@ -275,12 +275,18 @@ class ConsoleNode:
             sent = self._control_tick()
             # A failed step (backend gone, busy, or a lost reply) is asked again until the next
             # tick output shows up: the core never ticks twice on one output.
-            while not self._step(sent) and not self._stop.wait(0.2) and not self.barrier.output_after(seen):
+            stamp_ns = self.clock.stamp_ns
+            while not self._step(sent, stamp_ns) and not self._stop.wait(0.2) and not self.barrier.output_after(seen):
                 pass
 
-    def _step(self, after_seq: dict[str, int]) -> bool:
+    def _step(self, after_seq: dict[str, int], after_output_ns: int = 0) -> bool:
+        """Step the backend once; True when done or not to be asked again (a reset has replaced
+        the output it follows: the reset's output is the next to tick)."""
         request = m.StepRequest(
-            header=m.Header(stamp_ns=self._stamp_ns(), seq=0, robot=m.ENV_ID), ticks=1, after_seq=after_seq
+            header=m.Header(stamp_ns=self._stamp_ns(), seq=0, robot=m.ENV_ID),
+            ticks=1,
+            after_seq=after_seq,
+            after_output_ns=after_output_ns,
         )
         try:
             reply = self.bus.request(t.STEP, request, m.Reply, timeout_s=5.0, backend=self.config.backend)
@@ -288,6 +294,9 @@ class ConsoleNode:
             self.step_failures += 1
             log.warning("lockstep: step of backend %r failed: %s", self.config.backend, error)
             return False
+        if not reply.ok and reply.error.startswith(m.STALE_STEP):
+            log.info("lockstep: backend %r reset before the step after tick %d", self.config.backend, after_output_ns)
+            return True
         if not reply.ok:
             self.step_failures += 1
             log.warning("lockstep: backend %r refused a step: %s", self.config.backend, reply.error)

@@ -26,6 +26,7 @@ LIMIT_TOLERANCE = 1e-9
 MAX_CAMERA_BYTES = 8 * 1024 * 1024
 CAMERA_ENCODINGS = ("jpeg", "png")
 MAX_CHECKPOINT_BYTES = 512 * 1024 * 1024
+STALE_STEP = "stale_step"  # a lockstep step refused: a reset came after the output it follows
 NAME_CHARACTERS = "A-Za-z0-9_.-"  # a Zenoh key chunk's, without wildcards
 NAME_CHUNK = rf"[{NAME_CHARACTERS}]+"
 NAME = re.compile(NAME_CHUNK)  # node, host, experiment, task and file names
@@ -243,11 +244,15 @@ class ResetRequest(_Base):
 
 
 class StepRequest(_Base):
-    """Lockstep only: advance `ticks` control ticks, after commands up to `after_seq` arrived."""
+    """Lockstep only: advance `ticks` control ticks, after commands up to `after_seq` arrived.
+    `after_output_ns` names the tick output the step follows: a backend whose newest output has
+    another stamp (a reset came in between) refuses it as stale, so that no step sent for the
+    old scene runs on the new one."""
 
     header: Header
     ticks: int = 1
     after_seq: dict[str, int] = {}  # robot -> seq of the last command sent before this request
+    after_output_ns: int = 0  # stamp of the tick output this step follows; 0: not checked
 
     def __post_init__(self) -> None:
         if not 1 <= self.ticks <= 100_000:

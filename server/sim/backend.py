@@ -82,6 +82,7 @@ class SimBackend:
         self.world = load_world(config)
         self.name = config.name
         self.lockstep = config.lockstep
+        self._output_ns = 0  # stamp of the newest tick output published (a step must follow it)
         self._clock_base_ns = 0  # lockstep: simulated time before the last reset (stamps never rewind)
         self.bus = Bus(config.bus)
         self._tasks: queue.Queue[tuple[Callable[[], Any], Future[Any]]] = queue.Queue()
@@ -207,6 +208,12 @@ class SimBackend:
             time.sleep(0.0002)
 
         def do_steps() -> m.Reply:
+            # On the loop thread, so that a reset cannot come between this check and the ticks.
+            if request.after_output_ns and request.after_output_ns != self._output_ns:
+                newest = self._output_ns
+                return self._reply(
+                    False, f"{m.STALE_STEP}: it follows {request.after_output_ns}, the newest is {newest}"
+                )
             for _ in range(request.ticks):
                 self.tick()
             return self._reply()
@@ -334,6 +341,7 @@ class SimBackend:
                     )
                 )
         self.env_pub.put(self.env_state(stamp_ns))
+        self._output_ns = stamp_ns
 
     def env_state(self, stamp_ns: int) -> m.EnvState:
         return env_state_of(self.world, stamp_ns, self.env_pub.seq.next())
