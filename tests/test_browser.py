@@ -440,10 +440,12 @@ def test_eval_rollouts_started_in_the_page_are_recorded_with_checkpoints_and_pau
     try:
         assert wait_until(lambda: all(node.proposed > 0 for node in nodes), 20.0)
         page.get_by_text("Eval rollouts", exact=True).click()  # open its folder
-        assert wait_until(lambda: {"pi-A-page", "pi-B-page"} <= set(stack.app.eval_panel.policy_a.options), 10.0)
+        panel = stack.app.eval_panel
+        assert wait_until(lambda: {"pi-A-page", "pi-B-page"} <= set(panel.policy_a.options), 10.0), (
+            f"the panel offers {panel.policy_a.options}; the console sees the nodes {panel.deployer.nodes()}"
+        )
         choose(page, "Policy on A", "pi-A-page")
         choose(page, "Policy on B", "pi-B-page")
-        panel = stack.app.eval_panel
         fill_number(page, "Rollouts", "1", panel.rollouts)
         fill_number(page, "First seed", "5", panel.first_seed)
         pauses = page.locator("div.mantine-Flex-root", has=page.get_by_text("Pauses", exact=True)).last

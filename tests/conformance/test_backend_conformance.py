@@ -28,6 +28,7 @@ from tests.support import BackendProcess, RobotClient, sim_process, wait_until
 CONTROL_TICK_S = 0.02
 WATCHDOG_S = 0.2
 SEND_HZ = 50.0
+REST_SPEED = 0.01  # rad/s or m/s: every joint slower than this is at rest
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +67,17 @@ def stream_commands(client: RobotClient, robot: str, action: np.ndarray, seconds
 
 def wait_holding(client: RobotClient, robot: str) -> None:
     assert wait_until(lambda: (s := client.rx.latest_state(robot)) is not None and s.holding, 2.0)
+
+
+def wait_at_rest(client: RobotClient, robot: str, timeout_s: float = 5.0) -> None:
+    """Holding and still (every joint under REST_SPEED): a robot braking from an earlier test's
+    motion is holding too, and would count as moving."""
+
+    def at_rest() -> bool:
+        state = client.rx.latest_state(robot)
+        return state is not None and state.holding and float(np.abs(state.velocity).max()) < REST_SPEED
+
+    assert wait_until(at_rest, timeout_s), f"robot {robot} never came to rest: {client.rx.latest_state(robot)}"
 
 
 def states_since(client: RobotClient, robot: str, t0: float) -> list[m.RobotState]:
@@ -178,7 +190,13 @@ def test_silence_makes_the_robot_hold_within_watchdog_plus_one_tick(client: Robo
     )
     assert hold_after_apply_s <= WATCHDOG_S + CONTROL_TICK_S + 0.002, f"held {hold_after_apply_s * 1e3:.0f} ms late"
     assert delay_s >= WATCHDOG_S - 0.015, "held too early: the watchdog must allow 200 ms"
-    executed = [e for e in client.rx.executed["A"] if e.header.stamp_ns >= first_hold.header.stamp_ns]
+
+    # Executed commands come on their own key (another thread): the hold's may trail its state.
+    def executed_since_hold() -> list[m.ExecutedCommand]:
+        return [e for e in client.rx.executed["A"] if e.header.stamp_ns >= first_hold.header.stamp_ns]
+
+    assert wait_until(lambda: bool(executed_since_hold()), 2.0), "no executed command since the hold"
+    executed = executed_since_hold()
     assert executed and all(e.holding and e.action[0:3] == [0.0, 0.0, 0.0] for e in executed)
     time.sleep(0.3)
     assert abs(client.rx.latest_state("A").velocity[0]) < 0.01  # type: ignore[union-attr]
@@ -207,7 +225,7 @@ def bad_commands(robot: str) -> dict[str, list[bytes]]:
 
 
 def test_bad_commands_are_rejected_counted_and_never_move_the_robot(client: RobotClient) -> None:
-    wait_holding(client, "A")
+    wait_at_rest(client, "A")
     before_pos = np.array(client.rx.latest_state("A").position)  # type: ignore[union-attr]
     before_counts = {reason: client.rejected(reason) for reason in bad_commands("A")}
     pub = client.commands["A"]
