@@ -176,3 +176,43 @@ def test_a_reset_during_a_step_under_way_leaves_the_first_tick_to_the_console(tm
         rig.close()
     stale = sum(seq < 0 for seq in after_reset)
     assert stale == 0, f"{stale} of {len(after_reset)} resets were followed by a step sent before them: {after_reset}"
+
+
+def test_a_participant_that_stops_acking_is_stepped_past_after_the_lockstep_wait(tmp_path: Path) -> None:
+    """A participant whose ack (or whose tick output) is lost holds the world for the console's
+    --lockstep-wait-s, not for ever: the console then steps without it, tick by tick, and a
+    participant that waits longer than that (the eval runner, the scripted operators) goes on
+    once the next output comes."""
+    import time
+
+    from server.protocol import topics as t
+    from server.protocol.lockstep import NEXT_OUTPUT_WAIT_S, LockstepParticipant
+    from tests.support import wait_until
+
+    wait_s = 1.0
+    assert NEXT_OUTPUT_WAIT_S > 10.0, "participants must outwait the console's default --lockstep-wait-s"
+    rig = ProcessRig(tmp_path / "logs")
+    bus: Bus | None = None
+    try:
+        _, port = rig.spawn_on_port("sim", SimArgs("painting", lockstep=True), "sim: task")
+        endpoint = f"tcp/127.0.0.1:{port}"
+        console = ConsoleArgs(connect_argv(endpoint), tmp_path / "data", lockstep=True)
+        rig.spawn_on_port("console", lambda p: [*console(p), "--lockstep-wait-s", str(wait_s)], "console: open")
+        bus = Bus(BusConfig(connect=[endpoint]))
+        outputs: list[tuple[float, int]] = []
+        bus.subscribe(t.ENV_STATE, lambda env, _key: outputs.append((time.monotonic(), env.header.stamp_ns)))
+        assert wait_until(lambda: len(outputs) > 5, 30.0), "the console never stepped the simulator"
+        silent = LockstepParticipant(bus, "silent")
+        silent.ack(outputs[-1][1])  # joins, then never acks again (its token stays)
+        assert wait_until(lambda: outputs[-1][0] - outputs[-2][0] > 0.5 * wait_s, 10.0), "it never waited"
+        joined_at = time.monotonic()
+        assert wait_until(lambda: sum(when > joined_at for when, _ in outputs) >= 3, 10 * wait_s), (
+            "the console did not step past the silent participant"
+        )
+        gaps = [b - a for (a, _), (b, _) in zip(outputs[-3:], outputs[-2:], strict=False)]
+        assert all(gap > 0.5 * wait_s for gap in gaps), f"each tick waits for it first: {gaps}"
+        silent.close()
+    finally:
+        if bus is not None:
+            bus.close()
+        rig.close()

@@ -26,7 +26,7 @@ from server.console.operator_client import OperatorClient
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus, BusError
-from server.protocol.lockstep import LockstepParticipant
+from server.protocol.lockstep import NEXT_OUTPUT_WAIT_S, LockstepParticipant
 
 from .checkpoints import CheckpointTracker, Reached, checkpoints
 from .config import EvalConfig, PausePlan
@@ -183,7 +183,7 @@ class EvalRunner:
         interrupted = True  # until the rollout loop ends by itself
         try:
             while not self._cancelled.is_set():
-                env = self._next_env(ENV_WAIT_S)
+                env = self._next_env(NEXT_OUTPUT_WAIT_S if config.lockstep else ENV_WAIT_S)
                 if env.header.stamp_ns < reset_ns:
                     continue  # from before the reset
                 now = (env.header.stamp_ns - reset_ns) / 1e9 if config.lockstep else time.monotonic() - wall_started

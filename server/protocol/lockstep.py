@@ -9,6 +9,11 @@ from . import messages as m
 from . import topics as t
 from .bus import Bus
 
+# How long a participant waits for the next tick output. Longer than a console's --lockstep-wait-s
+# (default 10 s): a lost ack or tick output is then stepped past by the console after its wait
+# (logged and counted there), and costs one slow tick, not the participant's episode.
+NEXT_OUTPUT_WAIT_S = 30.0
+
 
 class LockstepParticipant:
     def __init__(self, bus: Bus, name: str) -> None:

@@ -19,6 +19,7 @@ from server.console.operator_client import OperatorClient
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus
+from server.protocol.lockstep import NEXT_OUTPUT_WAIT_S
 
 from .corrector import Corrector
 from .demonstrator import TICK_S, Demonstrator
@@ -99,7 +100,7 @@ class ScriptedOperator:
         scene_fresh = env is not None and env.header.stamp_ns >= after_ns
         return len(stamps) == len(robots) and min(stamps) >= after_ns and scene_fresh
 
-    def next_scene(self, robots: tuple[str, ...], after_ns: int, timeout_s: float = 10.0) -> m.EnvState:
+    def next_scene(self, robots: tuple[str, ...], after_ns: int, timeout_s: float = NEXT_OUTPUT_WAIT_S) -> m.EnvState:
         """Lockstep: the first tick output newer than `after_ns`, once the scene and the robots'
         states of it are all in (they come on separate keys, in any order)."""
         with self._lock:
