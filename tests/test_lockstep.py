@@ -17,14 +17,21 @@ from server.protocol.bus import Bus
 from server.protocol.bus_config import BusConfig
 
 
+def start_sim_and_console(rig: ProcessRig, dataset: Path, *console_options: str) -> str:
+    """A --lockstep painting simulator and a --lockstep console on it; returns the endpoint."""
+    _, port = rig.spawn_on_port("sim", SimArgs("painting", lockstep=True), "sim: task")
+    endpoint = f"tcp/127.0.0.1:{port}"
+    console = ConsoleArgs(connect_argv(endpoint), dataset, lockstep=True)
+    rig.spawn_on_port("console", lambda p: [*console(p), *console_options], "console: open")
+    return endpoint
+
+
 def test_a_lockstep_rollout_repeated_with_the_same_seed_records_the_same_actions(tmp_path: Path) -> None:
     dataset = tmp_path / "data"
     rig = ProcessRig(tmp_path / "logs")
     bus: Bus | None = None
     try:
-        _, port = rig.spawn_on_port("sim", SimArgs("painting", lockstep=True), "sim: task")
-        endpoint = f"tcp/127.0.0.1:{port}"
-        rig.spawn_on_port("console", ConsoleArgs(connect_argv(endpoint), dataset, lockstep=True), "console: open")
+        endpoint = start_sim_and_console(rig, dataset)
         for robot in ("A", "B"):
             argv = policy_argv(connect_argv(endpoint), robot, f"scripted-{robot}", scripted="painting", lockstep=True)
             rig.spawn(f"policy-{robot}", argv, "policy: ")
@@ -143,10 +150,7 @@ def test_a_reset_during_a_step_under_way_leaves_the_first_tick_to_the_console(tm
     rig = ProcessRig(tmp_path / "logs")
     bus: Bus | None = None
     try:
-        _, port = rig.spawn_on_port("sim", SimArgs("painting", lockstep=True), "sim: task")
-        endpoint = f"tcp/127.0.0.1:{port}"
-        console = ConsoleArgs(connect_argv(endpoint), tmp_path / "data", lockstep=True)
-        rig.spawn_on_port("console", console, "console: open")
+        endpoint = start_sim_and_console(rig, tmp_path / "data")
         argv = policy_argv(connect_argv(endpoint), "A", "scripted-A", scripted="painting", lockstep=True)
         rig.spawn("policy-A", argv, "policy: ")
         bus = Bus(BusConfig(connect=[endpoint]))
@@ -194,10 +198,7 @@ def test_a_participant_that_stops_acking_is_stepped_past_after_the_lockstep_wait
     rig = ProcessRig(tmp_path / "logs")
     bus: Bus | None = None
     try:
-        _, port = rig.spawn_on_port("sim", SimArgs("painting", lockstep=True), "sim: task")
-        endpoint = f"tcp/127.0.0.1:{port}"
-        console = ConsoleArgs(connect_argv(endpoint), tmp_path / "data", lockstep=True)
-        rig.spawn_on_port("console", lambda p: [*console(p), "--lockstep-wait-s", str(wait_s)], "console: open")
+        endpoint = start_sim_and_console(rig, tmp_path / "data", "--lockstep-wait-s", str(wait_s))
         bus = Bus(BusConfig(connect=[endpoint]))
         outputs: list[tuple[float, int]] = []
         bus.subscribe(t.ENV_STATE, lambda env, _key: outputs.append((time.monotonic(), env.header.stamp_ns)))
