@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import os
-import signal
 import sys
 from collections.abc import Callable
 from typing import Annotated, Any, Union
@@ -23,11 +22,12 @@ from server.experiment.config import ExperimentConfig, HostConfig
 from server.review.config import ReviewConfig
 from server.router import RouterConfig, run_router
 from server.sim.config import ExportSceneConfig, SimConfig
+from server.stop_signal import stop_on_sigterm
 
 
 def _run_until_stopped(run: Callable[[], None], stop: Callable[[], None], close: Callable[[], None]) -> None:
     """Run a long-lived app: SIGTERM asks it to stop (it cleans up as `run` returns), Ctrl-C closes it."""
-    signal.signal(signal.SIGTERM, lambda *_: stop())
+    stop_on_sigterm(stop)
     try:
         run()
     except KeyboardInterrupt:

@@ -4,11 +4,11 @@
 from __future__ import annotations
 
 import contextlib
-import signal
 import threading
 from dataclasses import dataclass, field
 
 from server.protocol.bus_config import DEFAULT_ENDPOINT, BusConfig
+from server.stop_signal import stop_on_sigterm
 
 
 @dataclass
@@ -23,7 +23,7 @@ def run_router(config: RouterConfig) -> None:
 
     config.bus.mode = "router"
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop_on_sigterm(stop.set)
     with Bus(config.bus) as bus:
         print(
             f"zenoh router {bus.session.zid()} listening on {', '.join(config.bus.listen) or '(config file)'}",
