@@ -30,7 +30,7 @@ from torch import nn
 
 from server.protocol.layout import ACTION_DIM
 
-from .encoders import BackboneConfig, HistoryEncoder, Normalizer, masked_mean, mlp
+from .encoders import BackboneConfig, HistoryEncoder, Normalizer, evaluating, masked_mean, mlp
 
 BASE_DIMS = 3
 
@@ -145,10 +145,8 @@ class ActPolicyModel(nn.Module):
     @torch.no_grad()
     def predict_actions(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, K, 17) actions in robot units."""
-        was_training = self.training
-        self.eval()
-        normalized, _ = self(batch)
-        self.train(was_training)
+        with evaluating(self):
+            normalized, _ = self(batch)
         return self.norm_action.inverse(normalized)
 
 

@@ -22,7 +22,7 @@ from torch import nn
 
 from server.protocol.layout import ACTION_DIM
 
-from .encoders import BackboneConfig, HistoryEncoder, MinMaxNormalizer, masked_mean, mlp
+from .encoders import BackboneConfig, HistoryEncoder, MinMaxNormalizer, evaluating, masked_mean, mlp
 
 
 @dataclass(frozen=True)
@@ -114,20 +114,18 @@ class DiffusionPolicyModel(nn.Module):
     @torch.no_grad()
     def predict_actions(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         """DDIM (eta 0) from noise in `inference_steps` steps; (B, K, 17) in robot units."""
-        was_training = self.training
-        self.eval()
-        condition = self._condition(batch)
-        b = condition.shape[0]
-        x = torch.randn(b, self.config.chunk, ACTION_DIM, generator=generator)
-        steps = torch.linspace(self.config.train_steps - 1, 0, self.config.inference_steps).round().long()
-        for i, t in enumerate(steps):
-            alpha_bar = self.alphas_cumprod[t]
-            clean = self.denoise(x, t.repeat(b), condition).clamp(-1.0, 1.0)
-            if i + 1 == len(steps):
-                x = clean
-                break
-            alpha_prev = self.alphas_cumprod[steps[i + 1]]
-            eps = (x - alpha_bar.sqrt() * clean) / (1 - alpha_bar).sqrt()
-            x = alpha_prev.sqrt() * clean + (1 - alpha_prev).sqrt() * eps
-        self.train(was_training)
+        with evaluating(self):
+            condition = self._condition(batch)
+            b = condition.shape[0]
+            x = torch.randn(b, self.config.chunk, ACTION_DIM, generator=generator)
+            steps = torch.linspace(self.config.train_steps - 1, 0, self.config.inference_steps).round().long()
+            for i, t in enumerate(steps):
+                alpha_bar = self.alphas_cumprod[t]
+                clean = self.denoise(x, t.repeat(b), condition).clamp(-1.0, 1.0)
+                if i + 1 == len(steps):
+                    x = clean
+                    break
+                alpha_prev = self.alphas_cumprod[steps[i + 1]]
+                eps = (x - alpha_bar.sqrt() * clean) / (1 - alpha_bar).sqrt()
+                x = alpha_prev.sqrt() * clean + (1 - alpha_prev).sqrt() * eps
         return self.norm_action.inverse(x)

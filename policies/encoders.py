@@ -6,6 +6,8 @@ backbones that attend to image tokens."""
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Self
 
@@ -203,3 +205,18 @@ def masked_mean(error: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor) -
     w = mask.float() * weight.float().view(-1, 1, 1)
     kept = torch.where(mask, error, torch.zeros_like(error))
     return (kept * w).sum() / w.sum().clamp_min(1e-8)
+
+
+@contextlib.contextmanager
+def evaluating(model: nn.Module) -> Iterator[None]:
+    """The model in eval mode for one prediction, as it was afterwards. A deployed model is in
+    eval mode already: switching every submodule there and back cost a policy node about a
+    fifth of its Python time per tick."""
+    if not model.training:
+        yield
+        return
+    model.eval()
+    try:
+        yield
+    finally:
+        model.train()

@@ -446,3 +446,33 @@ def test_a_checkpoint_that_would_run_code_when_loaded_is_refused(tmp_path, monke
     with pytest.raises(ValueError, match="is not an SAI policy checkpoint"):
         load_model(path)
     assert not mark.exists()
+
+
+@pytest.mark.parametrize("kind", ["act", "diffusion"])
+def test_a_prediction_answers_in_eval_mode_and_leaves_the_mode_as_it_found_it(kind: str, monkeypatch) -> None:
+    """A model being trained predicts without dropout and goes on training; a deployed (eval
+    mode) model predicts without switching any module's mode, which cost a policy node about a
+    fifth of its Python time per tick."""
+    model = ActPolicyModel(ActConfig(chunk=K)) if kind == "act" else DiffusionPolicyModel(DiffusionConfig(chunk=K))
+    batch = fake_batch(1)
+
+    def predict() -> torch.Tensor:
+        if isinstance(model, DiffusionPolicyModel):
+            return model.predict_actions(batch, generator=torch.Generator().manual_seed(0))
+        return model.predict_actions(batch)
+
+    model.eval()
+    reference = predict()
+    switches: list[bool] = []
+    train = torch.nn.Module.train
+
+    def counting(module: torch.nn.Module, mode: bool = True) -> torch.nn.Module:
+        switches.append(mode)
+        return train(module, mode)
+
+    monkeypatch.setattr(torch.nn.Module, "train", counting)
+    assert torch.equal(predict(), reference)
+    assert switches == [] and not model.training
+    model.train()
+    assert torch.equal(predict(), reference), "no dropout in the answer"
+    assert all(module.training for module in model.modules()), "still training afterwards"
