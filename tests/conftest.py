@@ -1,8 +1,11 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 
 import pytest
+
+from tests import support
 
 # Offscreen rendering in every backend the tests start (chosen before mujoco makes a context).
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -12,3 +15,13 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """The `longest` tests first (a stable sort keeps the rest in order): with `-n 2` a worker
     starts each at once and the other worker runs everything else meanwhile."""
     items.sort(key=lambda item: item.get_closest_marker("longest") is None)
+
+
+@pytest.fixture(autouse=True)
+def _realtime_lane(request: pytest.FixtureRequest) -> Iterator[None]:
+    """Tells tests.support whether this test is marked `realtime` (./test.sh runs those alone), so
+    that starting a real-time simulator from an unmarked test fails at once instead of missing its
+    timing, now and then, beside the CPU-heavy tests."""
+    support.realtime_lane = request.node.get_closest_marker("realtime") is not None
+    yield
+    support.realtime_lane = None

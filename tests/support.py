@@ -27,6 +27,15 @@ from server.protocol.bus import Bus, BusConfig, TypedPublisher
 from server.protocol.layout import ACTION_DIM
 from server.sim.world import SimWorld
 
+# Set by tests/conftest.py for each test: True when it is marked `realtime`; None outside pytest
+# (the benchmarks), where nothing is checked.
+realtime_lane: bool | None = None
+
+
+def require_realtime_lane(what: str) -> None:
+    if realtime_lane is False:
+        raise AssertionError(f"this test starts {what}: mark it @pytest.mark.realtime (./test.sh runs those alone)")
+
 
 @dataclass
 class BackendProcess:
@@ -46,6 +55,8 @@ def sim_process(
     """`sai-console sim ARGS` listening on `endpoint` (default: a free loopback port);
     terminated (SIGTERM, then SIGKILL) on exit. With endpoint="" it listens nowhere. `gl`: the
     MUJOCO_GL it sees (default egl; "" leaves it unset, as a user's shell does)."""
+    if "--lockstep" not in args:
+        require_realtime_lane("a real-time simulator")
     env = dict(os.environ, MUJOCO_GL=gl or os.environ.get("MUJOCO_GL", "egl"))
     if gl == "":
         env.pop("MUJOCO_GL")

@@ -84,7 +84,10 @@ MAX_DRAW_CALLS_PER_FRAME = 8
 # The control panel's first text input; viser's connection popover has one holding the ws:// URL.
 OPERATOR_INPUT = "input.mantine-TextInput-input:visible:not([value^='ws://'])"
 
-pytestmark = pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian chromium is not installed")
+pytestmark = [
+    pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian chromium is not installed"),
+    pytest.mark.realtime,  # a browser on wall-clock time: run alone, never beside the CPU-heavy tests
+]
 
 
 @dataclass

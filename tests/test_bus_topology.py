@@ -6,9 +6,14 @@ import os
 import signal
 import time
 
+import pytest
+
 from server.protocol import topics as t
 from server.protocol.bus import Bus, BusConfig
 from tests.support import BackendProcess, RobotClient, free_port, sim_process, spawn_cli, stop_process, wait_until
+
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
 
 
 def test_a_frozen_backend_is_noticed_in_under_one_second(tmp_path) -> None:

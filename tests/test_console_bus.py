@@ -30,6 +30,9 @@ from tests.support import (
     wait_until,
 )
 
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
+
 
 @dataclass
 class Rig:

@@ -585,6 +585,7 @@ def corrected_session(
     return dataset, DatasetLayout(dataset).episode_path(index), corrector
 
 
+@pytest.mark.realtime  # a real-time stack
 def test_a_stage3_session_through_the_console_records_exactly_the_corrected_dims(tmp_path) -> None:
     """Both robots run policy nodes; B is paused mid-carry by the operator API; the corrector,
     driving the console like a person, takes A on its base alone and hands back. The recorded
@@ -619,6 +620,7 @@ def test_a_stage3_session_through_the_console_records_exactly_the_corrected_dims
     assert base_only and all(not s["loss_mask"][:, 3:].any() for s in base_only), "the pause: base dims alone"
 
 
+@pytest.mark.realtime  # a real-time stack
 def test_a_correction_that_takes_the_grippers_on_grows_the_recorded_mask(tmp_path) -> None:
     """Tablecloth: B paused holding the cloth up; A lowers (its arms are held up with B's) and
     then opens its grippers: the same intervention takes them on (set_correction), and the

@@ -24,6 +24,9 @@ from datastore.recorder import FLUSH_S, FRAME_QUEUE, EpisodeMeta, Recorder
 from server.protocol import messages as m
 from tests.support import read_log, spawn_cli
 
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
+
 
 def header(robot: str, seq: int) -> m.Header:
     return m.Header(stamp_ns=time.time_ns(), seq=seq, robot=robot)

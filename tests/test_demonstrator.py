@@ -24,6 +24,9 @@ from server.teleop.demonstrator import TABLE_EDGE_STOP_M, TICK_S, Demonstrator, 
 from server.teleop.scripted_operator import ScriptedOperator
 from tests.support import RobotClient, client_bus, console_process, sim_process, wait_until
 
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
+
 
 def demonstrate(task: str, robot: str, seed: int) -> tuple[list[str], np.ndarray, Demonstrator]:
     """One demonstration of `robot` with the compliant partner standing in for the other:

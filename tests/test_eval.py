@@ -138,6 +138,7 @@ def run_eval(stack: PolicyStack, suffix: str, rollouts: int, **knobs: object) ->
             node.close()
 
 
+@pytest.mark.realtime  # a real-time stack
 def test_the_eval_runner_records_rollouts_with_checkpoints_pauses_and_outcomes(tmp_path: Path) -> None:
     with policy_stack(str(tmp_path)) as stack:
         results, script_a = run_eval(stack, "", rollouts=2)
@@ -175,6 +176,7 @@ def test_the_eval_runner_records_rollouts_with_checkpoints_pauses_and_outcomes(t
     assert len(missed.yields) == 1 and not missed.yields[0].correct, "the ignoring A kept going"
 
 
+@pytest.mark.realtime  # a real-time stack
 def test_a_background_eval_stopped_mid_rollout_records_it_as_aborted_and_leaves_the_bus_clean(
     tmp_path: Path,
 ) -> None:

@@ -19,6 +19,9 @@ from server.protocol.layout import BASE
 from tests.support import read_log, spawn_cli
 from tests.test_reader import T0, TICK_NS, record_robot
 
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
+
 TICKS = 30
 FRAME_NS = 40_000_000  # the top camera at 25 Hz
 DEFAULT_FEATURES = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64", "index": "int64"}

@@ -17,6 +17,9 @@ from server.experiment.processes import free_port
 from server.protocol.layout import ACTION_DIM, BASE, GROUPS
 from web_panels.intervention import InterventionPanel
 
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
+
 HOLDER_TAB = SimpleNamespace(client_id=7)  # a page's tab as viser names it in a callback's event
 OTHER_TAB = SimpleNamespace(client_id=8)
 

@@ -22,6 +22,9 @@ from tests.support import (
     wait_until,
 )
 
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
+
 REPLY_WITHIN_S = 0.1
 TOKEN = "sesame"
 

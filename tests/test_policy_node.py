@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from datastore import channels as ch
@@ -29,6 +30,9 @@ from tests.support import (
     wait_until,
 )
 from tests.test_reader import record_demo
+
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
 
 WAIST = LEFT_ARM[0]
 TURN = 0.3  # rad

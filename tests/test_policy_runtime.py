@@ -21,6 +21,9 @@ from server.protocol import messages as m
 from tests.support import wait_until
 from tests.test_reader import record_demo
 
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
+
 
 def chunk_of(*values: float) -> np.ndarray:
     return np.repeat(np.array(values, dtype=float)[:, None], 17, axis=1)

@@ -10,6 +10,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import pytest
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from mcap.reader import make_reader
 
@@ -28,6 +29,9 @@ from tests.support import (
     spawn_cli,
     wait_until,
 )
+
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
 
 
 def drive_for(operator: OperatorClient, robots: RobotClient, seconds: float) -> None:

@@ -46,6 +46,9 @@ from tests.support import free_port, run_in_world, wait_until
 from tests.test_browser import CHROMIUM, FLAGS
 from tests.test_reader import T0, TICK_NS
 
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
+
 if TYPE_CHECKING:
     from playwright.sync_api import Page
 

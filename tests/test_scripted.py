@@ -17,6 +17,9 @@ from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
 from tests.support import policy_stack, read_log, run_in_world, spawn_cli, stop_process, wait_until
 
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
+
 SECONDS = 13.0
 
 

@@ -15,6 +15,9 @@ from server.protocol.layout import LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIP
 from server.sim.scenes import GRASP_ARM
 from tests.support import LockstepDriver, RobotClient, sim_process
 
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
+
 TICK_S = 0.02
 
 

@@ -6,10 +6,15 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.sim.status_line import format_status
 from tests.support import RobotClient, sim_process, wait_until
+
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
 
 
 def test_without_a_gl_context_cameras_go_off_and_control_goes_on(tmp_path) -> None:

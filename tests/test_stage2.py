@@ -9,6 +9,7 @@ from pathlib import Path
 
 import msgspec
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from datastore import channels as ch
@@ -21,6 +22,9 @@ from policies.node import PolicyNode
 from server.protocol import messages as m
 from server.protocol.layout import BASE, LEFT_ARM, RIGHT_ARM
 from tests.support import PolicyStack, policy_stack, wait_until
+
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
 
 WAIST = LEFT_ARM[0]
 HELD = RIGHT_ARM[1]  # a dim the policy keeps where it found it

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from datastore import channels as ch
@@ -19,6 +20,9 @@ from policies.scripted import ScriptedPolicy
 from server.console.limits import CommandLimiter, default_max_step
 from server.protocol.layout import BASE, LEFT_ARM
 from tests.support import policy_stack, wait_until
+
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
 
 BASE_DIMS = list(BASE)
 WAIST = LEFT_ARM[0]

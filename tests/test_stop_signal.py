@@ -8,7 +8,12 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 from tests.support import sim_process
+
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
 
 # A stop that holds a lock (as Event.set does) when a second SIGTERM comes: the handler Python
 # runs for it, inside the lock, must not ask for the lock again.

@@ -7,10 +7,14 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from server.sim.config import ExportSceneConfig
 from server.sim.export import export_scene
 from tests.support import LockstepDriver, RobotClient, sim_process
+
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
 
 
 def test_the_simulator_runs_a_user_mjcf_through_its_mapping(tmp_path) -> None:

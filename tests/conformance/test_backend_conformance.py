@@ -25,6 +25,9 @@ from server.protocol import topics as t
 from server.protocol.layout import ACTION_DIM, LEFT_ARM, max_step
 from tests.support import BackendProcess, RobotClient, sim_process, wait_until
 
+# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
+pytestmark = pytest.mark.realtime
+
 CONTROL_TICK_S = 0.02
 WATCHDOG_S = 0.2
 SEND_HZ = 50.0
