@@ -188,21 +188,50 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
     assert state["redone"][-1]["asked"] == ["intervention_weight 5 -> 1"]
     assert state["redone"][-1]["steps"] == ["train pi_A3", "eval sai"]
     assert resumed(stage3_episodes=3, intervention_weight=1.0) == []
-    # So does a weight shared per intervention.
+    # So does another sharing of the weight per intervention.
     assert resumed(3, 1.0, intervention_ticks=25) == ["train pi_A3", "eval sai"]
     state = json.loads((tmp_path / "experiment.json").read_text())
     assert state["preset"]["intervention_ticks"] == 25
-    assert state["redone"][-1]["asked"] == ["intervention_ticks 0 -> 25"]
+    assert state["redone"][-1]["asked"] == ["intervention_ticks 50 -> 25"]
     assert resumed(3, 1.0, intervention_ticks=25) == []
     with pytest.raises(ValueError, match="intervention_ticks must be 0"):
         ExperimentConfig(out=tmp_path, intervention_ticks=-1)
     # So does another learning rate of the fine-tuning.
-    assert resumed(3, 1.0, 25, finetune_lr=1e-5) == ["train pi_A3", "eval sai"]
+    assert resumed(3, 1.0, 25, finetune_lr=2e-5) == ["train pi_A3", "eval sai"]
     state = json.loads((tmp_path / "experiment.json").read_text())
-    assert state["redone"][-1]["asked"] == ["finetune_lr 0.0001 -> 1e-05"]
-    assert resumed(3, 1.0, 25, finetune_lr=1e-5) == []
+    assert state["redone"][-1]["asked"] == ["finetune_lr 1e-05 -> 2e-05"]
+    assert resumed(3, 1.0, 25, finetune_lr=2e-5) == []
     with pytest.raises(ValueError, match="finetune_lr must be in"):
         ExperimentConfig(out=tmp_path, finetune_lr=float("nan"))
+    # Not given again, the folder keeps what it was trained with (the preset's defaults are not
+    # asked for), and the command its report gives makes the same run in a new folder.
+    assert resumed(3) == []
+    kept = Experiment(ExperimentConfig(out=tmp_path, preset="tiny", stage3_episodes=3))
+    assert (kept.settings.intervention_weight, kept.settings.intervention_ticks, kept.settings.finetune_lr) == (
+        1.0,
+        25,
+        2e-5,
+    )
+    line = command_line(kept.resuming_config())
+    assert "--intervention-weight 1.0 --intervention-ticks 25 --finetune-lr 2e-05" in line
+    import tyro
+
+    again = tyro.cli(ExperimentConfig, args=line.split()[2:])
+    assert again.settings() == kept.settings
+
+
+def test_a_run_from_before_the_defaults_changed_resumes_as_it_was_trained(tmp_path: Path) -> None:
+    """A folder trained at the earlier defaults (1e-4, every corrected tick weighed alike) is not
+    retrained on resume; its report's command says so, and asking for the new values retrains."""
+    Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))._save()
+    state = json.loads((tmp_path / "experiment.json").read_text())
+    del state["preset"]["finetune_lr"], state["preset"]["intervention_ticks"]  # written before they existed
+    (tmp_path / "experiment.json").write_text(json.dumps(state))
+    old = Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
+    assert (old.settings.finetune_lr, old.settings.intervention_ticks) == (1e-4, 0) and not old._changed
+    assert "--intervention-ticks 0 --finetune-lr 0.0001" in command_line(old.resuming_config())
+    asked = Experiment(ExperimentConfig(out=tmp_path, preset="tiny", finetune_lr=1e-5, intervention_ticks=50))
+    assert asked._changed == {"finetune_lr": 1e-4, "intervention_ticks": 0}
 
 
 def test_a_session_that_is_killed_keeps_its_wall_time(tmp_path: Path) -> None:

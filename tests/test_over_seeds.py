@@ -8,6 +8,7 @@ import math
 import statistics
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -103,6 +104,17 @@ def test_one_seed_run_and_a_run_over_seeds_never_share_a_folder(tmp_path: Path) 
     (tmp_path / "one" / "experiment.json").write_text(json.dumps(state))
     Experiment(ExperimentConfig(out=tmp_path / "one", preset="tiny"))
     assert "--train-seeds 2 5" in command_line(ExperimentConfig(out=tmp_path, train_seeds=[2, 5]))
+
+
+def test_seeds_trained_at_other_settings_are_refused_before_anything_runs(tmp_path: Path) -> None:
+    """A seed's folder keeps the fine-tuning settings it was trained with (a run copied in from
+    before the defaults changed); the seeds must agree, or the report would compare policies
+    trained differently: refused, naming the options that make them agree."""
+    seed_0 = ExperimentConfig(out=tmp_path, preset="tiny", train_seeds=[0, 1]).replicate(0)
+    Experiment(replace(seed_0, finetune_lr=1e-4, intervention_ticks=0))._save()
+    with pytest.raises(ValueError, match="give --intervention-ticks --finetune-lr to train every seed alike"):
+        run_over_seeds(ExperimentConfig(out=tmp_path, preset="tiny", train_seeds=[0, 1]))
+    assert not (tmp_path / "train-seed-1" / "experiment.json").exists(), "nothing ran"
 
 
 def test_two_training_seeds_train_two_policies_on_the_same_demonstrations(tmp_path: Path) -> None:

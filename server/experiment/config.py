@@ -28,8 +28,12 @@ class Preset:
     timeout_s: float  # per rollout and per collected episode
     patience: int  # early stop after this many reports without a better held-out loss; 0: off
     intervention_weight: float = 5.0  # pi_A(3)'s loss weight of a Stage-3 tick a person corrected
-    intervention_ticks: int = 0  # > 0: a longer intervention shares weight x this many ticks; 0: per tick
-    finetune_lr: float = 1e-4  # pi_A(3)'s learning rate, from pi_A(1)'s weights (the trainer's default)
+    # > 0: a longer intervention shares weight x this many ticks; 0: per tick. 50 and 1e-5 placed
+    # the painting 72/90 over three ACT training seeds, against 10/90 with 0 and 1e-4, and the
+    # tablecloth 30/30 against 0/30 (docs/experiments/): a hold of hundreds of ticks no longer
+    # outweighs the demonstrations, and the fine-tune stays near pi_A(1).
+    intervention_ticks: int = 50
+    finetune_lr: float = 1e-5  # pi_A(3)'s learning rate, from pi_A(1)'s weights (training's own is 1e-4)
 
 
 # Stage 3 collects about 30% as many episodes as Stage 1 gave robot A (the paper's ratio).
@@ -110,14 +114,16 @@ class ExperimentConfig:
     intervention_weight: float | None = None
     """Override the preset's weight (5) of a corrected Stage-3 tick in pi_A(3)'s loss, against 1
     for a demonstration's tick. Changed on a finished run, pi_A(3) is trained again and SAI
-    evaluated again (the earlier ones moved aside, as by --redo)."""
+    evaluated again (the earlier ones moved aside, as by --redo). Not given, a run folder keeps
+    the value it has (this and the next two)."""
     intervention_ticks: int | None = None
-    """Override the preset's per-tick weighting (0): with N > 0 an intervention longer than N ticks
+    """Override the preset's sharing of the weight (50): an intervention longer than N ticks
     shares the weight of N among its ticks, so a long hold weighs no more than a short
-    correction. Changed on a finished run, pi_A(3) is trained again and SAI evaluated again."""
+    correction; 0 weighs every corrected tick alike. Changed on a finished run, pi_A(3) is
+    trained again and SAI evaluated again."""
     finetune_lr: float | None = None
-    """Override the preset's learning rate of pi_A(3)'s fine-tuning from pi_A(1) (1e-4, what every
-    policy trains with). Changed on a finished run, pi_A(3) is trained again and SAI evaluated
+    """Override the preset's learning rate of pi_A(3)'s fine-tuning from pi_A(1) (1e-5; every other
+    policy trains at 1e-4). Changed on a finished run, pi_A(3) is trained again and SAI evaluated
     again."""
     collect_seed: int = 0
     """Episode i of a stage resets the scene with collect_seed + i + the stage's offset

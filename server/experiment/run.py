@@ -26,7 +26,7 @@ import threading
 import time
 from collections.abc import Callable
 from contextlib import AbstractContextManager
-from dataclasses import asdict, fields
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +51,7 @@ from server.teleop.scripted_operator import OperatorError
 
 from .code_version import code_version
 from .collect import CollectedEpisode, Collector
-from .config import ExperimentConfig, Preset
+from .config import PRESETS, ExperimentConfig, Preset
 from .processes import ProcessError, SimArgs
 from .redo import supersede
 from .report import (
@@ -150,7 +150,12 @@ class Experiment:
         state.get("preset", {}).setdefault("finetune_lr", 1e-4)  # before it could be set: the trainer's
         for name in RETRAINED:
             had, now = state.get("preset", {})[name], getattr(self.settings, name)
-            if now != had:
+            if getattr(self.config, name) is None:
+                # Not asked for: the folder keeps what it was trained with, whatever the preset's
+                # default is today, so resuming an older run never retrains it behind one's back.
+                self.settings = replace(self.settings, **{name: had})
+                record["preset"][name] = had
+            elif now != had:
                 self._changed[name] = had
                 state["preset"][name] = now
         # More rollouts extend the evals of a finished run, more episodes a collection stage (and
@@ -170,6 +175,18 @@ class Experiment:
                 " give another --out or the same options"
             )
         return state
+
+    def resuming_config(self) -> ExperimentConfig:
+        """This run's options with the training settings it keeps from its folder (RETRAINED, not
+        given this time) written out where they are not the preset's default: its command line then
+        makes the same run in a new folder too."""
+        default = PRESETS[self.config.preset]
+        kept = {
+            name: getattr(self.settings, name)
+            for name in RETRAINED
+            if getattr(self.config, name) is None and getattr(self.settings, name) != getattr(default, name)
+        }
+        return replace(self.config, **kept)
 
     def _save(self) -> None:
         self.state["wall_s"] = round(self._wall_before_s + time.monotonic() - self._session_started, 1)
@@ -573,7 +590,7 @@ class Experiment:
         return [
             f"# SAI curriculum: {c.task}, {c.backbone}, preset {c.preset}",
             "",
-            f"- Command: `{command_line(c)}`",
+            f"- Command: `{command_line(self.resuming_config())}`",
             f"- Machine: {machine()}",
             f"- Wall time: {self.state.get('wall_s', 0.0) / 60:.1f} min over all sessions of this run",
             "- Code: " + self._code_summary(),
