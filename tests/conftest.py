@@ -5,8 +5,6 @@ from collections.abc import Iterator
 
 import pytest
 
-from tests import support
-
 # Offscreen rendering in every backend the tests start (chosen before mujoco makes a context).
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -22,6 +20,8 @@ def _realtime_lane(request: pytest.FixtureRequest) -> Iterator[None]:
     """Tells tests.support whether this test is marked `realtime` (./test.sh runs those alone), so
     that starting a real-time simulator from an unmarked test fails at once instead of missing its
     timing, now and then, beside the CPU-heavy tests."""
+    from tests import support  # here, not at the top: it imports mujoco, before MUJOCO_GL is set
+
     support.realtime_lane = request.node.get_closest_marker("realtime") is not None
     yield
     support.realtime_lane = None
