@@ -10,7 +10,9 @@ cd "$(dirname "$0")"
 simulated=$?
 .venv/bin/python -m pytest -m realtime "$@"
 realtime=$?
-# pytest's 5 is "no tests collected": a lane that a selection empties is not a failure.
+# pytest's 5 is "no tests collected": a lane that a selection empties is not a failure, but a
+# selection that empties both is (5, as pytest says).
 for rc in $simulated $realtime; do
   if [ "$rc" -ne 0 ] && [ "$rc" -ne 5 ]; then exit "$rc"; fi
 done
+if [ "$simulated" -eq 5 ] && [ "$realtime" -eq 5 ]; then exit 5; fi
