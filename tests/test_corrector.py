@@ -37,6 +37,8 @@ from server.teleop.demonstrator import TABLE_EDGE_STOP_M, TICK_S, Demonstrator, 
 # Paused 0.6-1.3 s, the uncorrected pair fails and the corrected one succeeds. At 1.5 s both fail:
 # B's scripted clock runs on through its pause, so it carries too little of the way afterwards.
 PAUSE_S = 1.0
+SETTLED_S = 1.0  # a rollout ends this long after the task is done and the corrector is out
+WINDOW_TICKS = int(25.0 / TICK_S)  # ... or at 25 s: the window its correction densities are over
 
 
 def observed(world: SimWorld, robot: str, tick: int) -> m.RobotState:
@@ -54,6 +56,15 @@ class Rollout:
     shoulder_a: np.ndarray  # per tick, A's measured left shoulder
     paused: np.ndarray  # per tick, B paused
     board_y: np.ndarray  # per tick, the board's y (painting)
+
+    def corrected_fraction(self) -> float:
+        """The fraction of the 25-s window's ticks with any dim corrected (a rollout that ended
+        early, done and handed back, corrects nothing after)."""
+        return float(self.masks.any(axis=1).sum() / WINDOW_TICKS)
+
+    def mask_density(self) -> float:
+        """The fraction of the window's tick-dims corrected."""
+        return float(self.masks.sum() / (WINDOW_TICKS * ACTION_DIM))
 
 
 def rollout(
@@ -93,7 +104,8 @@ def rollout(
     reached: list[str] = []
     masks, shoulder, paused_ticks, board_y = [], [], [], []
     pause: tuple[int, int] | None = None
-    for tick in range(int(25.0 / TICK_S)):
+    settled_ticks = 0
+    for tick in range(WINDOW_TICKS):
         env = env_state_of(world, tick, tick)
         reached += [r.name for r in tracker.update(env)]
         failures.update(env)
@@ -134,6 +146,13 @@ def rollout(
             last[robot] = action[robot]
             world.apply(robot, action[robot])
         world.step()
+        # The task done, the corrector out and no pause to come: what is left of the 25 s is a
+        # still scene (the cloth costs most of the suite's physics).
+        pause_over = pause_phase is None or (pause is not None and tick >= pause[1])
+        over = tracker.done and corrector.active is None and pause_over
+        settled_ticks = settled_ticks + 1 if over else 0
+        if settled_ticks >= SETTLED_S / TICK_S:
+            break
     return Rollout(
         reached,
         corrector,
@@ -158,8 +177,8 @@ def test_a_base_correction_during_the_partners_pause_saves_the_carry() -> None:
         ("release_early", tuple(sorted((*ARMS, *GRIPPERS)))),
     ]
     assert not corrected.failures.premature_release
-    corrected_ticks = masks.any(axis=1)
-    assert 0.05 < corrected_ticks.mean() < 0.3, f"sparse: {corrected_ticks.mean():.2f} of the ticks"
+    fraction = corrected.corrected_fraction()
+    assert 0.05 < fraction < 0.3, f"sparse: {fraction:.2f} of the ticks"
     released_at = corrector.corrections[1][1]
     before = masks[: released_at - 1]
     driven = np.isin(np.arange(ACTION_DIM), BASE)
@@ -171,7 +190,7 @@ def test_the_corrector_hands_back_and_stays_out_of_a_pair_in_phase(task: str) ->
     result = rollout(task, correct=True)
     assert result.reached == [c.name for c in checkpoints(task)]
     assert result.corrector.active is None, "handed back by the end"
-    assert result.masks.any(axis=1).mean() < 0.3
+    assert result.corrected_fraction() < 0.3
 
 
 @pytest.mark.parametrize("task", ["painting", "tablecloth"])
@@ -192,7 +211,7 @@ def test_a_premature_release_is_held_on_the_arms_and_grippers_until_the_partner_
     # 0.2-0.3 rad past the placing pose into the table.
     assert result.shoulder_a[corrected].max() < PLACED_SHOULDER + 0.03, "held at the table, not pressed into it"
     # On the painting A waits ~7 s with its side held down for B, which lags its carry by ~5 s.
-    assert result.masks.mean() < 0.3, f"mask density {result.masks.mean():.3f}"
+    assert result.mask_density() < 0.3, f"mask density {result.mask_density():.3f}"
     assert result.corrector.active is None, "handed back once it was put down"
 
 
@@ -508,7 +527,7 @@ def test_lowering_the_cloth_while_the_partner_holds_it_up_is_held_on_the_arms() 
     assert np.ptp(result.shoulder_a[held]) < 0.05, "A's side held up for the rest of the pause"
     assert not result.failures.premature_release
     assert result.reached == [c.name for c in checkpoints("tablecloth")]
-    assert result.masks.mean() < 0.3, f"mask density {result.masks.mean():.3f}"
+    assert result.mask_density() < 0.3, f"mask density {result.mask_density():.3f}"
     assert result.corrector.active is None, "handed back by the end"
 
 

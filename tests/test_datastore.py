@@ -24,9 +24,6 @@ from datastore.recorder import FLUSH_S, FRAME_QUEUE, EpisodeMeta, Recorder
 from server.protocol import messages as m
 from tests.support import read_log, spawn_cli
 
-# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
-pytestmark = pytest.mark.realtime
-
 
 def header(robot: str, seq: int) -> m.Header:
     return m.Header(stamp_ns=time.time_ns(), seq=seq, robot=robot)
@@ -65,6 +62,7 @@ class SlowDisk:
         return getattr(self._file, name)
 
 
+@pytest.mark.realtime  # real-time processes or timing bounds: run alone
 def test_frames_beyond_the_queue_are_dropped_counted_and_marked_while_control_is_kept(tmp_path: Path) -> None:
     gate = threading.Event()
     gate.set()
@@ -98,6 +96,7 @@ def test_frames_beyond_the_queue_are_dropped_counted_and_marked_while_control_is
     assert read_info(result.path).end["frames_dropped"] == str(result.frames_dropped)
 
 
+@pytest.mark.realtime  # real-time processes or timing bounds: run alone
 def test_starting_the_next_episode_is_fast_and_numbering_continues(tmp_path: Path) -> None:
     recorder = Recorder(tmp_path)
     try:
@@ -124,6 +123,7 @@ def test_starting_the_next_episode_is_fast_and_numbering_continues(tmp_path: Pat
         reopened.close()
 
 
+@pytest.mark.realtime  # real-time processes or timing bounds: run alone
 def test_two_consoles_record_into_one_dataset_and_neither_takes_the_others_open_files(tmp_path: Path) -> None:
     """A second recorder on a dataset where the first is recording leaves the first's open episode
     and session log alone (they are locked while written), numbers its own episode past them, and
@@ -168,6 +168,7 @@ recorder.close()
 """
 
 
+@pytest.mark.realtime  # real-time processes or timing bounds: run alone
 def test_consoles_starting_episodes_at_once_never_share_a_number_and_a_dead_ones_episode_is_recovered(
     tmp_path: Path,
 ) -> None:
@@ -263,6 +264,7 @@ def small_disk(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple
         yield root, lambda path, mode: FillingDisk(path, mode, room)
 
 
+@pytest.mark.realtime  # real-time processes or timing bounds: run alone
 def test_a_full_disk_ends_the_episode_clearly_and_keeps_earlier_ones(small_disk: tuple[Path, Any]) -> None:
     root, opener = small_disk
     recorder = Recorder(root, opener=opener)
@@ -285,6 +287,7 @@ def test_a_full_disk_ends_the_episode_clearly_and_keeps_earlier_ones(small_disk:
     assert DatasetLayout(root).episode_path(2).with_suffix(".mcap.partial").exists(), "left for recovery"
 
 
+@pytest.mark.realtime  # real-time processes or timing bounds: run alone
 def test_a_start_refused_by_a_full_disk_leaves_nothing_and_the_next_start_takes_its_number(tmp_path: Path) -> None:
     room = [0]
 

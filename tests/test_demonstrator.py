@@ -24,9 +24,6 @@ from server.teleop.demonstrator import TABLE_EDGE_STOP_M, TICK_S, Demonstrator, 
 from server.teleop.scripted_operator import ScriptedOperator
 from tests.support import RobotClient, client_bus, console_process, sim_process, wait_until
 
-# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
-pytestmark = pytest.mark.realtime
-
 
 def demonstrate(task: str, robot: str, seed: int) -> tuple[list[str], np.ndarray, Demonstrator]:
     """One demonstration of `robot` with the compliant partner standing in for the other:
@@ -82,6 +79,7 @@ def test_the_grasp_waits_for_the_hands_to_hold() -> None:
     assert began["lift"] >= began["share"]
 
 
+@pytest.mark.realtime  # real-time processes or timing bounds: run alone
 def test_a_scripted_operator_demonstrates_through_the_console_and_it_is_recorded(tmp_path: Path) -> None:
     dataset = tmp_path / "dataset"
     with sim_process("--cameras.no-enabled", "--partner", "human", tmp_path=str(tmp_path)) as backend:

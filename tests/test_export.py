@@ -19,9 +19,6 @@ from server.protocol.layout import BASE
 from tests.support import read_log, spawn_cli
 from tests.test_reader import T0, TICK_NS, record_robot
 
-# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
-pytestmark = pytest.mark.realtime
-
 TICKS = 30
 FRAME_NS = 40_000_000  # the top camera at 25 Hz
 DEFAULT_FEATURES = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64", "index": "int64"}
@@ -165,6 +162,7 @@ def test_export_refuses_what_it_cannot_do_cleanly(dataset: Path, tmp_path: Path)
     assert json.loads((tmp_path / "half/meta/info.json").read_text())["total_frames"] == 15
 
 
+@pytest.mark.realtime  # real-time processes or timing bounds: run alone
 def test_the_default_export_has_the_simulators_wrist_cameras_and_a_wrong_name_is_an_error(tmp_path: Path) -> None:
     root = tmp_path / "cams"
     recorder = Recorder(root)

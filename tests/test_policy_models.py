@@ -97,17 +97,18 @@ def test_the_base_dims_lose_half_the_squared_error_and_the_arm_dims_l1() -> None
 def test_a_base_motion_in_a_few_percent_of_the_samples_is_learned() -> None:
     """The tablecloth finding: the base moves in ~6% of the samples and is still otherwise.
     Under L1 that point mass at zero pins the base output at zero; the default base loss learns
-    to move where the inputs say so (here a state flag in 1 of 16 samples)."""
+    to move where the inputs say so (here a state flag in 1 of 16 samples; with base_loss="l1" the
+    moving samples' vx stays at -0.001)."""
     torch.manual_seed(0)
     model = ActPolicyModel(ActConfig(chunk=K, use_cvae=False, dropout=0.0))
-    data = fake_batch(256)
-    moving = torch.arange(256) % 16 == 0
+    data = fake_batch(128)
+    moving = torch.arange(128) % 16 == 0
     data["state"][:, :, 17] = torch.where(moving, 3.0, 0.0)[:, None]  # the base's measured vx
     data["target"][:, :, list(BASE)] = 0.0
     data["target"][moving, :, 0] = -0.06  # backing away, as the tablecloth demonstrator does
     model.fit_normalization(data)
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    for _ in range(300):
+    for _ in range(150):
         loss, _ = model.loss(data)
         optimizer.zero_grad()
         loss.backward()

@@ -17,9 +17,6 @@ from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
 from tests.support import policy_stack, read_log, run_in_world, spawn_cli, stop_process, wait_until
 
-# On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
-pytestmark = pytest.mark.realtime
-
 SECONDS = 13.0
 
 
@@ -100,6 +97,7 @@ def test_a_cooperative_robot_waits_for_a_late_partner_and_an_ignoring_one_does_n
         ScriptedPolicy("laundry", "A")
 
 
+@pytest.mark.realtime  # real-time processes or timing bounds: run alone
 def test_a_scripted_pair_over_the_bus_as_two_deployed_policy_nodes(tmp_path: Path) -> None:
     with policy_stack(str(tmp_path), operator="script") as stack:
         robots, operator = stack.robots, stack.operator
