@@ -1,0 +1,67 @@
+"""Does the fine-tuned pi_A3 (and pi_A1 before it) open A's grippers where its training data let
+go? A's samples of Stage 1 and Stage 3 just before letting go: the recorded grippers still closed
+(both at least 0.9) and opened (both under 0.5) 0.5 s later, within the chunk (the demonstrators
+and the corrector ramp the grippers open over about 0.3 s). For each, whether each model's chunk
+opens them by then too, the samples' loss weight, and whether a person drove the grippers at
+that tick (the recorded mask: the demonstrator in Stage 1, the corrector in Stage 3). Run from
+the repository root with a run folder:
+
+    .venv/bin/python docs/experiments/painting-act-seeds/stage3-holds/release_openloop.py RUN_DIR
+"""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from datastore.episode_arrays import load_episode
+from datastore.reader import DatasetReader, ReaderConfig
+from policies.training import load_model
+from server.protocol.layout import LEFT_GRIPPER, RIGHT_GRIPPER
+
+GRIPPERS = [LEFT_GRIPPER, RIGHT_GRIPPER]
+OPEN, CLOSED = 0.5, 0.9
+AHEAD = 25  # ticks: 0.5 s
+
+
+def main(root: Path) -> None:
+    models = {name: load_model(root / "checkpoints" / f"{name}.pt")[0] for name in ("pi_A1", "pi_A3")}
+    print("| stage | release samples | driven by a person | mean weight | pi_A1 opens too | pi_A3 opens too |")
+    print("|---|---|---|---|---|---|")
+    for stage in ("stage1", "stage3"):
+        model = models["pi_A3"]
+        config = ReaderConfig(
+            history_frames=model.config.history_frames,
+            history_start=model.config.history_start,
+            chunk=model.config.chunk,
+            stages=(stage,),
+            robots=("A",),
+            intervention_weight=5.0,
+            intervention_ticks=50,
+        )
+        reader = DatasetReader(root / "dataset", config)
+        masks = {info.index: load_episode(info.path, ("A",)).robots["A"].mask for info in reader.episodes}
+        weights, by_person, opens = [], [], {name: [] for name in models}
+        for i in range(len(reader)):
+            sample = reader.sample(i)
+            target = sample["target"]
+            if not (target[0, GRIPPERS].min() >= CLOSED and target[AHEAD, GRIPPERS].max() < OPEN):
+                continue
+            if not sample["loss_mask"][AHEAD, GRIPPERS].all():
+                continue  # the opening is not a label (a policy's own rollout)
+            weights.append(float(sample["weight"]))
+            by_person.append(bool(masks[int(sample["episode"])][int(sample["tick"]), GRIPPERS].any()))
+            batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in sample.items() if k != "robot"}
+            for name, each in models.items():
+                with torch.no_grad():
+                    predicted = each.predict_actions(batch)[0].numpy()
+                opens[name].append(bool(predicted[AHEAD, GRIPPERS].max() < OPEN))
+        n = len(weights)
+        cells = [str(n), str(sum(by_person)), f"{np.mean(weights):.2f}" if n else "-"]
+        cells += [f"{sum(opens[name])}/{n}" for name in models]
+        print(f"| {stage} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]))
