@@ -9,6 +9,7 @@ the repository root with a run folder:
     .venv/bin/python docs/experiments/painting-act-seeds/stage3-holds/release_openloop.py RUN_DIR
 """
 
+import json
 import sys
 from pathlib import Path
 
@@ -27,6 +28,7 @@ AHEAD = 25  # ticks: 0.5 s
 
 def main(root: Path) -> None:
     models = {name: load_model(root / "checkpoints" / f"{name}.pt")[0] for name in ("pi_A1", "pi_A3")}
+    settings = json.loads((root / "experiment.json").read_text())["preset"]  # the weights pi_A3 was trained with
     print("| stage | release samples | driven by a person | mean weight | pi_A1 opens too | pi_A3 opens too |")
     print("|---|---|---|---|---|---|")
     for stage in ("stage1", "stage3"):
@@ -37,8 +39,8 @@ def main(root: Path) -> None:
             chunk=model.config.chunk,
             stages=(stage,),
             robots=("A",),
-            intervention_weight=5.0,
-            intervention_ticks=50,
+            intervention_weight=settings["intervention_weight"],
+            intervention_ticks=settings["intervention_ticks"],
         )
         reader = DatasetReader(root / "dataset", config)
         masks = {info.index: load_episode(info.path, ("A",)).robots["A"].mask for info in reader.episodes}
