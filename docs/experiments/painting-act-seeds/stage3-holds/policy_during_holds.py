@@ -21,9 +21,11 @@ from datastore import channels as ch
 from datastore.catalog import list_episodes
 from datastore.episode_arrays import load_episode
 from server.protocol.layout import BASE, LEFT_GRIPPER, RIGHT_GRIPPER
+from server.teleop.corrector import HAND_BACK_S
+from server.teleop.demonstrator import TICK_S
 
 GRIPPERS = [LEFT_GRIPPER, RIGHT_GRIPPER]
-AGREE_TICKS = 15  # 0.3 s at 50 Hz: the corrector's own HAND_BACK_S
+AGREE_TICKS = round(HAND_BACK_S / TICK_S)  # as long as the corrector waits in phase before it hands back
 CLOSED = 0.9
 STOPPED = 0.03
 
