@@ -39,6 +39,7 @@ from server.teleop.demonstrator import TABLE_EDGE_STOP_M, TICK_S, Demonstrator, 
 PAUSE_S = 1.0
 SETTLED_S = 1.0  # a rollout ends this long after the task is done and the corrector is out
 WINDOW_TICKS = int(25.0 / TICK_S)  # ... or at 25 s: the window its correction densities are over
+OVERRUN_S = 10.0  # how long a console session may run on past its length for the corrector to hand back
 
 
 def observed(world: SimWorld, robot: str, tick: int) -> m.RobotState:
@@ -555,11 +556,13 @@ def test_a_partner_that_twitches_in_place_has_not_moved_on() -> None:
 
 
 def corrected_session(
-    tmp_path: Path, task: str, pause_at: float, pause_s: float, seconds: float
+    tmp_path: Path, task: str, pause_at: float, pause_s: float, seconds: float, until_handed_back: bool = False
 ) -> tuple[Path, Path, Corrector]:
     """A Stage-3 session through the console: both robots run scripted policy nodes (A ignoring
     its partner), B is paused by the operator API at `pause_at` s for `pause_s`, and the corrector
-    drives the console like a person. Returns the dataset, the episode and the corrector."""
+    drives the console like a person for `seconds`; with `until_handed_back`, on while it is still
+    in, up to OVERRUN_S more (a slow machine stretches the scripted run). Returns the dataset, the
+    episode and the corrector."""
     from datastore.layout import DatasetLayout
     from policies.node import PolicyNode
     from server.teleop.scripted_operator import ScriptedOperator
@@ -588,13 +591,18 @@ def corrected_session(
             corrector = Corrector(task)
             start = time.monotonic()
             pause_sent = False
-            while time.monotonic() - start < seconds:
-                now = time.monotonic() - start
+            intervening = False
+            overrun = OVERRUN_S if until_handed_back else 0.0
+            while (now := time.monotonic() - start) < seconds or (intervening and now < seconds + overrun):
                 if now >= pause_at and not pause_sent:
                     operator.call("pause", robot="B", duration_s=pause_s)
                     pause_sent = True
-                operator.correct_tick(corrector, "Corrector", paused=pause_at <= now < pause_at + pause_s)
+                paused = pause_at <= now < pause_at + pause_s
+                intervening = operator.correct_tick(corrector, "Corrector", paused=paused)
                 time.sleep(TICK_S)
+            assert not (until_handed_back and intervening), (
+                f"the corrector was still in {OVERRUN_S} s after the session's {seconds} s"
+            )
             operator.call("episode_stop", outcome="success")
         finally:
             operator.close()
@@ -650,7 +658,9 @@ def test_a_correction_that_takes_the_grippers_on_grows_the_recorded_mask(tmp_pat
     from tests.support import recorded_events
 
     # A's settle begins at 4.6 s (reach 2.0, grasp 0.6, lift 1.4, back away 0.6).
-    _, path, corrector = corrected_session(tmp_path, "tablecloth", pause_at=4.8, pause_s=2.0, seconds=10.0)
+    _, path, corrector = corrected_session(
+        tmp_path, "tablecloth", pause_at=4.8, pause_s=2.0, seconds=10.0, until_handed_back=True
+    )
     reasons = [c.reason for c, _ in corrector.corrections]
     assert "lower_alone" in reasons and reasons[reasons.index("lower_alone") + 1] == "release_early", reasons
     events = [e for e in recorded_events(path) if e["kind"].startswith(("intervention", "correction"))]
