@@ -29,6 +29,7 @@ from server.teleop.corrector import (
     HELD_ALONE,
     PLACED_SHOULDER,
     SHOULDERS,
+    STALL_S,
     Correction,
     Corrector,
 )
@@ -468,7 +469,8 @@ def test_a_partner_that_has_let_go_is_not_stalled() -> None:
 def test_a_side_held_up_alone_after_the_partner_let_go_is_put_down_and_let_go() -> None:
     """The pair lifted the board together; B let go of its side and A holds the board up alone:
     after GIVE_UP_S the corrector takes A's arms and grippers, leads its shoulders down to the
-    placing pose with the grippers closed, then lets go once the board is down, and hands back.
+    placing pose with the grippers closed, then lets go once the board is down and A's side has
+    come to rest, and hands back.
     A board held alone only briefly (A letting go itself) is left alone."""
     corrector = Corrector("painting")
     corrector.decide(_arms("A", -0.15), _arms("B", -0.15), _board(0.62))  # at rest
@@ -483,7 +485,15 @@ def test_a_side_held_up_alone_after_the_partner_let_go_is_put_down_and_let_go() 
         shoulders.append(target[SHOULDERS[0]])
         assert np.allclose(target[list(GRIPPERS)], 1.0), "held closed while the board is up"
     assert np.all(np.diff(shoulders) >= 0) and shoulders[-1] == pytest.approx(PLACED_SHOULDER)
-    for _ in range(round(HAND_BACK_S / TICK_S) + 2):  # down: A lets go, then hands back
+    # The board's centre is down (B's side on the table) while A's side still comes down: no
+    # let-go mid-lowering (in Stage 3 it let go at a shoulder of -0.20, still lowering at 0.35 rad/s).
+    for _ in range(50):
+        corrector.decide(_arms("A", -0.2, shoulder_velocity=0.3), _arms("B", -0.5), _board(0.62, "A"))
+        assert np.allclose(corrector.target()[list(GRIPPERS)], 1.0), "held closed until A's side is at rest"
+    for _ in range(round(STALL_S / TICK_S) - 1):  # at the placing pose, not yet at rest for STALL_S
+        corrector.decide(_arms("A", PLACED_SHOULDER), _arms("B", -0.5), _board(0.62, "A"))
+        assert np.allclose(corrector.target()[list(GRIPPERS)], 1.0)
+    for _ in range(round(HAND_BACK_S / TICK_S) + 2):  # down and at rest: A lets go, then hands back
         corrector.decide(_arms("A", PLACED_SHOULDER), _arms("B", -0.5), _board(0.62, "A"))
     assert corrector.active is not None and np.allclose(corrector.target()[list(GRIPPERS)], 0.0)
     corrector.decide(_arms("A", PLACED_SHOULDER), _arms("B", -0.5), _board(0.62, ""))

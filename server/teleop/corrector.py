@@ -27,9 +27,10 @@ intervenes on one robot only near a coordination failure, on only the dims that 
   down and the partner has stopped lowering, or the partner stands still, unpaused, for
   GIVE_UP_S after the lead is done (it will not lower: hand back, and step in on it again only
   once the partner has moved on, its base MOVED_M or an arm joint MOVED_RAD from where it
-  stood: a jitter in place is no move). Once it is down it lets go itself, arms still, then
-  hands back. Once the partner has let go, it puts its own side down alone (led to the placing
-  pose) and lets go there.
+  stood: a jitter in place is no move). Once it is down and the watched robot's shoulders have
+  been at rest for STALL_S (not while its side still comes down), it lets go itself, arms still,
+  then hands back. Once the partner has let go, it puts its own side down alone (led to the
+  placing pose) and lets go there, at rest.
 - The watched robot lowers its side while the object is lifted and the partner, still holding,
   is stalled or paused (a phase mismatch at place; on the tablecloth, one side lowering while the
   other holds the cloth up): hold its arms up with the partner's and lower them as it lowers,
@@ -128,6 +129,7 @@ class Corrector:
         self._lifted_together = False
         self._own_moving_s = 0.0
         self._own_lowering_s = 0.0
+        self._own_arms_still_s = 0.0  # the watched robot's shoulders at rest this long
         self._rest_z: float | None = None  # the object's height when the corrector started watching
         self._edge_margin = np.inf  # the board's centre to the table's edge, the tick before
         self._nearing_edge = False  # ... and it is within TABLE_EDGE_STOP_M, closer than then
@@ -146,6 +148,8 @@ class Corrector:
         self._own_moving_s = self._own_moving_s + TICK_S if own_speed > MOVING else 0.0
         lowering = min(own.velocity[i] for i in SHOULDERS) > LIFTING
         self._own_lowering_s = self._own_lowering_s + TICK_S if lowering else 0.0
+        resting = max(abs(own.velocity[i]) for i in SHOULDERS) < LIFTING
+        self._own_arms_still_s = self._own_arms_still_s + TICK_S if resting else 0.0
         partner_base = float(np.hypot(partner.velocity[0], partner.velocity[1]))
         partner_arms = float(np.abs(np.asarray(partner.velocity)[list(ARMS)]).max())
         self._partner_still_s = (
@@ -313,12 +317,15 @@ class Corrector:
         self._lead_down(partner, paused, partner_holds)
         if self._resolved(self.active, own, partner, env, paused):
             self._calm_s += TICK_S
-            # Put down (together, or alone once the partner let go): let go here, arms still,
-            # before handing back (a policy that is ahead would lift its arms while its grippers
-            # open and drag the object up).
-            put_down = self._down(object_height(env)) or not partner_holds
-            self._letting_go |= self.active.reason in PLACING and put_down
-            let_go = not self._letting_go or self.robot not in self._holders(env)
+            # Put down (together, or alone once the partner let go), and this robot's side come to
+            # rest (led to the placing pose, or as far as it goes): let go here, arms still, before
+            # handing back (a policy that is ahead would lift its arms while its grippers open and
+            # drag the object up). Not while its side is still going down: the board's centre is
+            # down with one side on the table, and a let-go mid-lowering is no release a policy
+            # meets on its own (Stage 1's demonstrators stop at the placing pose, then let go).
+            put_down = self.active.reason in PLACING and (self._down(object_height(env)) or not partner_holds)
+            self._letting_go |= put_down and self._own_arms_still_s >= STALL_S
+            let_go = not (put_down or self._letting_go) or (self._letting_go and self.robot not in self._holders(env))
             if self._calm_s >= HAND_BACK_S and let_go:
                 self._partner_wont_lower = (
                     self.active.reason in PLACING and not self._letting_go and self.partner in self._holders(env)
