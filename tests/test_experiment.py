@@ -24,6 +24,10 @@ from server.experiment.step_graph import StepError, built_on, needed_for
 from tests.support import recorded_events
 
 TINY_TIMEOUT_S = 900
+# One rollout per pipeline in the end-to-end run: its ten evals are most of its time (a failing
+# rollout runs to the timeout), and more rollouts per eval have their own test (the fan-out's).
+TINY_ROLLOUTS = 1
+TINY_SEEDS = list(range(1000, 1000 + TINY_ROLLOUTS))
 
 
 def test_wilson_intervals_match_the_published_formula() -> None:
@@ -372,12 +376,12 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
     # keeps about one core busy, and the suite's other worker (pytest -n 2) needs the second for its
     # real-time tests (the fan-out over stacks and hosts has tests of its own).
     argv = [sys.executable, "-m", "server.cli", "experiment", "--out", str(out), "--preset", "tiny", "--ablations"]
-    argv += ["--lockstep"]
+    argv += ["--lockstep", "--rollouts", str(TINY_ROLLOUTS)]
     first = subprocess.run(argv, capture_output=True, text=True, timeout=TINY_TIMEOUT_S)
     assert first.returncode == 0, first.stderr[-4000:]
     record = json.loads((out / "report.json").read_text())
     assert set(record["pipelines"]) == {p.key for p in (*PIPELINES, SCRIPTED, *SOLO, *ABLATED)}
-    assert all(row["success"]["total"] == 2 for row in record["pipelines"].values())
+    assert all(row["success"]["total"] == TINY_ROLLOUTS for row in record["pipelines"].values())
     assert record["pipelines"]["scripted"]["success"]["count"] >= 1, "the scripted reference completes the task"
     for name in ("report.md", "metrics.csv", "success.svg", "phase_sync.svg", "yield_wait.svg"):
         assert (out / name).stat().st_size > 0
@@ -401,7 +405,7 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
             for i in list_episodes(out / "dataset")[0]
             if i.stage == "eval" and method_of(i) == pipeline.method
         ]
-        assert len(judged) == 2
+        assert len(judged) == TINY_ROLLOUTS
         released = sum("A" in f.premature_release for f in judged), sum("A" in f.held_lifted for f in judged)
         lowered = sum(f.premature_lowering for f in judged), sum(f.lifted for f in judged)
         row = next(line for line in table.splitlines() if line.startswith(f"| {pipeline.title} | {pipeline.method} |"))
@@ -463,7 +467,7 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
             variations.setdefault(int(info.meta["seed"]), set()).add(info.meta["variation"])
         else:  # a Stage-1 policy alone: the compliant partner in the other robot's place
             assert {info.channels.get(f"/robot/{r}/state", 0) > 0 for r in "AB"} == {True, False}
-    assert len(seeds) == 10 and all(sorted(s) == [1000, 1001] for s in seeds.values()), seeds
+    assert len(seeds) == 10 and all(sorted(s) == TINY_SEEDS for s in seeds.values()), seeds
     assert all(len(v) == 1 for v in variations.values()), "every pipeline met the same variation per seed"
 
     # Run again: every step is reused, nothing is collected, trained or evaluated twice.
@@ -477,7 +481,9 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
 
     # Redo Stage 3: it and what was built on it are forgotten and their files moved aside, nothing
     # else; the report says so, with the code each step ran.
-    redo = Experiment(ExperimentConfig(out=out, preset="tiny", ablations=True, lockstep=True, redo=["stage3"]))
+    redo = Experiment(
+        ExperimentConfig(out=out, preset="tiny", ablations=True, lockstep=True, rollouts=TINY_ROLLOUTS, redo=["stage3"])
+    )
     redo._redo(["stage3"], built_on(["stage3"], {name: needs for name, needs, _ in redo.plan(True)}))
     stale = {"stage3", "train pi_A3", "eval sai"}
     left = json.loads((out / "experiment.json").read_text())["steps"]
@@ -487,7 +493,7 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
     assert not (out / "checkpoints" / "pi_A3.pt").exists()
     (superseded,) = (out / "superseded").iterdir()
     moved = [info.stage for info in list_episodes(superseded)[0]]
-    assert sorted(moved) == ["eval", "eval", "stage3"], moved
+    assert sorted(moved) == ["eval"] * TINY_ROLLOUTS + ["stage3"], moved
     assert (superseded / "checkpoints" / "pi_A3.pt").is_file()
     assert set(json.loads((superseded / "steps.json").read_text())) == stale
     header = redo.report() and (out / "report.md").read_text().split("## ")[0]
