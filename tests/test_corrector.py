@@ -493,11 +493,15 @@ def test_a_side_held_up_alone_after_the_partner_let_go_is_put_down_and_let_go() 
     for _ in range(round(STALL_S / TICK_S) - 1):  # at the placing pose, not yet at rest for STALL_S
         corrector.decide(_arms("A", PLACED_SHOULDER), _arms("B", -0.5), _board(0.62, "A"))
         assert np.allclose(corrector.target()[list(GRIPPERS)], 1.0)
-    for _ in range(round(HAND_BACK_S / TICK_S) + 2):  # down and at rest: A lets go, then hands back
+    for _ in range(round(HAND_BACK_S / TICK_S) + 2):  # down and at rest: A lets go...
         corrector.decide(_arms("A", PLACED_SHOULDER), _arms("B", -0.5), _board(0.62, "A"))
     assert corrector.active is not None and np.allclose(corrector.target()[list(GRIPPERS)], 0.0)
-    corrector.decide(_arms("A", PLACED_SHOULDER), _arms("B", -0.5), _board(0.62, ""))
-    assert corrector.active is None
+    # ... and hands back HAND_BACK_S after it has let go: the opening is part of the correction.
+    released = [
+        corrector.decide(_arms("A", PLACED_SHOULDER), _arms("B", -0.5), _board(0.62, ""))
+        for _ in range(round(HAND_BACK_S / TICK_S) + 1)
+    ]
+    assert all(r is not None for r in released[:-2]) and released[-1] is None, released
     brief = Corrector("painting")
     brief.decide(_arms("A", -0.15), _arms("B", -0.15), _board(0.62))
     brief.decide(_arms("A", -0.3, shoulder_velocity=-0.2), _arms("B", -0.3, -0.2), _board(0.66))

@@ -29,8 +29,8 @@ intervenes on one robot only near a coordination failure, on only the dims that 
   once the partner has moved on, its base MOVED_M or an arm joint MOVED_RAD from where it
   stood: a jitter in place is no move). Once it is down and the watched robot's shoulders have
   been at rest for STALL_S (not while its side still comes down), it lets go itself, arms still,
-  then hands back. Once the partner has let go, it puts its own side down alone (led to the
-  placing pose) and lets go there, at rest.
+  and hands back HAND_BACK_S after it has let go. Once the partner has let go, it puts its own
+  side down alone (led to the placing pose) and lets go there, at rest.
 - The watched robot lowers its side while the object is lifted and the partner, still holding,
   is stalled or paused (a phase mismatch at place; on the tablecloth, one side lowering while the
   other holds the cloth up): hold its arms up with the partner's and lower them as it lowers,
@@ -316,7 +316,6 @@ class Corrector:
             return self.active
         self._lead_down(partner, paused, partner_holds)
         if self._resolved(self.active, own, partner, env, paused):
-            self._calm_s += TICK_S
             # Put down (together, or alone once the partner let go), and this robot's side come to
             # rest (led to the placing pose, or as far as it goes): let go here, arms still, before
             # handing back (a policy that is ahead would lift its arms while its grippers open and
@@ -326,7 +325,10 @@ class Corrector:
             put_down = self.active.reason in PLACING and (self._down(object_height(env)) or not partner_holds)
             self._letting_go |= put_down and self._own_arms_still_s >= STALL_S
             let_go = not (put_down or self._letting_go) or (self._letting_go and self.robot not in self._holders(env))
-            if self._calm_s >= HAND_BACK_S and let_go:
+            # In phase only once it has let go: HAND_BACK_S with the grippers open is part of the
+            # correction (handed back as they opened, the opening was a label for 2 ticks).
+            self._calm_s = self._calm_s + TICK_S if let_go else 0.0
+            if self._calm_s >= HAND_BACK_S:
                 self._partner_wont_lower = (
                     self.active.reason in PLACING and not self._letting_go and self.partner in self._holders(env)
                 )
