@@ -6,7 +6,9 @@ opens them by then too, the samples' loss weight, and whether a person drove the
 that tick (the recorded mask: the demonstrator in Stage 1, the corrector in Stage 3). Run from
 the repository root with a run folder:
 
-    .venv/bin/python docs/experiments/painting-act-seeds/stage3-holds/release_openloop.py RUN_DIR
+    .venv/bin/python docs/experiments/painting-act-seeds/stage3-holds/release_openloop.py RUN_DIR [PI_A3]
+
+PI_A3: another checkpoint in pi_A3's place (one trained outside the run, on its dataset).
 """
 
 import json
@@ -26,8 +28,9 @@ OPEN, CLOSED = 0.5, 0.9
 AHEAD = 25  # ticks: 0.5 s
 
 
-def main(root: Path) -> None:
-    models = {name: load_model(root / "checkpoints" / f"{name}.pt")[0] for name in ("pi_A1", "pi_A3")}
+def main(root: Path, pi_a3: Path | None = None) -> None:
+    paths = {"pi_A1": root / "checkpoints" / "pi_A1.pt", "pi_A3": pi_a3 or root / "checkpoints" / "pi_A3.pt"}
+    models = {name: load_model(path)[0] for name, path in paths.items()}
     settings = json.loads((root / "experiment.json").read_text())["preset"]  # the weights pi_A3 was trained with
     print("| stage | release samples | driven by a person | mean weight | pi_A1 opens too | pi_A3 opens too |")
     print("|---|---|---|---|---|---|")
@@ -66,4 +69,6 @@ def main(root: Path) -> None:
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]))
+    if len(sys.argv) not in (2, 3):
+        sys.exit(__doc__)
+    main(Path(sys.argv[1]), Path(sys.argv[2]) if len(sys.argv) == 3 else None)
