@@ -40,6 +40,7 @@ def main(root: Path, pi_a3: Path | None = None) -> None:
             history_frames=model.config.history_frames,
             history_start=model.config.history_start,
             chunk=model.config.chunk,
+            cameras=tuple(model.config.cameras),  # a run with --cameras: its policies see them
             stages=(stage,),
             robots=("A",),
             intervention_weight=settings["intervention_weight"],
