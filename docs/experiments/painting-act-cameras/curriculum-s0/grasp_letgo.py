@@ -41,8 +41,8 @@ def main(runs: list[Path]) -> None:
     for run in runs:
         found: dict[str, list[tuple[int, int, bool]]] = {}
         for info in list_episodes(run / "dataset")[0]:
-            if info.stage != "eval" or len(info.policies) != 2:
-                continue
+            if info.stage != "eval" or len(info.policies) != 2 or info.outcome == "aborted":
+                continue  # a rollout stopped mid-way is run again, and the report leaves it out
             a = load_episode(info.path, ("A",)).robots["A"]
             ticks = let_goes(a.position[:, LEFT_GRIPPER])
             early = bool(ticks) and abs(a.position[ticks[0], 1] - a.position[0, 1]) < 0.02
