@@ -304,7 +304,8 @@ class Corrector:
         self._observe_edge(env)
         self._observe_alone(env)
         self._follow = partner_base_command(self.task, own.position, partner)
-        partner_holds = self.partner in self._holders(env)
+        holders = self._holders(env)
+        partner_holds = self.partner in holders
         placing = self.active is not None and self.active.reason in PLACING
         if partner_holds or not placing:  # once it let go, its arms (retreating) no longer move the object
             self._partner_shoulders = np.asarray(partner.position, dtype=float)[list(SHOULDERS)]
@@ -324,14 +325,13 @@ class Corrector:
             # meets on its own (Stage 1's demonstrators stop at the placing pose, then let go).
             put_down = self.active.reason in PLACING and (self._down(object_height(env)) or not partner_holds)
             self._letting_go |= put_down and self._own_arms_still_s >= STALL_S
-            let_go = not (put_down or self._letting_go) or (self._letting_go and self.robot not in self._holders(env))
+            released = self._letting_go and self.robot not in holders
+            let_go = released if put_down or self._letting_go else True
             # In phase only once it has let go: HAND_BACK_S with the grippers open is part of the
             # correction (handed back as they opened, the opening was a label for 2 ticks).
             self._calm_s = self._calm_s + TICK_S if let_go else 0.0
             if self._calm_s >= HAND_BACK_S:
-                self._partner_wont_lower = (
-                    self.active.reason in PLACING and not self._letting_go and self.partner in self._holders(env)
-                )
+                self._partner_wont_lower = self.active.reason in PLACING and not self._letting_go and partner_holds
                 self._partner_pose_given_up = np.asarray(partner.position, dtype=float)
                 self.active = None
                 self._frozen = None
