@@ -178,6 +178,11 @@ class DatasetReader:
     def __len__(self) -> int:
         return len(self._index)
 
+    def where(self, i: int) -> tuple[int, int]:
+        """Sample i's episode index and tick, without building the sample (to pick a few of many)."""
+        number, tick = self._index[i]
+        return self._tracks[number].episode.info.index, tick
+
     def sample(self, i: int) -> dict[str, np.ndarray]:
         out, track, at = self._sample_without_images(i)
         for name, topic in zip(self.config.cameras, track.camera_topics, strict=True):

@@ -22,6 +22,7 @@ from policies.distributed import weights_digest
 from policies.encoders import MinMaxNormalizer, Normalizer, masked_mean
 from policies.history import HistoryBuffer
 from policies.interface import Observation
+from policies.openloop import predicted_chunk, reader_for
 from policies.training import TrainConfig, heldout_by_stage, heldout_episodes, heldout_loss, load_model, train
 from server.protocol.layout import BASE
 from tests.support import read_log, spawn_cli
@@ -136,10 +137,8 @@ def test_a_small_act_model_overfits_a_tiny_recorded_dataset(tiny_dataset: Path, 
     assert record["robot"] == "A" and len(record["manifest"]) == 2
     assert all(len(entry["sha256"]) == 64 for entry in record["manifest"])
     assert model.config.history_start == "held"  # tick 25 has slots before the start: both read them so
-    reader = DatasetReader(tiny_dataset, ReaderConfig(chunk=K, history_start="held"))
-    sample = reader.sample(25)
-    batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in sample.items() if k != "robot"}
-    predicted = model.predict_actions(batch)[0].numpy()
+    sample = reader_for(model, tiny_dataset).sample(25)  # read as the model was trained to read it
+    predicted = predicted_chunk(model, sample)
     error = np.abs(predicted - sample["target"])[sample["loss_mask"]].mean()
     assert error < 0.03, f"predicted actions are off by {error:.3f} (targets span 0 .. 0.49)"
 
@@ -204,10 +203,7 @@ def test_early_stopping_keeps_the_weights_of_the_best_heldout_report(tiny_datase
     assert record["steps_run"] == history[-1]["step"] == best["step"] + 30, "three reports after its best"
     assert record["best_step"] == best["step"]
     # The checkpoint holds the best report's weights: its held-out loss is that report's.
-    reader_config = ReaderConfig(
-        chunk=10, history_frames=model.config.history_frames, history_start=model.config.history_start
-    )
-    reader = DatasetReader(tiny_dataset, reader_config)
+    reader = reader_for(model, tiny_dataset)
     heldout = [e["index"] for e in record["manifest"] if e["split"] == "heldout"]
     data = {k: torch.from_numpy(v) for k, v in reader.arrays(images=True).items() if k != "robot"}
     keep = torch.isin(data["episode"], torch.tensor(heldout, dtype=data["episode"].dtype))

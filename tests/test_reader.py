@@ -110,6 +110,14 @@ def find(reader: DatasetReader, episode: int, robot: str, tick: int) -> dict[str
     raise AssertionError(f"no sample {episode}/{robot}/{tick}")
 
 
+def test_where_names_each_samples_episode_and_tick_without_building_it(dataset: Path) -> None:
+    reader = DatasetReader(dataset, CONFIG)
+    assert len(reader) > 5
+    assert [reader.where(i) for i in range(len(reader))] == [
+        (int(reader.sample(i)["episode"]), int(reader.sample(i)["tick"])) for i in range(len(reader))
+    ]
+
+
 def test_an_intervention_sample_has_its_history_chunk_mask_and_weight(dataset: Path) -> None:
     reader = DatasetReader(dataset, ReaderConfig(**{**CONFIG.__dict__, "stages": ("stage3",)}))
     # Robot A, supervised while a correction lies ahead (ticks 0..4); robot B only by an override.

@@ -11,9 +11,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from datastore.reader import DatasetReader, ReaderConfig
+from policies.openloop import predicted_chunk, reader_for
 from policies.training import load_model
 from server.protocol.layout import BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
 
@@ -24,23 +23,19 @@ GROUPS = {"base": list(BASE), "arms": [*LEFT_ARM, *RIGHT_ARM], "grippers": [LEFT
 
 def probe(run: Path, name: str) -> str:
     model, _ = load_model(run / "checkpoints" / f"{name}.pt")
-    config = ReaderConfig(
-        history_frames=model.config.history_frames,
-        history_start=model.config.history_start,
-        chunk=model.config.chunk,
+    reader = reader_for(
+        model,
+        run / "dataset",
         stages=("stage1",),
         robots=("A",),
     )
-    reader = DatasetReader(run / "dataset", config)
     errors: dict[str, list[float]] = {group: [] for group in GROUPS}
     early_close = open_target = 0
     for i in range(len(reader)):
         sample = reader.sample(i)
         if not WINDOW_S[0] <= int(sample["tick"]) * TICK_S <= WINDOW_S[1]:
             continue
-        batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in sample.items() if k != "robot"}
-        with torch.no_grad():
-            chunk = model.predict_actions(batch)[0].numpy()
+        chunk = predicted_chunk(model, sample)
         target = sample["target"]
         for group, dims in GROUPS.items():
             errors[group].append(float(np.abs(chunk[:10, dims] - target[:10, dims]).mean()))

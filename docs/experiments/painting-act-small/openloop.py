@@ -8,9 +8,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from datastore.reader import DatasetReader, ReaderConfig
+from policies.openloop import predicted_chunk, reader_for
 from policies.training import load_model
 from server.protocol.layout import LEFT_GRIPPER, RIGHT_GRIPPER
 
@@ -21,22 +20,18 @@ TICK_S = 0.02
 def main(root: Path) -> None:
     for name, stages in (("pi_B1", ("stage1",)), ("pi_B2", ("stage2",))):
         model, _ = load_model(root / "checkpoints" / f"{name}.pt")
-        config = ReaderConfig(
-            history_frames=model.config.history_frames,
-            history_start=model.config.history_start,
-            chunk=model.config.chunk,
+        reader = reader_for(
+            model,
+            root / "dataset",
             stages=stages,
             robots=("B",),
         )
-        reader = DatasetReader(root / "dataset", config)
         errors, predicted, wanted = [], [], []
         for i in range(len(reader)):
             sample = reader.sample(i)
             if not 1.8 <= int(sample["tick"]) * TICK_S <= 3.6:
                 continue
-            batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in sample.items() if k != "robot"}
-            with torch.no_grad():
-                chunk = model.predict_actions(batch)[0].numpy()
+            chunk = predicted_chunk(model, sample)
             errors.append(np.abs(chunk[:10, GRIPPERS] - sample["target"][:10, GRIPPERS]).mean())
             wanted.append(sample["target"][0, GRIPPERS].mean())
             predicted.append(chunk[0, GRIPPERS].mean())

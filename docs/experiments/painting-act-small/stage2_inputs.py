@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from datastore.reader import DatasetReader, ReaderConfig
+from policies.openloop import predicted_chunk, reader_for
 from policies.training import load_model
 from server.protocol.layout import DIM_NAMES
 
@@ -28,15 +28,13 @@ STRIDE = 5  # every 5th sample
 
 
 def samples(root: Path, model, stage: str) -> list[dict]:
-    config = ReaderConfig(
-        history_frames=model.config.history_frames,
-        history_start=model.config.history_start,
-        chunk=model.config.chunk,
+    reader = reader_for(
+        model,
+        root / "dataset",
         stages=(stage,),
         robots=("A",),
         supervised_only=False,  # in Stage 2 a policy drove A: its samples are no label, but they are its inputs
     )
-    reader = DatasetReader(root / "dataset", config)
     return [reader.sample(i) for i in range(0, len(reader), STRIDE)]
 
 
@@ -60,9 +58,7 @@ def main(root: Path, checkpoint: Path) -> None:
             state = np.asarray(s["state"])[-1]
             if state[3 + 1] >= SHOULDER_UP:
                 continue
-            batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in s.items() if k != "robot"}
-            with torch.no_grad():
-                vy = float(model.predict_actions(batch)[0, 0, 1])
+            vy = float(predicted_chunk(model, s)[0, 1])
             rows.append((state[1], vy, float(s["target"][0, 1])))
         at_stop = [i for i, s in enumerate(chosen) if state_lifted_at(np.asarray(s["state"])[-1], 0.2, 0.3)]
         stopping[stage] = norm(newest[at_stop]).numpy().mean(axis=0)

@@ -10,9 +10,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from datastore.reader import DatasetReader, ReaderConfig
+from policies.openloop import predicted_chunk, reader_for
 from policies.training import load_model
 
 BASE_VY = 1
@@ -28,23 +27,19 @@ def main(root: Path, earlier: Path | None) -> None:
         models["pi_A3 (3 Stage-3 episodes)"] = earlier
     for name, path in models.items():
         model, _ = load_model(path)
-        config = ReaderConfig(
-            history_frames=model.config.history_frames,
-            history_start=model.config.history_start,
-            chunk=model.config.chunk,
+        reader = reader_for(
+            model,
+            root / "dataset",
             stages=("stage1",),
             robots=("A",),
         )
-        reader = DatasetReader(root / "dataset", config)
         wanted, predicted = [], []
         for i in range(len(reader)):
             sample = reader.sample(i)
             target = sample["target"][:10, BASE_VY]
             if not (sample["loss_mask"][:10, BASE_VY].all() and abs(target.mean()) > CARRYING):
                 continue
-            batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in sample.items() if k != "robot"}
-            with torch.no_grad():
-                chunk = model.predict_actions(batch)[0].numpy()
+            chunk = predicted_chunk(model, sample)
             wanted.append(target.mean())
             predicted.append(chunk[:10, BASE_VY].mean())
         w, p = np.abs(wanted), np.abs(predicted)

@@ -9,9 +9,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from datastore.reader import DatasetReader, ReaderConfig
+from policies.openloop import predicted_chunk, reader_for
 from policies.training import load_model
 
 VX, STATE_VX = 0, 17  # vx in the action, and in the state (position 17 + velocity 17)
@@ -19,20 +18,16 @@ VX, STATE_VX = 0, 17  # vx in the action, and in the state (position 17 + veloci
 
 def main(root: Path) -> None:
     model, _ = load_model(root / "checkpoints" / "pi_A1.pt")
-    config = ReaderConfig(
-        history_frames=model.config.history_frames,
-        history_start=model.config.history_start,
-        chunk=model.config.chunk,
+    reader = reader_for(
+        model,
+        root / "dataset",
         stages=("stage1",),
         robots=("A",),
     )
-    reader = DatasetReader(root / "dataset", config)
     predicted, wanted, moving = [], [], []
     for i in range(len(reader)):
         sample = reader.sample(i)
-        batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in sample.items() if k != "robot"}
-        with torch.no_grad():
-            predicted.append(model.predict_actions(batch)[0, 0, VX].item())
+        predicted.append(float(predicted_chunk(model, sample)[0, VX]))
         wanted.append(float(sample["target"][0, VX]))
         moving.append(abs(float(sample["state"][-1, STATE_VX])) > 0.03)
     p, w, mv = np.array(predicted), np.array(wanted), np.array(moving)

@@ -10,10 +10,7 @@ repository root with a run folder:
 import sys
 from pathlib import Path
 
-import numpy as np
-import torch
-
-from datastore.reader import DatasetReader, ReaderConfig
+from policies.openloop import predicted_chunk, reader_for
 from policies.training import load_model
 from server.protocol.layout import LEFT_GRIPPER, RIGHT_GRIPPER
 
@@ -25,18 +22,7 @@ NOT_CARRIED_M = 0.02
 
 def main(root: Path) -> None:
     models = {name: load_model(root / "checkpoints" / f"{name}.pt")[0] for name in ("pi_A1", "pi_A3")}
-    config = models["pi_A3"].config
-    reader = DatasetReader(
-        root / "dataset",
-        ReaderConfig(
-            history_frames=config.history_frames,
-            history_start=config.history_start,
-            chunk=config.chunk,
-            cameras=tuple(config.cameras),
-            stages=("stage1",),
-            robots=("A",),
-        ),
-    )
+    reader = reader_for(models["pi_A3"], root / "dataset", stages=("stage1",), robots=("A",))
     starts: dict[int, float] = {}
     opens = {name: 0 for name in models}
     checked = 0
@@ -49,9 +35,8 @@ def main(root: Path) -> None:
         if not (target[: AHEAD + 1, GRIPPERS].min() >= CLOSED and abs(base_y - starts[episode]) < NOT_CARRIED_M):
             continue
         checked += 1
-        batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in sample.items() if k != "robot"}
         for name, model in models.items():
-            predicted = model.predict_actions(batch)[0].numpy()
+            predicted = predicted_chunk(model, sample)
             opens[name] += bool(predicted[: AHEAD + 1, GRIPPERS].min() < OPEN)
     print("| pick-up samples (closed now and 0.5 s on, base not carried) | pi_A1 opens within 0.5 s | pi_A3 opens |")
     print("|---|---|---|")

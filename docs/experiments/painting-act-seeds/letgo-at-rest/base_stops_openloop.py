@@ -11,9 +11,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from datastore.reader import DatasetReader, ReaderConfig
+from policies.openloop import predicted_chunk, reader_for
 from policies.training import load_model
 
 BASE_VY = 1
@@ -23,17 +22,7 @@ EVERY = 4
 
 def main(root: Path) -> None:
     models = {name: load_model(root / "checkpoints" / f"{name}.pt")[0] for name in ("pi_A1", "pi_A3")}
-    config = models["pi_A3"].config
-    reader = DatasetReader(
-        root / "dataset",
-        ReaderConfig(
-            history_frames=config.history_frames,
-            history_start=config.history_start,
-            chunk=config.chunk,
-            stages=("stage3",),
-            robots=("A",),
-        ),
-    )
+    reader = reader_for(models["pi_A3"], root / "dataset", stages=("stage3",), robots=("A",))
     moving: dict[str, list[bool]] = {"labels": [], **{name: [] for name in models}}
     base_only = 0
     for i in range(len(reader)):
@@ -45,9 +34,8 @@ def main(root: Path) -> None:
         if (base_only - 1) % EVERY:
             continue
         moving["labels"].append(bool(abs(sample["target"][0, BASE_VY]) > MOVING))
-        batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in sample.items() if k != "robot"}
         for name, model in models.items():
-            predicted = model.predict_actions(batch)[0].numpy()
+            predicted = predicted_chunk(model, sample)
             moving[name].append(bool(abs(predicted[0, BASE_VY]) > MOVING))
     checked = len(moving["labels"])
     print(f"{base_only} base-only samples, {checked} checked")

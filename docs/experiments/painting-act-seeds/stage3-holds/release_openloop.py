@@ -16,10 +16,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from datastore.episode_arrays import load_episode
-from datastore.reader import DatasetReader, ReaderConfig
+from policies.openloop import predicted_chunk, reader_for
 from policies.training import load_model
 from server.protocol.layout import LEFT_GRIPPER, RIGHT_GRIPPER
 
@@ -35,18 +34,14 @@ def main(root: Path, pi_a3: Path | None = None) -> None:
     print("| stage | release samples | driven by a person | mean weight | pi_A1 opens too | pi_A3 opens too |")
     print("|---|---|---|---|---|---|")
     for stage in ("stage1", "stage3"):
-        model = models["pi_A3"]
-        config = ReaderConfig(
-            history_frames=model.config.history_frames,
-            history_start=model.config.history_start,
-            chunk=model.config.chunk,
-            cameras=tuple(model.config.cameras),  # a run with --cameras: its policies see them
+        reader = reader_for(  # a run with --cameras: its policies see them
+            models["pi_A3"],
+            root / "dataset",
             stages=(stage,),
             robots=("A",),
             intervention_weight=settings["intervention_weight"],
             intervention_ticks=settings["intervention_ticks"],
         )
-        reader = DatasetReader(root / "dataset", config)
         masks = {info.index: load_episode(info.path, ("A",)).robots["A"].mask for info in reader.episodes}
         weights, by_person, opens = [], [], {name: [] for name in models}
         for i in range(len(reader)):
@@ -58,10 +53,8 @@ def main(root: Path, pi_a3: Path | None = None) -> None:
                 continue  # the opening is not a label (a policy's own rollout)
             weights.append(float(sample["weight"]))
             by_person.append(bool(masks[int(sample["episode"])][int(sample["tick"]), GRIPPERS].any()))
-            batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in sample.items() if k != "robot"}
             for name, each in models.items():
-                with torch.no_grad():
-                    predicted = each.predict_actions(batch)[0].numpy()
+                predicted = predicted_chunk(each, sample)
                 opens[name].append(bool(predicted[AHEAD, GRIPPERS].max() < OPEN))
         n = len(weights)
         cells = [str(n), str(sum(by_person)), f"{np.mean(weights):.2f}" if n else "-"]
