@@ -15,6 +15,11 @@ A sample at tick t of one robot:
   `intervention_ticks` N > 0, an intervention (a run of such ticks) longer than N shares
   `intervention_weight` x N among its ticks, so one long hold weighs no more than a short
   correction (a tick of it may then weigh less than a demonstration's).
+With `lead_in` (the default), a stage 3 sample at one of the policy's own ticks just before an
+intervention learns the intervention's labels its chunk reaches (the person's actions ahead of
+it). Without, stage 3 supervises only samples at ticks a person drove, each its own
+intervention's labels to that intervention's end: a correction at a moment the policy cannot
+foresee (a partner paused at random) is then not learnt as a stop that may come any time.
 Neither the history nor the chunk crosses an offline gap of the robot (datastore/offline.py):
 each stretch of ticks between gaps is treated like an episode of its own.
 Episodes are chosen by stage, robot, task and outcome from their metadata (no full scan).
@@ -88,6 +93,7 @@ class ReaderConfig:
     outcomes: tuple[str, ...] = ()
     cameras: tuple[str, ...] = ()  # camera names ("top", "left_wrist", ...) to return images of
     supervised_only: bool = True  # skip samples whose loss mask is all zero
+    lead_in: bool = True  # stage 3: samples before an intervention learn the labels their chunk reaches
     partner_masks: bool = False  # also return each image's recorded partner mask (Stage 1 masking)
 
     def __post_init__(self) -> None:
@@ -107,6 +113,7 @@ class _Track:
     arrays: RobotArrays
     loss_mask: np.ndarray  # (T, 17)
     stretch_end: np.ndarray  # (T,) one past the last tick of each tick's stretch
+    label_end: np.ndarray  # (T,) one past the last tick whose labels a sample at each tick learns
     weight: np.ndarray  # (T,) each tick's loss weight
     camera_topics: list[str] = field(default_factory=list)
 
@@ -124,6 +131,19 @@ def loss_mask_for(recorded: np.ndarray, override: np.ndarray) -> np.ndarray:
     override drove. The stage is not consulted: an episode labelled stage1 whose robot a policy
     drove has an all-false mask, so training on a policy's own rollout cannot happen by accident."""
     return recorded.astype(bool) & ~override[:, None]
+
+
+def own_run_ends(flags: np.ndarray) -> np.ndarray:
+    """(T,) for each tick in a run of true flags, one past the run's last tick; for any other
+    tick, the tick itself (an empty span)."""
+    out = np.arange(len(flags))
+    end = len(flags)
+    for tick in range(len(flags) - 1, -1, -1):
+        if not flags[tick]:
+            end = tick
+        else:
+            out[tick] = end
+    return out
 
 
 def tick_weights(intervening: np.ndarray, weight: float, share_ticks: int) -> np.ndarray:
@@ -159,12 +179,16 @@ class DatasetReader:
                 ends = segment_ends(arrays.stretch_start)
                 intervening = (info.stage == INTERVENTION_STAGE) & arrays.mask.any(axis=1) & ~arrays.override
                 weight = tick_weights(intervening, self.config.intervention_weight, self.config.intervention_ticks)
-                track = _Track(episode, robot, arrays, loss_mask_for(arrays.mask, arrays.override), ends, weight)
+                labels_end = ends
+                if info.stage == INTERVENTION_STAGE and not self.config.lead_in:
+                    labels_end = np.minimum(ends, own_run_ends(intervening))
+                mask = loss_mask_for(arrays.mask, arrays.override)
+                track = _Track(episode, robot, arrays, mask, ends, labels_end, weight)
                 track.camera_topics = [self._camera_topic(episode, robot, name) for name in self.config.cameras]
                 number = len(self._tracks)
                 self._tracks.append(track)
                 for tick in range(len(arrays.stamp_ns)):
-                    if not self.config.supervised_only or track.loss_mask[tick : ends[tick]].any():
+                    if not self.config.supervised_only or track.loss_mask[tick : labels_end[tick]].any():
                         self._index.append((number, tick))
 
     @staticmethod
@@ -213,7 +237,8 @@ class DatasetReader:
         future = np.arange(t, t + k)
         inside = future < steps
         target = np.where(inside[:, None], arrays.action[np.clip(future, None, steps - 1)], 0.0)
-        loss_mask = np.where(inside[:, None], track.loss_mask[np.clip(future, None, steps - 1)], False)
+        labelled = future < int(track.label_end[t])
+        loss_mask = np.where(labelled[:, None], track.loss_mask[np.clip(future, None, steps - 1)], False)
         out = {
             "state": np.concatenate([arrays.position[at], arrays.velocity[at]], axis=1).astype(np.float32),
             "torques": arrays.torques[at].astype(np.float32),

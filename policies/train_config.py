@@ -41,6 +41,10 @@ class TrainConfig:
     """> 0: an intervention (a run of corrected Stage-3 ticks) longer than this many ticks shares
     intervention_weight x this among its ticks, so a long hold weighs as much as a short
     correction; 0: every corrected tick weighs intervention_weight (the SAI paper)."""
+    lead_in: bool = True
+    """Stage 3: a sample at one of the policy's own ticks just before an intervention learns the
+    labels its chunk reaches; --no-lead-in: only samples at ticks a person drove, each learning
+    its own intervention to that intervention's end."""
     seed: int = 0
     val_fraction: float = 0.1
     """Episodes held out (chosen by seed) for a held-out loss: floor(episodes x fraction) of each

@@ -144,6 +144,7 @@ def _train(config: TrainConfig, progress: bool, workers: Workers) -> TrainResult
             chunk=config.chunk,
             intervention_weight=config.intervention_weight,
             intervention_ticks=config.intervention_ticks,
+            lead_in=config.lead_in,
             stages=config.stages,
             robots=(config.robot,),
             tasks=config.tasks,

@@ -155,6 +155,7 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
         intervention_weight: float | None = None,
         intervention_ticks: int | None = None,
         finetune_lr: float | None = None,
+        lead_in: bool | None = None,
     ) -> list[str]:
         ran: list[str] = []
         config = ExperimentConfig(
@@ -164,6 +165,7 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
             intervention_weight=intervention_weight,
             intervention_ticks=intervention_ticks,
             finetune_lr=finetune_lr,
+            lead_in=lead_in,
         )
         more = Experiment(config)
         real_step = more._step
@@ -207,17 +209,24 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
     assert resumed(3, 1.0, 25, finetune_lr=2e-5) == []
     with pytest.raises(ValueError, match="finetune_lr must be in"):
         ExperimentConfig(out=tmp_path, finetune_lr=float("nan"))
+    # So does Stage 3 without the lead-in.
+    assert resumed(3, 1.0, 25, 2e-5, lead_in=False) == ["train pi_A3", "eval sai"]
+    state = json.loads((tmp_path / "experiment.json").read_text())
+    assert state["redone"][-1]["asked"] == ["lead_in True -> False"] and state["preset"]["lead_in"] is False
+    assert resumed(3, 1.0, 25, 2e-5, lead_in=False) == []
     # Not given again, the folder keeps what it was trained with (the preset's defaults are not
     # asked for), and the command its report gives makes the same run in a new folder.
     assert resumed(3) == []
     kept = Experiment(ExperimentConfig(out=tmp_path, preset="tiny", stage3_episodes=3))
-    assert (kept.settings.intervention_weight, kept.settings.intervention_ticks, kept.settings.finetune_lr) == (
+    settings = kept.settings
+    assert (settings.intervention_weight, settings.intervention_ticks, settings.finetune_lr, settings.lead_in) == (
         1.0,
         25,
         2e-5,
+        False,
     )
     line = command_line(kept.resuming_config())
-    assert "--intervention-weight 1.0 --intervention-ticks 25 --finetune-lr 2e-05" in line
+    assert "--intervention-weight 1.0 --intervention-ticks 25 --finetune-lr 2e-05 --lead-in False" in line
     import tyro
 
     again = tyro.cli(ExperimentConfig, args=line.split()[2:])
@@ -230,9 +239,11 @@ def test_a_run_from_before_the_defaults_changed_resumes_as_it_was_trained(tmp_pa
     Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))._save()
     state = json.loads((tmp_path / "experiment.json").read_text())
     del state["preset"]["finetune_lr"], state["preset"]["intervention_ticks"]  # written before they existed
+    del state["preset"]["lead_in"]
     (tmp_path / "experiment.json").write_text(json.dumps(state))
     old = Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
     assert (old.settings.finetune_lr, old.settings.intervention_ticks) == (1e-4, 0) and not old._changed
+    assert old.settings.lead_in is True  # trained with the lead-in, as every run before it
     assert "--intervention-ticks 0 --finetune-lr 0.0001" in command_line(old.resuming_config())
     asked = Experiment(ExperimentConfig(out=tmp_path, preset="tiny", finetune_lr=1e-5, intervention_ticks=50))
     assert asked._changed == {"finetune_lr": 1e-4, "intervention_ticks": 0}
@@ -582,8 +593,8 @@ def test_an_eval_names_at_least_one_policy() -> None:
 
 
 def test_the_training_seed_and_the_fine_tuning_rate_reach_the_trainer(tmp_path: Path, monkeypatch) -> None:
-    """pi_A(3) fine-tunes at --finetune-lr, every other policy at the trainer's default; all of
-    them with the run's training seed."""
+    """pi_A(3) fine-tunes at --finetune-lr (and without the lead-in when asked), every other
+    policy at the trainer's default; all of them with the run's training seed."""
     import policies.training
     from policies.train_config import TrainConfig
 
@@ -597,10 +608,12 @@ def test_the_training_seed_and_the_fine_tuning_rate_reach_the_trainer(tmp_path: 
         raise Seen
 
     monkeypatch.setattr(policies.training, "train", capture)
-    experiment = Experiment(ExperimentConfig(out=tmp_path, preset="tiny", train_seeds=[7], finetune_lr=2e-5))
+    config = ExperimentConfig(out=tmp_path, preset="tiny", train_seeds=[7], finetune_lr=2e-5, lead_in=False)
+    experiment = Experiment(config)
     for model in ("pi_A1", "pi_A3"):
         with pytest.raises(Seen):
             experiment._train(model, 10)
     assert seen["pi_A1"].lr == TrainConfig.lr and seen["pi_A3"].lr == 2e-5
     assert seen["pi_A1"].seed == seen["pi_A3"].seed == 7
     assert seen["pi_A3"].init == tmp_path / "checkpoints" / "pi_A1.pt"
+    assert seen["pi_A3"].lead_in is False

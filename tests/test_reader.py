@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from datastore import channels as ch
-from datastore.reader import DatasetReader, ReaderConfig, log_offsets, tick_weights
+from datastore.reader import DatasetReader, ReaderConfig, log_offsets, own_run_ends, tick_weights
 from datastore.recorder import EpisodeMeta, Recorder
 from server.protocol import messages as m
-from server.protocol.layout import BASE
+from server.protocol.layout import BASE, LEFT_ARM
 
 T0 = 1_800_000_000_000_000_000
 TICK_NS = 20_000_000
@@ -151,6 +151,39 @@ def test_an_intervention_longer_than_intervention_ticks_shares_their_weight(data
         ReaderConfig(intervention_ticks=-1)
     weights = tick_weights(np.array([1, 1, 1, 1, 0, 1, 0, 1, 1], dtype=bool), 4.0, 2)
     np.testing.assert_allclose(weights, [2.0, 2.0, 2.0, 2.0, 1.0, 4.0, 1.0, 4.0, 4.0])
+
+
+def test_without_lead_in_stage_3_learns_each_intervention_only_from_its_own_ticks(tmp_path: Path) -> None:
+    """A's base corrected on ticks 2-3, its arms on tick 5 (K = 4). With lead-in, the policy's own
+    ticks 0, 1 and 4 learn the labels their chunks reach; without, only ticks 2, 3 and 5 are
+    samples, each learning its own intervention to its end, not the next one."""
+    arms = [i in LEFT_ARM for i in range(17)]
+    recorder = Recorder(tmp_path)
+    try:
+        recorder.start_episode(EpisodeMeta(stage="stage3", task="painting", teleoperated="A", operator="Ada"))
+        record_robot(recorder, "A", 8, {2: base_only(), 3: base_only(), 4: [False] * 17, 5: arms, 6: [False] * 17})
+        recorder.stop_episode("success")
+    finally:
+        recorder.close()
+    with_lead_in = DatasetReader(tmp_path, ReaderConfig(**{**CONFIG.__dict__, "robots": ("A",)}))
+    assert [with_lead_in.where(i)[1] for i in range(len(with_lead_in))] == [0, 1, 2, 3, 4, 5]
+    assert find(with_lead_in, 1, "A", 0)["loss_mask"][2:, list(BASE)].all()
+    assert find(with_lead_in, 1, "A", 2)["loss_mask"][3, list(LEFT_ARM)].all()  # tick 5, the next intervention
+    own = DatasetReader(tmp_path, ReaderConfig(**{**CONFIG.__dict__, "robots": ("A",), "lead_in": False}))
+    assert [own.where(i)[1] for i in range(len(own))] == [2, 3, 5]
+    expected = np.zeros((4, 17), dtype=bool)
+    expected[:2, list(BASE)] = True
+    assert (find(own, 1, "A", 2)["loss_mask"] == expected).all()  # not tick 5's arms
+    expected[1] = False
+    assert (find(own, 1, "A", 3)["loss_mask"] == expected).all()  # tick 3 only
+    np.testing.assert_array_equal(find(own, 1, "A", 3)["target"], find(with_lead_in, 1, "A", 3)["target"])
+    assert find(own, 1, "A", 5)["loss_mask"][0, list(LEFT_ARM)].all() and find(own, 1, "A", 5)["weight"] == 3.0
+    # Demonstrations are the same either way.
+    demos = record_demo(tmp_path / "demo", ticks=6)
+    for lead_in in (True, False):
+        reader = DatasetReader(demos, ReaderConfig(**{**CONFIG.__dict__, "lead_in": lead_in}))
+        assert len(reader) == 6 and reader.sample(2)["loss_mask"][:4].all()
+    np.testing.assert_array_equal(own_run_ends(np.array([0, 1, 1, 0, 1], dtype=bool)), [0, 3, 3, 3, 5])
 
 
 def test_a_demonstration_is_supervised_everywhere_and_zero_past_its_end(dataset: Path) -> None:

@@ -34,6 +34,7 @@ class Preset:
     # outweighs the demonstrations, and the fine-tune stays near pi_A(1).
     intervention_ticks: int = 50
     finetune_lr: float = 1e-5  # pi_A(3)'s learning rate, from pi_A(1)'s weights (training's own is 1e-4)
+    lead_in: bool = True  # pi_A(3) also learns an intervention from the policy's ticks just before it
 
 
 # Stage 3 collects about 30% as many episodes as Stage 1 gave robot A (the paper's ratio).
@@ -125,6 +126,11 @@ class ExperimentConfig:
     """Override the preset's learning rate of pi_A(3)'s fine-tuning from pi_A(1) (1e-5; every other
     policy trains at 1e-4). Changed on a finished run, pi_A(3) is trained again and SAI evaluated
     again."""
+    lead_in: bool | None = None
+    """Override the preset's Stage-3 lead-in (on): pi_A(3) also learns each intervention's labels
+    from the policy's own ticks just before it, whose chunks reach into it; --lead-in False: only
+    from the ticks the corrector drove (datastore/reader.py). Changed on a finished run, pi_A(3) is
+    trained again and SAI evaluated again."""
     collect_seed: int = 0
     """Episode i of a stage resets the scene with collect_seed + i + the stage's offset
     (stage 1 A 0, stage 1 B 100, stage 2 200, stage 3 300)."""
@@ -236,6 +242,8 @@ class ExperimentConfig:
             overrides["intervention_ticks"] = self.intervention_ticks
         if self.finetune_lr is not None:
             overrides["finetune_lr"] = self.finetune_lr
+        if self.lead_in is not None:
+            overrides["lead_in"] = self.lead_in
         return replace(PRESETS[self.preset], **overrides)
 
     @property

@@ -11,7 +11,7 @@ from pathlib import Path
 from rich.console import Console
 
 from .config import ExperimentConfig
-from .run import RETRAINED, STATE_FILE, Experiment, command_line, machine
+from .run import RETRAINED, STATE_FILE, Experiment, command_line, machine, shown
 from .seed_report import SeedRun, write_seed_report
 
 
@@ -33,8 +33,8 @@ def run_over_seeds(config: ExperimentConfig, out: Console | None = None) -> dict
     for experiment in experiments[1:]:
         differ = [name for name in RETRAINED if getattr(experiment.settings, name) != getattr(settings, name)]
         if differ:
-            had = ", ".join(f"{name} {getattr(settings, name):g}" for name in differ)
-            now = ", ".join(f"{name} {getattr(experiment.settings, name):g}" for name in differ)
+            had = ", ".join(f"{name} {shown(getattr(settings, name))}" for name in differ)
+            now = ", ".join(f"{name} {shown(getattr(experiment.settings, name))}" for name in differ)
             raise ValueError(
                 f"{experiments[0].root} has {had} but {experiment.root} has {now}: give "
                 + " ".join(f"--{name.replace('_', '-')}" for name in differ)

@@ -78,6 +78,7 @@ RETRAINED = {
     "intervention_weight": ("train pi_A3",),
     "intervention_ticks": ("train pi_A3",),
     "finetune_lr": ("train pi_A3",),
+    "lead_in": ("train pi_A3",),
 }
 # The preset's episode counts that may grow on a finished run, and the collection steps they size.
 GROWABLE = {"stage1_episodes": ("stage1-A", "stage1-B"), "stage2_episodes": ("stage2",), "stage3_episodes": ("stage3",)}
@@ -95,6 +96,11 @@ MODELS = {
 }
 # The policies each later collection stage deploys, per robot.
 DEPLOYED = {"stage2": {"A": "pi_A1"}, "stage3": {"A": "pi_A1", "B": "pi_B2"}}
+
+
+def shown(setting: float) -> str:
+    """A training setting as the redo record and errors name it: 5, 1e-05, True."""
+    return str(setting) if isinstance(setting, bool) else f"{setting:g}"
 
 
 def node_name(model: str) -> str:
@@ -148,6 +154,7 @@ class Experiment:
         state.get("preset", {}).setdefault("intervention_weight", 5.0)  # before it could be set: the default
         state.get("preset", {}).setdefault("intervention_ticks", 0)  # before it could be set: per tick
         state.get("preset", {}).setdefault("finetune_lr", 1e-4)  # before it could be set: the trainer's
+        state.get("preset", {}).setdefault("lead_in", True)  # before it could be set: always
         for name in RETRAINED:
             had, now = state.get("preset", {})[name], getattr(self.settings, name)
             if getattr(self.config, name) is None:
@@ -261,7 +268,9 @@ class Experiment:
             self._save()
         if self._changed:  # a training setting changed: its steps and what was built on them redone
             retrained = [step for name in self._changed for step in RETRAINED[name]]
-            asked = [f"{name} {had:g} -> {getattr(self.settings, name):g}" for name, had in self._changed.items()]
+            asked = [
+                f"{name} {shown(had)} -> {shown(getattr(self.settings, name))}" for name, had in self._changed.items()
+            ]
             self._redo(asked, built_on(retrained, every_step))  # saves the state
             self._changed = {}
         plan = self.plan()
@@ -489,6 +498,7 @@ class Experiment:
             d_model=self.settings.d_model,
             intervention_weight=self.settings.intervention_weight,
             intervention_ticks=self.settings.intervention_ticks,
+            lead_in=self.settings.lead_in,
             history_token=ablation.get("history_token", True),
             cascaded_head=ablation.get("cascaded_head", True),
             init=None if init is None else self._checkpoint(init),
@@ -762,7 +772,7 @@ def command_line(config: ExperimentConfig) -> str:
         if f.name in ("out", "redo") or value == default:  # a redo acts once: resuming does not repeat it
             continue
         flag = "--" + f.name.replace("_", "-")
-        if isinstance(value, bool):
+        if isinstance(value, bool) and isinstance(default, bool):  # a flag pair; a bool | None takes a value
             argv.append(flag if value else f"--no-{f.name.replace('_', '-')}")
         elif isinstance(value, BusConfig):
             argv += value.cli_options()
