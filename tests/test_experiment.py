@@ -156,6 +156,7 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
         intervention_ticks: int | None = None,
         finetune_lr: float | None = None,
         lead_in: bool | None = None,
+        stage3_pause_known: bool | None = None,
     ) -> list[str]:
         ran: list[str] = []
         config = ExperimentConfig(
@@ -166,6 +167,7 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
             intervention_ticks=intervention_ticks,
             finetune_lr=finetune_lr,
             lead_in=lead_in,
+            stage3_pause_known=stage3_pause_known,
         )
         more = Experiment(config)
         real_step = more._step
@@ -214,6 +216,11 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
     state = json.loads((tmp_path / "experiment.json").read_text())
     assert state["redone"][-1]["asked"] == ["lead_in True -> False"] and state["preset"]["lead_in"] is False
     assert resumed(3, 1.0, 25, 2e-5, lead_in=False) == []
+    # A corrector not told of B's pause collects Stage 3 again, and what was built on it.
+    assert resumed(3, 1.0, 25, 2e-5, False, stage3_pause_known=False) == ["stage3", "train pi_A3", "eval sai"]
+    state = json.loads((tmp_path / "experiment.json").read_text())
+    assert state["redone"][-1]["asked"] == ["stage3_pause_known True -> False"]
+    assert resumed(3, 1.0, 25, 2e-5, False, stage3_pause_known=False) == []
     # Not given again, the folder keeps what it was trained with (the preset's defaults are not
     # asked for), and the command its report gives makes the same run in a new folder.
     assert resumed(3) == []
@@ -225,8 +232,10 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
         2e-5,
         False,
     )
+    assert settings.stage3_pause_known is False
     line = command_line(kept.resuming_config())
-    assert "--intervention-weight 1.0 --intervention-ticks 25 --finetune-lr 2e-05 --lead-in False" in line
+    expected = "--intervention-weight 1.0 --intervention-ticks 25 --finetune-lr 2e-05 --lead-in False"
+    assert expected + " --stage3-pause-known False" in line
     import tyro
 
     again = tyro.cli(ExperimentConfig, args=line.split()[2:])
@@ -462,6 +471,7 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
         assert {r: Path(p["checkpoint"]).name for r, p in info.policies.items()} == {"A": "pi_A1.pt", "B": "pi_B2.pt"}
         pause = json.loads(info.meta["notes"])["pause"]
         assert (pause["robot"], pause["at"]) == ("B", "enter_path"), "the first pause is the eval's"
+        assert pause["known"] is True, "the corrector is told of the pause by default"
         assert set(json.loads(info.meta["variation"])) == {"A", "B"}
         # The stop notes list the corrector's corrections: one dims choice recorded for each (at
         # its takeover, or when a correction under way takes more dims on).

@@ -127,7 +127,10 @@ class Collector:
         variations: tuple[m.DeploymentVariation, m.DeploymentVariation],
         pause_at: str,
         pause_s: tuple[float, float],
+        pause_known: bool = True,
     ) -> CollectedEpisode:
+        """One joint rollout with B paused once after `pause_at`; the corrector is told of the
+        pause when `pause_known` (else it sees B standing still, as a stall)."""
         if pause_at not in [c.name for c in checkpoints(self.task)]:
             raise ValueError(f"no checkpoint {pause_at!r} to pause after in {self.task}")
         pause_len = round(float(np.random.default_rng([seed, 3]).uniform(*pause_s)), 2)
@@ -145,13 +148,14 @@ class Collector:
                 self.operator.call("pause", robot="B", duration_s=pause_len)
                 paused_until[0] = now_s + pause_len
             until = paused_until[0]
-            self.operator.correct_tick(corrector, "corrector", paused=until is not None and now_s < until)
+            told = pause_known and until is not None and now_s < until
+            self.operator.correct_tick(corrector, "corrector", paused=told)
             return tracker.done
 
         def summary() -> str:
             return "corrections: " + (", ".join(_corrections(corrector)) or "none")
 
-        notes = {"corrector": "A", "pause": {"robot": "B", "at": pause_at, "seconds": pause_len}}
+        notes = {"corrector": "A", "pause": {"robot": "B", "at": pause_at, "seconds": pause_len, "known": pause_known}}
         episode = self._episode("stage3", seed, ("A", "B"), notes, begin, step, summary)
         episode.interventions = len(corrector.corrections)
         episode.corrections = _corrections(corrector)

@@ -35,6 +35,7 @@ class Preset:
     intervention_ticks: int = 50
     finetune_lr: float = 1e-5  # pi_A(3)'s learning rate, from pi_A(1)'s weights (training's own is 1e-4)
     lead_in: bool = True  # pi_A(3) also learns an intervention from the policy's ticks just before it
+    stage3_pause_known: bool = True  # the Stage-3 corrector is told B is paused (a person who pressed Pause knows)
 
 
 # Stage 3 collects about 30% as many episodes as Stage 1 gave robot A (the paper's ratio).
@@ -131,6 +132,12 @@ class ExperimentConfig:
     from the policy's own ticks just before it, whose chunks reach into it; --lead-in False: only
     from the ticks the corrector drove (datastore/reader.py). Changed on a finished run, pi_A(3) is
     trained again and SAI evaluated again."""
+    stage3_pause_known: bool | None = None
+    """Override the preset's telling the Stage-3 corrector that B is paused (on: a person who
+    pressed Pause knows at once); --stage3-pause-known False: to it B has stalled by itself, seen
+    once B has stood still STALL_S (0.3 s), so A carries on meanwhile, as it would before a
+    person watching reacted. Changed on a finished run, Stage 3 is collected again (and pi_A(3)
+    trained and SAI evaluated again)."""
     collect_seed: int = 0
     """Episode i of a stage resets the scene with collect_seed + i + the stage's offset
     (stage 1 A 0, stage 1 B 100, stage 2 200, stage 3 300)."""
@@ -244,6 +251,8 @@ class ExperimentConfig:
             overrides["finetune_lr"] = self.finetune_lr
         if self.lead_in is not None:
             overrides["lead_in"] = self.lead_in
+        if self.stage3_pause_known is not None:
+            overrides["stage3_pause_known"] = self.stage3_pause_known
         return replace(PRESETS[self.preset], **overrides)
 
     @property

@@ -72,13 +72,14 @@ from .step_graph import built_on, needed_for
 # One stack's share of a fanned-out step: (the stack, its seeds, its output, cancel).
 ShareWork = Callable[[Stack, list[int], Console, threading.Event], None]
 STATE_FILE = "experiment.json"
-# Training settings that may change on a finished run, and the training steps they set: those
-# steps and every step built on them are done again.
+# Settings that may change on a finished run, and the steps they set: those steps and every step
+# built on them are done again.
 RETRAINED = {
     "intervention_weight": ("train pi_A3",),
     "intervention_ticks": ("train pi_A3",),
     "finetune_lr": ("train pi_A3",),
     "lead_in": ("train pi_A3",),
+    "stage3_pause_known": ("stage3",),
 }
 # The preset's episode counts that may grow on a finished run, and the collection steps they size.
 GROWABLE = {"stage1_episodes": ("stage1-A", "stage1-B"), "stage2_episodes": ("stage2",), "stage3_episodes": ("stage3",)}
@@ -155,6 +156,7 @@ class Experiment:
         state.get("preset", {}).setdefault("intervention_ticks", 0)  # before it could be set: per tick
         state.get("preset", {}).setdefault("finetune_lr", 1e-4)  # before it could be set: the trainer's
         state.get("preset", {}).setdefault("lead_in", True)  # before it could be set: always
+        state.get("preset", {}).setdefault("stage3_pause_known", True)  # likewise
         for name in RETRAINED:
             had, now = state.get("preset", {})[name], getattr(self.settings, name)
             if getattr(self.config, name) is None:
@@ -471,7 +473,8 @@ class Experiment:
             schedule = self.config.stage3_pause_checkpoints()
             pause_at = schedule[(seed - self.config.collect_seed - SEED_OFFSET[stage]) % len(schedule)]
             policies, variations = (nodes["A"], nodes["B"]), (vary_a, vary_b)
-            return collector.stage3(seed, policies, variations, pause_at, self.config.stage3_pause_s)
+            pause_known = self.settings.stage3_pause_known
+            return collector.stage3(seed, policies, variations, pause_at, self.config.stage3_pause_s, pause_known)
 
         return self._collect(stage, total, "", DEPLOYED[stage], collect)
 
