@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policies.openloop import predicted_chunk, reader_for
+from policies.openloop import checkpoint_labels, predicted_chunk, reader_for
 from policies.training import load_model
 
 BASE_VY = 1
@@ -27,8 +27,9 @@ TRAVEL_BINS = (0.0, 0.1, 0.2, 0.3, 1.0)  # m of A's base y from where it started
 
 def main(root: Path, others: list[Path]) -> None:
     paths = [root / "checkpoints" / f"{name}.pt" for name in ("pi_A1", "pi_A3")] + others
-    models = {path.stem: load_model(path)[0] for path in paths}
-    reader = reader_for(models["pi_A1"], root / "dataset", stages=("stage1",), robots=("A",))
+    models = {name: load_model(path)[0] for name, path in zip(checkpoint_labels(paths), paths, strict=True)}
+    first = next(iter(models.values()))  # they read samples alike: one family of checkpoints
+    reader = reader_for(first, root / "dataset", stages=("stage1",), robots=("A",))
     rows: dict[str, list[np.ndarray]] = {"demonstrator": [], **{name: [] for name in models}}
     travel: list[float] = []
     starts: dict[int, float] = {}

@@ -16,7 +16,7 @@ import numpy as np
 
 from datastore.catalog import list_episodes
 from datastore.episode_arrays import load_episode
-from policies.openloop import predicted_chunk, reader_for
+from policies.openloop import checkpoint_labels, predicted_chunk, reader_for
 from policies.training import load_model
 from server.protocol.layout import LEFT_GRIPPER
 
@@ -71,8 +71,9 @@ def main(root: Path, others: list[Path]) -> None:
         print(f"| {policy} | {outcome} | {len(rows)} | " + " | ".join(span(c) for c in columns) + " |")
 
     paths = [root / "checkpoints" / f"{name}.pt" for name in ("pi_A1", "pi_A3")] + others
-    models = {path.stem: load_model(path)[0] for path in paths}
-    reader = reader_for(models["pi_A3"], root / "dataset", stages=("eval",), robots=("A",), supervised_only=False)
+    models = {name: load_model(path)[0] for name, path in zip(checkpoint_labels(paths), paths, strict=True)}
+    first = next(iter(models.values()))  # they read samples alike: one family of checkpoints
+    reader = reader_for(first, root / "dataset", stages=("eval",), robots=("A",), supervised_only=False)
     wanted = {index: set(carry[2][::EVERY].tolist()) for index, carry in found.items()}
     commands: dict[str, dict[str, list[float]]] = {}
     for i in range(len(reader)):
