@@ -135,8 +135,8 @@ class ExperimentConfig:
     stage3_pause_known: bool | None = None
     """Override the preset's telling the Stage-3 corrector that B is paused (on: a person who
     pressed Pause knows at once); --stage3-pause-known False: to it B has stalled by itself, seen
-    once B has stood still STALL_S (0.3 s), so A carries on meanwhile, as it would before a
-    person watching reacted. Changed on a finished run, Stage 3 is collected again (and pi_A(3)
+    once B's base and arms have been still for STALL_S (0.3 s); in the painting's carry, where A
+    drags B's arms, never. Changed on a finished run, Stage 3 is collected again (and pi_A(3)
     trained and SAI evaluated again)."""
     collect_seed: int = 0
     """Episode i of a stage resets the scene with collect_seed + i + the stage's offset
