@@ -130,7 +130,8 @@ class Collector:
         pause_known: bool = True,
     ) -> CollectedEpisode:
         """One joint rollout with B paused once after `pause_at`; the corrector is told of the
-        pause when `pause_known` (else it sees B standing still, as a stall)."""
+        pause when `pause_known`, else it sees only what B does (a stall once B's base and arms
+        have been still for 0.3 s)."""
         if pause_at not in [c.name for c in checkpoints(self.task)]:
             raise ValueError(f"no checkpoint {pause_at!r} to pause after in {self.task}")
         pause_len = round(float(np.random.default_rng([seed, 3]).uniform(*pause_s)), 2)
