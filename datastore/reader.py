@@ -133,16 +133,18 @@ def loss_mask_for(recorded: np.ndarray, override: np.ndarray) -> np.ndarray:
     return recorded.astype(bool) & ~override[:, None]
 
 
+def true_runs(flags: np.ndarray) -> list[tuple[int, int]]:
+    """(start, end) of each run of true flags, end one past its last tick."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], flags.astype(np.int8), [0]])))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
+
+
 def own_run_ends(flags: np.ndarray) -> np.ndarray:
     """(T,) for each tick in a run of true flags, one past the run's last tick; for any other
     tick, the tick itself (an empty span)."""
     out = np.arange(len(flags))
-    end = len(flags)
-    for tick in range(len(flags) - 1, -1, -1):
-        if not flags[tick]:
-            end = tick
-        else:
-            out[tick] = end
+    for start, end in true_runs(flags):
+        out[start:end] = end
     return out
 
 
@@ -151,8 +153,7 @@ def tick_weights(intervening: np.ndarray, weight: float, share_ticks: int) -> np
     run of intervening ticks longer than N spreads weight x N evenly over its ticks."""
     out = np.where(intervening, weight, 1.0)
     if share_ticks > 0:
-        edges = np.flatnonzero(np.diff(np.concatenate([[0], intervening.astype(np.int8), [0]])))
-        for start, end in zip(edges[::2], edges[1::2], strict=True):
+        for start, end in true_runs(intervening):
             if end - start > share_ticks:
                 out[start:end] = weight * share_ticks / (end - start)
     return out

@@ -4,7 +4,7 @@ and 20 cm while both hold the board; then, open loop at A's own states of those 
 EVERY-th tick while B's base moves), the lateral base command (base_vy, m/s) each model proposes
 first in its chunk, beside what A applied. Run from the repository root with a run folder that
 holds both checkpoints and the eval episodes of pi_A1 + pi_B2 and pi_A3 + pi_B2, and any other
-checkpoints of A to compare (each named by its file's stem):
+checkpoints of A to compare (named by file stem, with their run folder where stems repeat):
 
     .venv/bin/python docs/experiments/painting-act-seeds/carry-lag/carry_lag.py RUN_DIR [CHECKPOINT ...]
 """
