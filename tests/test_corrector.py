@@ -381,6 +381,55 @@ def test_a_base_correction_waits_for_a_following_partner_to_catch_up_then_hands_
     assert [c.reason for c, _ in corrector.corrections] == ["partner_stalled"]
 
 
+def test_a_corrector_with_a_reaction_time_steps_in_on_a_told_pause_that_late() -> None:
+    """B is paused mid-carry (told) and A carries on, dragging B's arms (so B never looks still).
+    A corrector with a 0.3-s reaction time stops A's base 15 ticks after the pause began, not
+    before, and then waits for B to make up all the distance A went on from the pause's start,
+    the reaction's ticks included. Without one it stops A at the pause's first tick."""
+    lifted = np.zeros(ACTION_DIM)
+    lifted[list(SHOULDERS)] = -0.5
+    carrying = np.zeros(ACTION_DIM)
+    carrying[1] = 0.1  # m/s in y, yaw 0: world y
+    dragged = np.zeros(ACTION_DIM)
+    dragged[list(ARMS)] = 0.1  # rad/s: B's arms pulled along by the board A carries
+    step = carrying[1] * TICK_S
+
+    def began_after(reaction_s: float) -> tuple[int, float, Corrector]:
+        corrector = Corrector("painting", reaction_s=reaction_s)
+        a, b = lifted.copy(), lifted.copy()
+        b[1] = -1.0
+        corrector.decide(_robot("A", a, np.zeros(ACTION_DIM)), _robot("B", b, np.zeros(ACTION_DIM)), _board(0.62))
+        for _ in range(10):  # carrying together
+            a[1] += step
+            b[1] += step
+            assert corrector.decide(_robot("A", a, carrying), _robot("B", b, carrying), _board(0.72)) is None
+        paused_ticks = 0
+        found = None
+        while found is None:
+            a[1] += step
+            paused_ticks += 1
+            found = corrector.decide(_robot("A", a, carrying), _robot("B", b, dragged), _board(0.72), paused=True)
+            assert paused_ticks < 50, "the told pause was never corrected"
+        assert found.reason == "partner_stalled"
+        # B resumes and follows A, which waits until B has made up what it went on alone.
+        b_then = b[1]
+        while corrector.target()[1] == 0.0:
+            b[1] += step
+            assert corrector.decide(_robot("A", a, np.zeros(ACTION_DIM)), _robot("B", b, carrying), _board(0.72))
+            assert b[1] - b_then < 1.0, "A never moved with B again"
+        return paused_ticks, b[1] - b_then, corrector
+
+    at_once, made_up_at_once, _ = began_after(0.0)
+    assert at_once == 1
+    late, made_up_late, _ = began_after(0.3)
+    assert late == 1 + round(0.3 / TICK_S)
+    went_on = late * step
+    assert made_up_late >= went_on - CAUGHT_UP_M - 1e-9, f"B made up {made_up_late:.3f} m of {went_on:.3f} m"
+    assert made_up_late > made_up_at_once + 0.02
+    with pytest.raises(ValueError, match="reaction_s"):
+        Corrector("painting", reaction_s=-0.1)
+
+
 def test_a_carry_on_past_the_tables_edge_is_stopped_on_the_base() -> None:
     """A carries the painting 5 s, past the table's edge (0.36 m from the start), with B's
     Stage-2 demonstrator following: uncorrected, the board is let go past the edge and falls.

@@ -38,6 +38,17 @@ SETTLE_S = 0.5  # kept recording after the episode's end condition
 OPERATOR = "scripted-operator"
 
 
+@dataclass(frozen=True)
+class Stage3Pause:
+    """How a Stage-3 episode pauses B, and what the corrector knows of it."""
+
+    at: str  # the checkpoint after which B is paused
+    seconds: tuple[float, float]  # the pause's length is drawn from this range
+    known: bool = True  # the corrector is told (else it sees only what B does: a stall once B's
+    # base and arms have been still for 0.3 s)
+    reaction_s: float = 0.0  # told, it steps in on the pause this long after the pause began
+
+
 @dataclass
 class CollectedEpisode:
     index: int
@@ -125,17 +136,14 @@ class Collector:
         seed: int,
         policies: tuple[str, str],
         variations: tuple[m.DeploymentVariation, m.DeploymentVariation],
-        pause_at: str,
-        pause_s: tuple[float, float],
-        pause_known: bool = True,
+        pause: Stage3Pause,
     ) -> CollectedEpisode:
-        """One joint rollout with B paused once after `pause_at`; the corrector is told of the
-        pause when `pause_known`, else it sees only what B does (a stall once B's base and arms
-        have been still for 0.3 s)."""
+        """One joint rollout with B paused once after `pause.at`, watched by the corrector."""
+        pause_at = pause.at
         if pause_at not in [c.name for c in checkpoints(self.task)]:
             raise ValueError(f"no checkpoint {pause_at!r} to pause after in {self.task}")
-        pause_len = round(float(np.random.default_rng([seed, 3]).uniform(*pause_s)), 2)
-        corrector = Corrector(self.task)
+        pause_len = round(float(np.random.default_rng([seed, 3]).uniform(*pause.seconds)), 2)
+        corrector = Corrector(self.task, reaction_s=pause.reaction_s)
         self.operator.call("set_stage", stage="stage3")
         paused_until: list[float | None] = [None]
 
@@ -149,14 +157,15 @@ class Collector:
                 self.operator.call("pause", robot="B", duration_s=pause_len)
                 paused_until[0] = now_s + pause_len
             until = paused_until[0]
-            told = pause_known and until is not None and now_s < until
+            told = pause.known and until is not None and now_s < until
             self.operator.correct_tick(corrector, "corrector", paused=told)
             return tracker.done
 
         def summary() -> str:
             return "corrections: " + (", ".join(_corrections(corrector)) or "none")
 
-        notes = {"corrector": "A", "pause": {"robot": "B", "at": pause_at, "seconds": pause_len, "known": pause_known}}
+        told = {"known": pause.known, "reaction_s": pause.reaction_s}
+        notes = {"corrector": "A", "pause": {"robot": "B", "at": pause_at, "seconds": pause_len, **told}}
         episode = self._episode("stage3", seed, ("A", "B"), notes, begin, step, summary)
         episode.interventions = len(corrector.corrections)
         episode.corrections = _corrections(corrector)

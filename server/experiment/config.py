@@ -36,6 +36,7 @@ class Preset:
     finetune_lr: float = 1e-5  # pi_A(3)'s learning rate, from pi_A(1)'s weights (training's own is 1e-4)
     lead_in: bool = True  # pi_A(3) also learns an intervention from the policy's ticks just before it
     stage3_pause_known: bool = True  # the Stage-3 corrector is told B is paused (a person who pressed Pause knows)
+    stage3_reaction_s: float = 0.0  # ... and steps in on the pause this long after it began
 
 
 # Stage 3 collects about 30% as many episodes as Stage 1 gave robot A (the paper's ratio).
@@ -138,6 +139,12 @@ class ExperimentConfig:
     once B's base and arms have been still for STALL_S (0.3 s); in the painting's carry, where A
     drags B's arms, never. Changed on a finished run, Stage 3 is collected again (and pi_A(3)
     trained and SAI evaluated again)."""
+    stage3_reaction_s: float | None = None
+    """Override the preset's reaction time of the Stage-3 corrector to a pause it is told of (0 s:
+    it stops A at the pause's first tick, before anything of the pause reaches A's own state);
+    with 0.3, A carries on for 0.3 s, dragging B, and its corrections begin at states whose arm
+    torques show the stopped partner. Below 1 s. Changed on a finished run, Stage 3 is collected
+    again (and pi_A(3) trained and SAI evaluated again)."""
     collect_seed: int = 0
     """Episode i of a stage resets the scene with collect_seed + i + the stage's offset
     (stage 1 A 0, stage 1 B 100, stage 2 200, stage 3 300)."""
@@ -219,6 +226,10 @@ class ExperimentConfig:
             raise ValueError("finetune_lr must be in (0, 1]")
         if self.patience is not None and self.patience < 0:
             raise ValueError("patience must be 0 (off) or more")
+        if self.stage3_reaction_s is not None and not (
+            math.isfinite(self.stage3_reaction_s) and 0 <= self.stage3_reaction_s < 1.0  # the corrector's GIVE_UP_S
+        ):
+            raise ValueError("stage3_reaction_s must be in [0, 1) s")
         low, high = self.stage3_pause_s
         if not (math.isfinite(low) and math.isfinite(high) and 0 < low <= high <= 60):
             raise ValueError("stage3_pause_s must be two seconds 0 < low <= high <= 60")
@@ -253,6 +264,8 @@ class ExperimentConfig:
             overrides["lead_in"] = self.lead_in
         if self.stage3_pause_known is not None:
             overrides["stage3_pause_known"] = self.stage3_pause_known
+        if self.stage3_reaction_s is not None:
+            overrides["stage3_reaction_s"] = self.stage3_reaction_s
         return replace(PRESETS[self.preset], **overrides)
 
     @property

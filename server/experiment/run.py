@@ -50,7 +50,7 @@ from server.protocol.messages import as_name
 from server.teleop.scripted_operator import OperatorError
 
 from .code_version import code_version
-from .collect import CollectedEpisode, Collector
+from .collect import CollectedEpisode, Collector, Stage3Pause
 from .config import PRESETS, ExperimentConfig, Preset
 from .processes import ProcessError, SimArgs
 from .redo import supersede
@@ -80,6 +80,7 @@ RETRAINED = {
     "finetune_lr": ("train pi_A3",),
     "lead_in": ("train pi_A3",),
     "stage3_pause_known": ("stage3",),
+    "stage3_reaction_s": ("stage3",),
 }
 # The preset's episode counts that may grow on a finished run, and the collection steps they size.
 GROWABLE = {"stage1_episodes": ("stage1-A", "stage1-B"), "stage2_episodes": ("stage2",), "stage3_episodes": ("stage3",)}
@@ -157,6 +158,7 @@ class Experiment:
         state.get("preset", {}).setdefault("finetune_lr", 1e-4)  # before it could be set: the trainer's
         state.get("preset", {}).setdefault("lead_in", True)  # before it could be set: always
         state.get("preset", {}).setdefault("stage3_pause_known", True)  # likewise
+        state.get("preset", {}).setdefault("stage3_reaction_s", 0.0)  # likewise: at the pause's first tick
         for name in RETRAINED:
             had, now = state.get("preset", {})[name], getattr(self.settings, name)
             if getattr(self.config, name) is None:
@@ -473,8 +475,10 @@ class Experiment:
             schedule = self.config.stage3_pause_checkpoints()
             pause_at = schedule[(seed - self.config.collect_seed - SEED_OFFSET[stage]) % len(schedule)]
             policies, variations = (nodes["A"], nodes["B"]), (vary_a, vary_b)
-            pause_known = self.settings.stage3_pause_known
-            return collector.stage3(seed, policies, variations, pause_at, self.config.stage3_pause_s, pause_known)
+            pause = Stage3Pause(
+                pause_at, self.config.stage3_pause_s, self.settings.stage3_pause_known, self.settings.stage3_reaction_s
+            )
+            return collector.stage3(seed, policies, variations, pause)
 
         return self._collect(stage, total, "", DEPLOYED[stage], collect)
 

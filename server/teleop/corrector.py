@@ -49,6 +49,13 @@ and the object held up alone after the partner let go turns a correction that do
 down into one that does.
 Dims it held keep their targets; the dims it takes on are held from where they are then.
 
+A corrector made with a `reaction_s` steps in on a pause it is told of only once the pause has
+lasted that long: a person who pressed Pause still takes a moment to take the robot over, and
+meanwhile the watched robot carries on and feels its stopped partner in its own arm torques
+(what a policy can learn to react to; stepped in at the pause's first tick, the corrections all
+begin at states that show nothing of it). Its bookkeeping (where the bases stood when the
+partner last moved) starts at the pause itself, as a person knows when they pressed it.
+
 It hands back once the pair is in phase again and has stayed so for HAND_BACK_S. Like a person
 watching, it reads the robots' published states and the simulator's privileged EnvState; the
 console records only the dims corrected (the intervention mask). Pure logic: ScriptedOperator
@@ -107,8 +114,12 @@ PLACING = ("release_early", "lower_alone", "held_alone")
 
 
 class Corrector:
-    def __init__(self, task: str, robot: str = "A", partner: str = "B") -> None:
+    def __init__(self, task: str, robot: str = "A", partner: str = "B", reaction_s: float = 0.0) -> None:
+        if not 0.0 <= reaction_s < GIVE_UP_S:
+            raise ValueError(f"reaction_s must be in [0, {GIVE_UP_S}) s, got {reaction_s}")
         self.task, self.robot, self.partner = task, robot, partner
+        self.reaction_s = reaction_s
+        self._paused_s = 0.0  # how long the partner has been paused, as told
         self.active: Correction | None = None
         self.corrections: list[tuple[Correction, int]] = []  # what it did, and at which tick it began
         self._frozen: np.ndarray | None = None  # the watched robot's pose when the correction began
@@ -300,6 +311,7 @@ class Corrector:
         """The correction to apply this tick (None: the policy drives alone). `paused`: the
         partner is paused by the console (a person knows: they pressed Pause)."""
         self._tick += 1
+        self._paused_s = self._paused_s + TICK_S if paused else 0.0
         self._observe(own, partner, paused)
         self._observe_edge(env)
         self._observe_alone(env)
@@ -311,7 +323,9 @@ class Corrector:
             self._partner_shoulders = np.asarray(partner.position, dtype=float)[list(SHOULDERS)]
         grown = self._escalation(env, own, paused) if self.active is not None else None
         if self.active is None or grown is not None:
-            found = grown or self._failure(own, partner, env, paused)
+            # A pause starts a correction only once the corrector has reacted to it.
+            reacted = paused and self._paused_s >= self.reaction_s + TICK_S / 2
+            found = grown or self._failure(own, partner, env, reacted)
             if found is not None:
                 self._take(found, np.asarray(own.position, dtype=float))
             return self.active
