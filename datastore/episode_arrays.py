@@ -15,9 +15,11 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgspec
 import numpy as np
 from mcap.reader import make_reader
 
+from server.protocol import messages as m
 from server.protocol.layout import ACTION_DIM, TORQUE_DIM
 
 from . import channels as ch
@@ -68,6 +70,14 @@ def _hold(values: np.ndarray, index: np.ndarray, width: int) -> np.ndarray:
     if len(values):
         out[valid] = values[index[valid]]
     return out
+
+
+def load_events(path: Path) -> list[m.Event]:
+    """The console's events recorded in an episode (pauses, interventions, grasps...), in order."""
+    decode = msgspec.json.Decoder(m.Event)
+    with open(path, "rb") as stream:
+        messages = make_reader(stream).iter_messages(topics=[ch.EVENTS.key()], log_time_order=True)
+        return [decode.decode(message.data) for _, _, message in messages]
 
 
 def load_episode(path: Path, robots: tuple[str, ...] = ("A", "B"), images: bool = False) -> EpisodeArrays:

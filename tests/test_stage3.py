@@ -12,12 +12,14 @@ import pytest
 from mcap.reader import make_reader
 
 from datastore import channels as ch
+from datastore.episode_arrays import load_events
 from datastore.layout import DatasetLayout
 from datastore.reader import DatasetReader, HistoryStart, ReaderConfig
 from policies.interface import Observation
 from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
 from server.console.limits import CommandLimiter, default_max_step
+from server.eval.proposals import pause_windows
 from server.protocol.layout import BASE, LEFT_ARM
 from tests.support import policy_stack, wait_until
 
@@ -160,6 +162,8 @@ def test_a_one_second_partner_pause_holds_the_robot_for_fifty_ticks_and_is_recor
     # Held commands repeat the last moving one: `longest` of them in a row.
     print(f"the pause held B for {longest} commands")
     assert 49 <= longest <= 51, f"held for {longest} commands (1.0 s is 50 at 50 Hz, +- one tick)"
+    (window,) = pause_windows(load_events(episode))  # the same events, decoded as analyses read them
+    assert window[0] == "B" and abs((window[2] - window[1]) / 1e9 - 1.0) <= 0.021
     ended = [e for e in events if e["kind"] == "pause_ended"]
     assert len(ended) == 1 and ended[0]["detail"]["planned_s"] == "1.000"
     assert round(abs(float(ended[0]["detail"]["actual_s"]) - 1.0), 3) <= 0.020  # one 20 ms tick, at ms resolution

@@ -164,8 +164,8 @@ class Collector:
         def summary() -> str:
             return "corrections: " + (", ".join(_corrections(corrector)) or "none")
 
-        told = {"known": pause.known, "reaction_s": pause.reaction_s}
-        notes = {"corrector": "A", "pause": {"robot": "B", "at": pause_at, "seconds": pause_len, **told}}
+        corrector_knows = {"known": pause.known, "reaction_s": pause.reaction_s}
+        notes = {"corrector": "A", "pause": {"robot": "B", "at": pause_at, "seconds": pause_len, **corrector_knows}}
         episode = self._episode("stage3", seed, ("A", "B"), notes, begin, step, summary)
         episode.interventions = len(corrector.corrections)
         episode.corrections = _corrections(corrector)

@@ -17,28 +17,18 @@ Run from the repository root with a run folder (its pi_A1 and pi_A3) and other c
 import sys
 from pathlib import Path
 
-import msgspec
 import numpy as np
-from mcap.reader import make_reader
 
-from datastore import channels as ch
 from datastore.catalog import list_episodes
-from datastore.episode_arrays import load_episode
+from datastore.episode_arrays import load_episode, load_events
 from policies.openloop import checkpoint_labels, predicted_chunk, reader_for
 from policies.training import load_model
 from server.eval.proposals import pause_windows, propose
-from server.protocol import messages as m
 
 TICK_S = 0.02
 WINDOWS_S = ((-1.0, 0.0), (0.0, 0.5), (0.5, 1.0), (1.0, 1.5), (1.5, 2.0))
 PAUSE_OFFSETS_S = (0.0, 0.2, 0.4, 0.6, 0.8)
 HEAD = 25  # chunk positions averaged: the first half second
-
-
-def events(path: Path) -> list[m.Event]:
-    decode = msgspec.json.Decoder(m.Event)
-    with open(path, "rb") as stream:
-        return [decode.decode(msg.data) for _, _, msg in make_reader(stream).iter_messages(topics=[ch.EVENTS.key()])]
 
 
 def base_speed(actions: np.ndarray) -> np.ndarray:
@@ -52,7 +42,7 @@ def main(root: Path, others: list[Path]) -> None:
         if info.stage != "eval" or len(info.policies) != 2:
             continue
         a = load_episode(info.path).robots["A"]
-        windows = pause_windows(events(info.path))
+        windows = pause_windows(load_events(info.path))
         if not windows:
             continue
         _, begin, _ = windows[0]

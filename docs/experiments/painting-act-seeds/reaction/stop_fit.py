@@ -11,17 +11,13 @@ pi_A3 trained on the episode or held it out (its checkpoint's manifest).
 import sys
 from pathlib import Path
 
-import msgspec
 import numpy as np
-from mcap.reader import make_reader
 
-from datastore import channels as ch
 from datastore.catalog import list_episodes
-from datastore.episode_arrays import load_episode
+from datastore.episode_arrays import load_episode, load_events
 from policies.openloop import checkpoint_labels, predicted_chunk, reader_for
 from policies.training import load_model
 from server.eval.proposals import pause_windows
-from server.protocol import messages as m
 
 STOPPED = 0.02  # m/s: a labelled stop
 SINCE_S = ((0.0, 0.02), (0.02, 0.1), (0.1, 0.2), (0.2, 0.5), (0.5, 1.0), (1.0, 99.0))
@@ -30,14 +26,11 @@ TICK_S = 0.02
 
 def paused_ticks(root: Path) -> dict[int, range]:
     """Stage-3 episode -> A's ticks while B was paused."""
-    decode = msgspec.json.Decoder(m.Event)
     out = {}
     for info in list_episodes(root / "dataset")[0]:
         if info.stage != "stage3":
             continue
-        with open(info.path, "rb") as stream:
-            messages = make_reader(stream).iter_messages(topics=[ch.EVENTS.key()])
-            windows = pause_windows([decode.decode(message.data) for _, _, message in messages])
+        windows = pause_windows(load_events(info.path))
         stamps = load_episode(info.path, robots=("A",)).robots["A"].stamp_ns
         if windows:
             _, begin, end = windows[0]

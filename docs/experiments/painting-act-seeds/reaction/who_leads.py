@@ -8,26 +8,19 @@ by then (median over the rollouts, by A's policy). Run from the repository root 
 import sys
 from pathlib import Path
 
-import msgspec
 import numpy as np
-from mcap.reader import make_reader
 
-from datastore import channels as ch
 from datastore.catalog import list_episodes
-from datastore.episode_arrays import load_episode
+from datastore.episode_arrays import load_episode, load_events
 from server.eval.proposals import pause_windows
-from server.protocol import messages as m
 
 
 def main(root: Path) -> None:
-    decode = msgspec.json.Decoder(m.Event)
     rows: dict[str, list[tuple[float, float, float]]] = {}
     for info in list_episodes(root / "dataset")[0]:
         if info.stage != "eval" or len(info.policies) != 2:
             continue
-        with open(info.path, "rb") as stream:
-            messages = make_reader(stream).iter_messages(topics=[ch.EVENTS.key()])
-            windows = pause_windows([decode.decode(message.data) for _, _, message in messages])
+        windows = pause_windows(load_events(info.path))
         if not windows:
             continue
         episode = load_episode(info.path)
