@@ -158,6 +158,7 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
         lead_in: bool | None = None,
         stage3_pause_known: bool | None = None,
         stage3_reaction_s: float | None = None,
+        stage3_pause_while_moving: bool | None = None,
     ) -> list[str]:
         ran: list[str] = []
         config = ExperimentConfig(
@@ -170,6 +171,7 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
             lead_in=lead_in,
             stage3_pause_known=stage3_pause_known,
             stage3_reaction_s=stage3_reaction_s,
+            stage3_pause_while_moving=stage3_pause_while_moving,
         )
         more = Experiment(config)
         real_step = more._step
@@ -230,6 +232,11 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
     assert resumed(3, 1.0, 25, 2e-5, False, False, 0.3) == []
     with pytest.raises(ValueError, match="stage3_reaction_s must be in"):
         ExperimentConfig(out=tmp_path, stage3_reaction_s=1.0)
+    # So do pauses that wait for A to be under way.
+    assert resumed(3, 1.0, 25, 2e-5, False, False, 0.3, True) == ["stage3", "train pi_A3", "eval sai"]
+    state = json.loads((tmp_path / "experiment.json").read_text())
+    assert state["redone"][-1]["asked"] == ["stage3_pause_while_moving False -> True"]
+    assert resumed(3, 1.0, 25, 2e-5, False, False, 0.3, True) == []
     # Not given again, the folder keeps what it was trained with (the preset's defaults are not
     # asked for), and the command its report gives makes the same run in a new folder.
     assert resumed(3) == []
@@ -241,10 +248,14 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
         2e-5,
         False,
     )
-    assert (settings.stage3_pause_known, settings.stage3_reaction_s) == (False, 0.3)
+    assert (settings.stage3_pause_known, settings.stage3_reaction_s, settings.stage3_pause_while_moving) == (
+        False,
+        0.3,
+        True,
+    )
     line = command_line(kept.resuming_config())
     expected = "--intervention-weight 1.0 --intervention-ticks 25 --finetune-lr 2e-05 --lead-in False"
-    assert expected + " --stage3-pause-known False --stage3-reaction-s 0.3" in line
+    assert expected + " --stage3-pause-known False --stage3-reaction-s 0.3 --stage3-pause-while-moving True" in line
     import tyro
 
     again = tyro.cli(ExperimentConfig, args=line.split()[2:])
@@ -258,11 +269,13 @@ def test_a_run_from_before_the_defaults_changed_resumes_as_it_was_trained(tmp_pa
     state = json.loads((tmp_path / "experiment.json").read_text())
     del state["preset"]["finetune_lr"], state["preset"]["intervention_ticks"]  # written before they existed
     del state["preset"]["lead_in"], state["preset"]["stage3_pause_known"], state["preset"]["stage3_reaction_s"]
+    del state["preset"]["stage3_pause_while_moving"]
     (tmp_path / "experiment.json").write_text(json.dumps(state))
     old = Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
     assert (old.settings.finetune_lr, old.settings.intervention_ticks) == (1e-4, 0) and not old._changed
     assert old.settings.lead_in is True  # trained with the lead-in, as every run before it
     assert (old.settings.stage3_pause_known, old.settings.stage3_reaction_s) == (True, 0.0)
+    assert old.settings.stage3_pause_while_moving is False  # paused at the checkpoint, as every run before
     assert "--intervention-ticks 0 --finetune-lr 0.0001" in command_line(old.resuming_config())
     asked = Experiment(ExperimentConfig(out=tmp_path, preset="tiny", finetune_lr=1e-5, intervention_ticks=50))
     assert asked._changed == {"finetune_lr": 1e-4, "intervention_ticks": 0}
@@ -482,6 +495,7 @@ def test_the_tiny_curriculum_runs_end_to_end_and_its_report_matches_the_metrics(
         pause = json.loads(info.meta["notes"])["pause"]
         assert (pause["robot"], pause["at"]) == ("B", "enter_path"), "the first pause is the eval's"
         assert (pause["known"], pause["reaction_s"]) == (True, 0.0), "told of the pause, stepping in at once"
+        assert pause["while_moving"] is False, "paused on the checkpoint's tick"
         assert set(json.loads(info.meta["variation"])) == {"A", "B"}
         # The stop notes list the corrector's corrections: one dims choice recorded for each (at
         # its takeover, or when a correction under way takes more dims on).

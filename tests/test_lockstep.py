@@ -217,3 +217,54 @@ def test_a_participant_that_stops_acking_is_stepped_past_after_the_lockstep_wait
         if bus is not None:
             bus.close()
         rig.close()
+
+
+def test_a_stage3_pause_that_waits_for_a_under_way_begins_once_a_sets_off(tmp_path: Path) -> None:
+    """Stage 3 pauses B after the grasp: at the checkpoint's tick, where A stands closing its
+    grippers, or (`while_moving`) once A's base is under way after it, as A sets off with the
+    lifted board (over 0.03 m/s for 0.1 s). Collected in lockstep by the scripted operator with
+    scripted policy nodes on both robots."""
+    import json
+
+    from datastore.episode_arrays import load_events
+    from server.eval.proposals import pause_windows, propose
+    from server.eval.variation import draw_variation
+    from server.experiment.collect import Collector, Stage3Pause
+
+    dataset = tmp_path / "data"
+    rig = ProcessRig(tmp_path / "logs")
+    bus: Bus | None = None
+    try:
+        endpoint = start_sim_and_console(rig, dataset)
+        policies = ("scripted-A", "scripted-B")
+        for robot, name in zip("AB", policies, strict=True):
+            argv = policy_argv(connect_argv(endpoint), robot, name, scripted="painting", lockstep=True)
+            rig.spawn(f"policy-{robot}", argv, "policy: ")
+        bus = Bus(BusConfig(connect=[endpoint]))
+        collector = Collector(bus, "painting", 8.0, 1.0, lockstep=True)
+        try:
+            collector.wait_console(("A", "B"), policies)
+            variations = (draw_variation(3, "A", 0.0, 0, 0.0), draw_variation(3, "B", 0.0, 0, 0.0))
+            for while_moving in (False, True):
+                pause = Stage3Pause("grasp", (1.0, 1.0), while_moving=while_moving)
+                collector.stage3(3, policies, variations, pause)
+        finally:
+            collector.close()
+    finally:
+        if bus is not None:
+            bus.close()
+        rig.close()
+    infos = sorted((i for i in list_episodes(dataset)[0] if i.stage == "stage3"), key=lambda i: i.index)
+    starts = {}
+    for info in infos:
+        notes = json.loads(info.meta["notes"])["pause"]
+        (window,) = pause_windows(load_events(info.path))
+        a = load_episode(info.path, robots=("A",)).robots["A"]
+        tick = int(np.searchsorted(a.stamp_ns, window[1]))  # A's state the operator paused B on
+        reached = {c.name: round(c.time_s / 0.02) for c in propose(info.path, info).checkpoints if c.reached}
+        base = np.hypot(a.velocity[tick - 4 : tick + 1, 0], a.velocity[tick - 4 : tick + 1, 1])  # its last 5 ticks
+        starts[notes["while_moving"]] = (tick, reached, base)
+    (at_once, reached, base), (once_moving, reached_too, base_too) = starts[False], starts[True]
+    assert abs(at_once - reached["grasp"]) <= 1 and base.max() < 0.03, "paused at the grasp's tick, A standing"
+    assert once_moving > reached_too["lift"], "paused after the lift, as A set off"
+    assert base_too.min() > 0.03, "A's base was moving on each of its last 5 ticks"

@@ -5,8 +5,8 @@
 - Stage 2: the Demonstrator teleoperates B, following A's actual progress, while the console
   runs pi_A(1) on A with a deployment variation drawn from the episode's seed.
 - Stage 3: pi_A(1) on A and pi_B(2) on B, each varied; B is paused once after a given
-  checkpoint, for a duration drawn from the seed, and the Corrector takes A on only the dims it
-  corrects when coordination starts to fail.
+  checkpoint (optionally only once A's base is under way after it), for a duration drawn from the seed,
+  and the Corrector takes A on only the dims it corrects when coordination starts to fail.
 
 Each episode: reset with its seed, wait for the world after the reset, hand the robots out,
 record, end with the outcome (success: every phase checkpoint reached), hand everything back.
@@ -30,7 +30,7 @@ from server.eval.runner import reset_scene
 from server.protocol import messages as m
 from server.protocol.bus import Bus
 from server.protocol.lockstep import LockstepParticipant
-from server.teleop.corrector import Corrector
+from server.teleop.corrector import CARRYING_S, MOVING, Corrector
 from server.teleop.demonstrator import TICK_S, Demonstrator, DemoStyle
 from server.teleop.scripted_operator import OperatorError, ScriptedOperator
 
@@ -47,6 +47,26 @@ class Stage3Pause:
     known: bool = True  # the corrector is told (else it sees only what B does: a stall once B's
     # base and arms have been still for 0.3 s)
     reaction_s: float = 0.0  # told, it steps in on the pause this long after the pause began
+    while_moving: bool = False  # B is paused only once A's base is under way after the
+    # checkpoint (UnderWay): a person testing whether A yields presses Pause while A carries on,
+    # not while it stands or still lifts (then nothing shows whether it would go on)
+
+
+class UnderWay:
+    """Whether a robot's base is under way, fed its states as they come: moving (over the
+    corrector's MOVING) on each of its last CARRYING_S of ticks, as the corrector counts it (not
+    a jolt)."""
+
+    def __init__(self) -> None:
+        self._stamp_ns: int | None = None
+        self._moving_ticks = 0
+
+    def update(self, state: m.RobotState | None) -> bool:
+        if state is not None and state.header.stamp_ns != self._stamp_ns:
+            self._stamp_ns = state.header.stamp_ns
+            moving = float(np.hypot(state.velocity[0], state.velocity[1])) > MOVING
+            self._moving_ticks = self._moving_ticks + 1 if moving else 0
+        return self._moving_ticks * TICK_S >= CARRYING_S - TICK_S / 2
 
 
 @dataclass
@@ -138,7 +158,8 @@ class Collector:
         variations: tuple[m.DeploymentVariation, m.DeploymentVariation],
         pause: Stage3Pause,
     ) -> CollectedEpisode:
-        """One joint rollout with B paused once after `pause.at`, watched by the corrector."""
+        """One joint rollout with B paused once after `pause.at` (and, `while_moving`, once A's
+        base is under way after it), watched by the corrector."""
         pause_at = pause.at
         if pause_at not in [c.name for c in checkpoints(self.task)]:
             raise ValueError(f"no checkpoint {pause_at!r} to pause after in {self.task}")
@@ -146,6 +167,7 @@ class Collector:
         corrector = Corrector(self.task, reaction_s=pause.reaction_s)
         self.operator.call("set_stage", stage="stage3")
         paused_until: list[float | None] = [None]
+        under_way = UnderWay()
 
         def begin() -> None:
             for robot, policy, variation in zip(("A", "B"), policies, variations, strict=True):
@@ -153,7 +175,8 @@ class Collector:
 
         def step(_env: m.EnvState | None, tracker: CheckpointTracker, now_s: float) -> bool:
             reached = [r.name for r in tracker.reached]
-            if pause_at in reached and paused_until[0] is None:
+            moving = under_way.update(self.operator.latest("A"))
+            if pause_at in reached and paused_until[0] is None and (moving or not pause.while_moving):
                 self.operator.call("pause", robot="B", duration_s=pause_len)
                 paused_until[0] = now_s + pause_len
             until = paused_until[0]
@@ -165,7 +188,8 @@ class Collector:
             return "corrections: " + (", ".join(_corrections(corrector)) or "none")
 
         corrector_knows = {"known": pause.known, "reaction_s": pause.reaction_s}
-        notes = {"corrector": "A", "pause": {"robot": "B", "at": pause_at, "seconds": pause_len, **corrector_knows}}
+        when = {"at": pause_at, "while_moving": pause.while_moving, "seconds": pause_len}
+        notes = {"corrector": "A", "pause": {"robot": "B", **when, **corrector_knows}}
         episode = self._episode("stage3", seed, ("A", "B"), notes, begin, step, summary)
         episode.interventions = len(corrector.corrections)
         episode.corrections = _corrections(corrector)

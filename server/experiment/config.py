@@ -37,6 +37,7 @@ class Preset:
     lead_in: bool = True  # pi_A(3) also learns an intervention from the policy's ticks just before it
     stage3_pause_known: bool = True  # the Stage-3 corrector is told B is paused (a person who pressed Pause knows)
     stage3_reaction_s: float = 0.0  # ... and steps in on the pause this long after it began
+    stage3_pause_while_moving: bool = False  # B is paused after its checkpoint only once A's base moves
 
 
 # Stage 3 collects about 30% as many episodes as Stage 1 gave robot A (the paper's ratio).
@@ -145,6 +146,13 @@ class ExperimentConfig:
     with 0.3, A carries on for 0.3 s, dragging B, and its corrections begin at states whose arm
     torques show the stopped partner. Below 1 s. Changed on a finished run, Stage 3 is collected
     again (and pi_A(3) trained and SAI evaluated again)."""
+    stage3_pause_while_moving: bool | None = None
+    """Override the preset's (off): Stage 3 pauses B after its checkpoint only once A's base is
+    under way (moving over 0.03 m/s for 0.1 s), as a person testing whether A yields presses Pause
+    while A carries on; a pause after the grasp or the lift then comes as A sets off with the
+    board. Off, B is paused on the checkpoint's tick, where A may stand or still lift (a painting
+    lifted inside the path reaches `enter_path` at the lift). Changed on a finished run, Stage 3
+    is collected again (and pi_A(3) trained and SAI evaluated again)."""
     collect_seed: int = 0
     """Episode i of a stage resets the scene with collect_seed + i + the stage's offset
     (stage 1 A 0, stage 1 B 100, stage 2 200, stage 3 300)."""
@@ -266,6 +274,8 @@ class ExperimentConfig:
             overrides["stage3_pause_known"] = self.stage3_pause_known
         if self.stage3_reaction_s is not None:
             overrides["stage3_reaction_s"] = self.stage3_reaction_s
+        if self.stage3_pause_while_moving is not None:
+            overrides["stage3_pause_while_moving"] = self.stage3_pause_while_moving
         return replace(PRESETS[self.preset], **overrides)
 
     @property

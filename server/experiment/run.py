@@ -81,6 +81,7 @@ RETRAINED = {
     "lead_in": ("train pi_A3",),
     "stage3_pause_known": ("stage3",),
     "stage3_reaction_s": ("stage3",),
+    "stage3_pause_while_moving": ("stage3",),
 }
 # The preset's episode counts that may grow on a finished run, and the collection steps they size.
 GROWABLE = {"stage1_episodes": ("stage1-A", "stage1-B"), "stage2_episodes": ("stage2",), "stage3_episodes": ("stage3",)}
@@ -159,6 +160,7 @@ class Experiment:
         state.get("preset", {}).setdefault("lead_in", True)  # before it could be set: always
         state.get("preset", {}).setdefault("stage3_pause_known", True)  # likewise
         state.get("preset", {}).setdefault("stage3_reaction_s", 0.0)  # likewise: at the pause's first tick
+        state.get("preset", {}).setdefault("stage3_pause_while_moving", False)  # likewise: at the checkpoint
         for name in RETRAINED:
             had, now = state.get("preset", {})[name], getattr(self.settings, name)
             if getattr(self.config, name) is None:
@@ -475,8 +477,13 @@ class Experiment:
             schedule = self.config.stage3_pause_checkpoints()
             pause_at = schedule[(seed - self.config.collect_seed - SEED_OFFSET[stage]) % len(schedule)]
             policies, variations = (nodes["A"], nodes["B"]), (vary_a, vary_b)
+            settings = self.settings
             pause = Stage3Pause(
-                pause_at, self.config.stage3_pause_s, self.settings.stage3_pause_known, self.settings.stage3_reaction_s
+                pause_at,
+                self.config.stage3_pause_s,
+                settings.stage3_pause_known,
+                settings.stage3_reaction_s,
+                settings.stage3_pause_while_moving,
             )
             return collector.stage3(seed, policies, variations, pause)
 

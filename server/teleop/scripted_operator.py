@@ -72,6 +72,11 @@ class ScriptedOperator:
         self.call("release")
         self._intervening = False
 
+    def latest(self, robot: str) -> m.RobotState | None:
+        """The robot's newest published state, or None before its first."""
+        with self._lock:
+            return self._states.get(robot)
+
     def wait_state(self, robot: str, timeout_s: float = 10.0) -> m.RobotState:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
