@@ -329,6 +329,9 @@ def test_a_solo_eval_cut_short_gets_no_verdict_until_every_rollout_is_in(tmp_pat
     table = "\n".join(experiment._solo_table(rows))
     assert "| 100.0% (2/2) | 1.00 | not yet: 4 of 5 rollouts |" in table
     assert "| 100.0% (2/2) | 0.80 | no |" in table
+    experiment._finished = lambda key: []  # type: ignore[method-assign]  # Stage 1 not collected (--only)
+    table = "\n".join(experiment._solo_table([]))
+    assert "| pi_B(1) with the compliant partner | - | - | - | - |" in table, table
 
 
 def test_only_runs_the_asked_steps_and_what_they_need(tmp_path: Path) -> None:

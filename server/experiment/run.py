@@ -663,6 +663,8 @@ class Experiment:
             demos = self._finished(key)
             demo_rate = sum(i.outcome == "success" for i in demos) / len(demos) if demos else 0.0
             demo_cell = f"{100 * demo_rate:.1f}% ({sum(i.outcome == 'success' for i in demos)}/{len(demos)})"
+            if not demos:  # not collected in this run (`--only` without it): no rate, not 0%
+                demo_cell = "-"
             if row is None or row.rollouts == 0 or demo_rate == 0:
                 lines.append(f"| {pipeline.title} | {cell(row, 'success')} | {demo_cell} | - | - |")
                 continue
