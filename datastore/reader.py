@@ -20,6 +20,13 @@ intervention learns the intervention's labels its chunk reaches (the person's ac
 it). Without, stage 3 supervises only samples at ticks a person drove, each its own
 intervention's labels to that intervention's end: a correction at a moment the policy cannot
 foresee (a partner paused at random) is then not learnt as a stop that may come any time.
+With `approved_weight` W > 0, a stage 3 episode that succeeded also supervises the policy's own
+ticks, every dim, at weight W: the person watched and let the policy run, an implicit approval
+(Spencer et al., "Learning from Interventions", RSS 2020), except on the APPROVAL_GAP_S before
+each intervention (what the person stepped in on). So the policy learns the corrections against
+what it did, at the same kind of states, where the partner did not need them. A sample at such a
+tick learns its own run of approved ticks without `lead_in`, and everything its chunk reaches
+with it. Off (0, the default), a policy's own rollout is never a label.
 Neither the history nor the chunk crosses an offline gap of the robot (datastore/offline.py):
 each stretch of ticks between gaps is treated like an episode of its own.
 Episodes are chosen by stage, robot, task and outcome from their metadata (no full scan).
@@ -42,6 +49,7 @@ from .episode_arrays import EpisodeArrays, RobotArrays, load_episode
 from .offline import segment_ends
 
 INTERVENTION_STAGE = "stage3"
+APPROVAL_GAP_S = 1.0  # a policy's own ticks this close before an intervention are what a person stepped in on
 
 
 def log_offsets(history: int, frames: int) -> np.ndarray:
@@ -94,6 +102,7 @@ class ReaderConfig:
     cameras: tuple[str, ...] = ()  # camera names ("top", "left_wrist", ...) to return images of
     supervised_only: bool = True  # skip samples whose loss mask is all zero
     lead_in: bool = True  # stage 3: samples before an intervention learn the labels their chunk reaches
+    approved_weight: float = 0.0  # stage 3, > 0: a successful episode's policy ticks are labels at this weight
     partner_masks: bool = False  # also return each image's recorded partner mask (Stage 1 masking)
 
     def __post_init__(self) -> None:
@@ -102,6 +111,8 @@ class ReaderConfig:
             raise ValueError(
                 f"intervention_ticks must be 0 (every tick weighs alike) or more, not {self.intervention_ticks}"
             )
+        if not (np.isfinite(self.approved_weight) and self.approved_weight >= 0):
+            raise ValueError(f"approved_weight must be 0 (off) or more, not {self.approved_weight}")
 
 
 @dataclass
@@ -159,6 +170,21 @@ def tick_weights(intervening: np.ndarray, weight: float, share_ticks: int) -> np
     return out
 
 
+def gap_ticks(stamp_ns: np.ndarray) -> int:
+    """APPROVAL_GAP_S in ticks of this robot's control rate (its median tick)."""
+    tick_ns = float(np.median(np.diff(stamp_ns))) if len(stamp_ns) > 1 else 0.0
+    return round(APPROVAL_GAP_S * 1e9 / tick_ns) if tick_ns > 0 else 0
+
+
+def approved_ticks(intervening: np.ndarray, override: np.ndarray, gap_ticks: int) -> np.ndarray:
+    """The policy's own ticks a watching person let run: neither corrected nor a safety
+    override's, and not in the `gap_ticks` before an intervention began."""
+    out = ~intervening & ~override
+    for start, _ in true_runs(intervening):
+        out[max(start - gap_ticks, 0) : start] = False
+    return out
+
+
 def _decode(data: bytes, flags: int, what: str) -> np.ndarray:
     image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if image is None:
@@ -178,12 +204,19 @@ class DatasetReader:
             episode = load_episode(info.path, self.config.robots, images=bool(self.config.cameras))
             for robot, arrays in episode.robots.items():
                 ends = segment_ends(arrays.stretch_start)
-                intervening = (info.stage == INTERVENTION_STAGE) & arrays.mask.any(axis=1) & ~arrays.override
+                stage3 = info.stage == INTERVENTION_STAGE
+                intervening = stage3 & arrays.mask.any(axis=1) & ~arrays.override
                 weight = tick_weights(intervening, self.config.intervention_weight, self.config.intervention_ticks)
-                labels_end = ends
-                if info.stage == INTERVENTION_STAGE and not self.config.lead_in:
-                    labels_end = np.minimum(ends, own_run_ends(intervening))
                 mask = loss_mask_for(arrays.mask, arrays.override)
+                approved = np.zeros(len(intervening), dtype=bool)
+                if stage3 and self.config.approved_weight > 0 and info.outcome == "success":
+                    approved = approved_ticks(intervening, arrays.override, gap_ticks(arrays.stamp_ns))
+                    mask = mask | approved[:, None]
+                    weight = np.where(approved, self.config.approved_weight, weight)
+                labels_end = ends
+                if stage3 and not self.config.lead_in:
+                    own_runs = np.where(approved, own_run_ends(approved), own_run_ends(intervening))
+                    labels_end = np.minimum(ends, own_runs)
                 track = _Track(episode, robot, arrays, mask, ends, labels_end, weight)
                 track.camera_topics = [self._camera_topic(episode, robot, name) for name in self.config.cameras]
                 number = len(self._tracks)

@@ -45,6 +45,10 @@ class TrainConfig:
     """Stage 3: a sample at one of the policy's own ticks just before an intervention learns the
     labels its chunk reaches; --no-lead-in: only samples at ticks a person drove, each learning
     its own intervention to that intervention's end."""
+    approved_weight: float = 0.0
+    """Stage 3, > 0: a successful episode's own policy ticks are labels too (every dim, at this
+    weight), as the watching person's implicit approval, except in the second before each
+    intervention (datastore/reader.py); 0: a policy's own ticks are never labels (the SAI paper)."""
     seed: int = 0
     val_fraction: float = 0.1
     """Episodes held out (chosen by seed) for a held-out loss: floor(episodes x fraction) of each

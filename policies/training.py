@@ -145,6 +145,7 @@ def _train(config: TrainConfig, progress: bool, workers: Workers) -> TrainResult
             intervention_weight=config.intervention_weight,
             intervention_ticks=config.intervention_ticks,
             lead_in=config.lead_in,
+            approved_weight=config.approved_weight,
             stages=config.stages,
             robots=(config.robot,),
             tasks=config.tasks,

@@ -159,6 +159,7 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
         stage3_pause_known: bool | None = None,
         stage3_reaction_s: float | None = None,
         stage3_pause_while_moving: bool | None = None,
+        approved_weight: float | None = None,
     ) -> list[str]:
         ran: list[str] = []
         config = ExperimentConfig(
@@ -172,6 +173,7 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
             stage3_pause_known=stage3_pause_known,
             stage3_reaction_s=stage3_reaction_s,
             stage3_pause_while_moving=stage3_pause_while_moving,
+            approved_weight=approved_weight,
         )
         more = Experiment(config)
         real_step = more._step
@@ -237,6 +239,13 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
     state = json.loads((tmp_path / "experiment.json").read_text())
     assert state["redone"][-1]["asked"] == ["stage3_pause_while_moving False -> True"]
     assert resumed(3, 1.0, 25, 2e-5, False, False, 0.3, True) == []
+    # Approved policy ticks train pi_A(3) again, and evaluate SAI again, nothing else.
+    assert resumed(3, 1.0, 25, 2e-5, False, False, 0.3, True, 0.5) == ["train pi_A3", "eval sai"]
+    state = json.loads((tmp_path / "experiment.json").read_text())
+    assert state["redone"][-1]["asked"] == ["approved_weight 0 -> 0.5"]
+    assert resumed(3, 1.0, 25, 2e-5, False, False, 0.3, True, 0.5) == []
+    with pytest.raises(ValueError, match="approved_weight must be 0"):
+        ExperimentConfig(out=tmp_path, approved_weight=-1.0)
     # Not given again, the folder keeps what it was trained with (the preset's defaults are not
     # asked for), and the command its report gives makes the same run in a new folder.
     assert resumed(3) == []
@@ -253,9 +262,11 @@ def test_more_episodes_extend_a_finished_stage_and_redo_what_was_built_on_it(tmp
         0.3,
         True,
     )
+    assert settings.approved_weight == 0.5
     line = command_line(kept.resuming_config())
     expected = "--intervention-weight 1.0 --intervention-ticks 25 --finetune-lr 2e-05 --lead-in False"
-    assert expected + " --stage3-pause-known False --stage3-reaction-s 0.3 --stage3-pause-while-moving True" in line
+    stage3 = " --stage3-pause-known False --stage3-reaction-s 0.3 --stage3-pause-while-moving True"
+    assert expected + stage3 + " --approved-weight 0.5" in line
     import tyro
 
     again = tyro.cli(ExperimentConfig, args=line.split()[2:])
@@ -269,13 +280,14 @@ def test_a_run_from_before_the_defaults_changed_resumes_as_it_was_trained(tmp_pa
     state = json.loads((tmp_path / "experiment.json").read_text())
     del state["preset"]["finetune_lr"], state["preset"]["intervention_ticks"]  # written before they existed
     del state["preset"]["lead_in"], state["preset"]["stage3_pause_known"], state["preset"]["stage3_reaction_s"]
-    del state["preset"]["stage3_pause_while_moving"]
+    del state["preset"]["stage3_pause_while_moving"], state["preset"]["approved_weight"]
     (tmp_path / "experiment.json").write_text(json.dumps(state))
     old = Experiment(ExperimentConfig(out=tmp_path, preset="tiny"))
     assert (old.settings.finetune_lr, old.settings.intervention_ticks) == (1e-4, 0) and not old._changed
     assert old.settings.lead_in is True  # trained with the lead-in, as every run before it
     assert (old.settings.stage3_pause_known, old.settings.stage3_reaction_s) == (True, 0.0)
     assert old.settings.stage3_pause_while_moving is False  # paused at the checkpoint, as every run before
+    assert old.settings.approved_weight == 0.0  # no policy tick a label, likewise
     assert "--intervention-ticks 0 --finetune-lr 0.0001" in command_line(old.resuming_config())
     asked = Experiment(ExperimentConfig(out=tmp_path, preset="tiny", finetune_lr=1e-5, intervention_ticks=50))
     assert asked._changed == {"finetune_lr": 1e-4, "intervention_ticks": 0}
@@ -630,7 +642,7 @@ def test_an_eval_names_at_least_one_policy() -> None:
 
 
 def test_the_training_seed_and_the_fine_tuning_rate_reach_the_trainer(tmp_path: Path, monkeypatch) -> None:
-    """pi_A(3) fine-tunes at --finetune-lr (and without the lead-in when asked), every other
+    """pi_A(3) fine-tunes at --finetune-lr (and without the lead-in, with approved ticks, when asked), every other
     policy at the trainer's default; all of them with the run's training seed."""
     import policies.training
     from policies.train_config import TrainConfig
@@ -645,7 +657,9 @@ def test_the_training_seed_and_the_fine_tuning_rate_reach_the_trainer(tmp_path: 
         raise Seen
 
     monkeypatch.setattr(policies.training, "train", capture)
-    config = ExperimentConfig(out=tmp_path, preset="tiny", train_seeds=[7], finetune_lr=2e-5, lead_in=False)
+    config = ExperimentConfig(
+        out=tmp_path, preset="tiny", train_seeds=[7], finetune_lr=2e-5, lead_in=False, approved_weight=0.5
+    )
     experiment = Experiment(config)
     for model in ("pi_A1", "pi_A3"):
         with pytest.raises(Seen):
@@ -654,3 +668,4 @@ def test_the_training_seed_and_the_fine_tuning_rate_reach_the_trainer(tmp_path: 
     assert seen["pi_A1"].seed == seen["pi_A3"].seed == 7
     assert seen["pi_A3"].init == tmp_path / "checkpoints" / "pi_A1.pt"
     assert seen["pi_A3"].lead_in is False
+    assert seen["pi_A3"].approved_weight == 0.5

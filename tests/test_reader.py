@@ -24,8 +24,9 @@ def record_robot(
     ticks: int,
     commands: Mapping[int, list[bool] | None],
     overrides: frozenset[int] = frozenset(),
+    action_step: float = 0.01,
 ) -> None:
-    """Tick i: position i, velocity 10 + i, torques 20 + i, action 0.01 i; ticks in `commands`
+    """Tick i: position i, velocity 10 + i, torques 20 + i, action `action_step` i; ticks in `commands`
     applied console command seq 100 + i, whose recorded mask is commands[i] (None: no mask);
     ticks in `overrides` were a safety override's (label false)."""
     for i in range(ticks):
@@ -42,7 +43,7 @@ def record_robot(
         )
         recorder.record(ch.TORQUES.key(robot), m.ArmTorques(header=header(i), torques=[20.0 + i] * 12), log_ns)
         seq = 100 + i if i in commands else -1
-        executed = m.ExecutedCommand(header=header(i), action=[0.01 * i] * 17, command_seq=seq, holding=seq < 0)
+        executed = m.ExecutedCommand(header=header(i), action=[action_step * i] * 17, command_seq=seq, holding=seq < 0)
         recorder.record(ch.EXECUTED.key(robot), executed, log_ns)
         mask = commands.get(i)
         if mask is not None:
@@ -184,6 +185,40 @@ def test_without_lead_in_stage_3_learns_each_intervention_only_from_its_own_tick
         reader = DatasetReader(demos, ReaderConfig(**{**CONFIG.__dict__, "lead_in": lead_in}))
         assert len(reader) == 6 and reader.sample(2)["loss_mask"][:4].all()
     np.testing.assert_array_equal(own_run_ends(np.array([0, 1, 1, 0, 1], dtype=bool)), [0, 3, 3, 3, 5])
+
+
+def test_approved_policy_ticks_of_a_successful_stage_3_episode_are_labels_at_their_weight(tmp_path: Path) -> None:
+    """80 ticks of 20 ms (actions 0.005 i: within the base's limits), A's base corrected on ticks
+    60-61, the policy's own everywhere else (K = 4). With approved_weight 0.5, the successful
+    episode also supervises the policy's ticks, every dim, at 0.5, except the second (50 ticks)
+    before the intervention; the failed one does not; at 0 nothing of the policy's is a label."""
+    policy = {i: [False] * 17 for i in range(80)}
+    recorder = Recorder(tmp_path)
+    try:
+        for outcome in ("success", "failure"):
+            recorder.start_episode(EpisodeMeta(stage="stage3", task="painting", teleoperated="A", operator="Ada"))
+            record_robot(recorder, "A", 80, {**policy, 60: base_only(), 61: base_only()}, action_step=0.005)
+            recorder.stop_episode(outcome)
+    finally:
+        recorder.close()
+    base = {**CONFIG.__dict__, "robots": ("A",), "lead_in": False}
+    off = DatasetReader(tmp_path, ReaderConfig(**base))
+    assert [off.where(i) for i in range(len(off))] == [(1, 60), (1, 61), (2, 60), (2, 61)]
+    approved = DatasetReader(tmp_path, ReaderConfig(**{**base, "approved_weight": 0.5}))
+    ticks = [*range(10), 60, 61, *range(62, 80)]
+    assert [approved.where(i) for i in range(len(approved))] == [(1, t) for t in ticks] + [(2, 60), (2, 61)]
+    first = find(approved, 1, "A", 0)
+    assert first["loss_mask"].all() and first["weight"] == 0.5
+    np.testing.assert_allclose(first["target"][:, 0], [0.0, 0.005, 0.01, 0.015])  # what the policy did
+    assert find(approved, 1, "A", 9)["loss_mask"].any(axis=1).tolist() == [True, False, False, False]
+    corrected = find(approved, 1, "A", 60)
+    assert corrected["weight"] == 3.0 and corrected["loss_mask"][:2, list(BASE)].all()
+    assert not corrected["loss_mask"][2:].any(), "its own intervention only, not the approved ticks after it"
+    with_lead_in = DatasetReader(tmp_path, ReaderConfig(**{**base, "lead_in": True, "approved_weight": 0.5}))
+    assert find(with_lead_in, 1, "A", 60)["loss_mask"][2:].all()  # ticks 62, 63: approved
+    for weight in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="approved_weight must be 0"):
+            ReaderConfig(approved_weight=weight)
 
 
 def test_a_demonstration_is_supervised_everywhere_and_zero_past_its_end(dataset: Path) -> None:

@@ -38,6 +38,7 @@ class Preset:
     stage3_pause_known: bool = True  # the Stage-3 corrector is told B is paused (a person who pressed Pause knows)
     stage3_reaction_s: float = 0.0  # ... and steps in on the pause this long after it began
     stage3_pause_while_moving: bool = False  # B is paused after its checkpoint only once A's base moves
+    approved_weight: float = 0.0  # pi_A(3) also learns Stage 3's policy ticks a person let run, at this weight
 
 
 # Stage 3 collects about 30% as many episodes as Stage 1 gave robot A (the paper's ratio).
@@ -153,6 +154,12 @@ class ExperimentConfig:
     board. Off, B is paused on the checkpoint's tick, where A may stand or still lift (a painting
     lifted inside the path reaches `enter_path` at the lift). Changed on a finished run, Stage 3
     is collected again (and pi_A(3) trained and SAI evaluated again)."""
+    approved_weight: float | None = None
+    """Override the preset's (0, off): pi_A(3) also learns, at this loss weight, the policy's own
+    ticks of each successful Stage-3 episode, every dim, as the watching person's implicit approval
+    (they let it run), except in the second before each intervention. Then the corrections have
+    their contrast at the same kind of states: where B moved on, A went on. Changed on a finished
+    run, pi_A(3) is trained again and SAI evaluated again."""
     collect_seed: int = 0
     """Episode i of a stage resets the scene with collect_seed + i + the stage's offset
     (stage 1 A 0, stage 1 B 100, stage 2 200, stage 3 300)."""
@@ -234,6 +241,8 @@ class ExperimentConfig:
             raise ValueError("finetune_lr must be in (0, 1]")
         if self.patience is not None and self.patience < 0:
             raise ValueError("patience must be 0 (off) or more")
+        if self.approved_weight is not None and not (math.isfinite(self.approved_weight) and self.approved_weight >= 0):
+            raise ValueError("approved_weight must be 0 (off) or more")
         if self.stage3_reaction_s is not None and not (
             math.isfinite(self.stage3_reaction_s) and 0 <= self.stage3_reaction_s < 1.0  # the corrector's GIVE_UP_S
         ):
@@ -276,6 +285,8 @@ class ExperimentConfig:
             overrides["stage3_reaction_s"] = self.stage3_reaction_s
         if self.stage3_pause_while_moving is not None:
             overrides["stage3_pause_while_moving"] = self.stage3_pause_while_moving
+        if self.approved_weight is not None:
+            overrides["approved_weight"] = self.approved_weight
         return replace(PRESETS[self.preset], **overrides)
 
     @property

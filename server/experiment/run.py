@@ -82,6 +82,7 @@ RETRAINED = {
     "stage3_pause_known": ("stage3",),
     "stage3_reaction_s": ("stage3",),
     "stage3_pause_while_moving": ("stage3",),
+    "approved_weight": ("train pi_A3",),
 }
 # The preset's episode counts that may grow on a finished run, and the collection steps they size.
 GROWABLE = {"stage1_episodes": ("stage1-A", "stage1-B"), "stage2_episodes": ("stage2",), "stage3_episodes": ("stage3",)}
@@ -161,6 +162,7 @@ class Experiment:
         state.get("preset", {}).setdefault("stage3_pause_known", True)  # likewise
         state.get("preset", {}).setdefault("stage3_reaction_s", 0.0)  # likewise: at the pause's first tick
         state.get("preset", {}).setdefault("stage3_pause_while_moving", False)  # likewise: at the checkpoint
+        state.get("preset", {}).setdefault("approved_weight", 0.0)  # likewise: no policy tick a label
         for name in RETRAINED:
             had, now = state.get("preset", {})[name], getattr(self.settings, name)
             if getattr(self.config, name) is None:
@@ -513,6 +515,7 @@ class Experiment:
             intervention_weight=self.settings.intervention_weight,
             intervention_ticks=self.settings.intervention_ticks,
             lead_in=self.settings.lead_in,
+            approved_weight=self.settings.approved_weight,
             history_token=ablation.get("history_token", True),
             cascaded_head=ablation.get("cascaded_head", True),
             init=None if init is None else self._checkpoint(init),
