@@ -4,6 +4,7 @@ analysis of a recording (docs/experiments) asks the model exactly what its polic
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -50,3 +51,36 @@ def checkpoint_labels(paths: list[Path]) -> list[str]:
             depth += 1
         labels.append(f"{path.stem} ({'/'.join(run.parts[-depth:])})")
     return labels
+
+
+def labelled_base_stops(reader: DatasetReader, stopped: float = 0.02) -> Iterator[tuple[dict[str, np.ndarray], int]]:
+    """Each sample whose first label is a supervised base stop (base dims in the loss mask, the
+    labelled base speed under `stopped` m/s), in reader order, with the first tick of the run of
+    such samples it belongs to (how long the stop had been under way)."""
+    run_start: dict[int, int] = {}  # episode -> first tick of the stop run under way
+    previous: tuple[int, int] | None = None
+    for i in range(len(reader)):
+        sample = reader.sample(i)
+        mask, target = sample["loss_mask"], sample["target"]
+        if not (mask[0, 0] and mask[0, 1] and np.hypot(*target[0, :2]) < stopped):
+            previous = None
+            continue
+        episode, tick = int(sample["episode"]), int(sample["tick"])
+        if previous != (episode, tick - 1):
+            run_start[episode] = tick
+        previous = (episode, tick)
+        yield sample, run_start[episode]
+
+
+def load_compared(paths: list[Path]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """The checkpoints to compare, each under its checkpoint_labels name, and their records."""
+    from policies.training import load_model
+
+    loaded = [load_model(path) for path in paths]
+    models = {name: model for name, (model, _) in zip(checkpoint_labels(paths), loaded, strict=True)}
+    return models, [record for _, record in loaded]
+
+
+def held_out_episodes(record: dict[str, Any]) -> set[int]:
+    """The episodes a checkpoint's training held out (its manifest)."""
+    return {entry["index"] for entry in record["manifest"] if entry["split"] != "train"}

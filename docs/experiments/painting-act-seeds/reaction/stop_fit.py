@@ -15,8 +15,7 @@ import numpy as np
 
 from datastore.catalog import list_episodes
 from datastore.episode_arrays import load_episode, load_events
-from policies.openloop import checkpoint_labels, predicted_chunk, reader_for
-from policies.training import load_model
+from policies.openloop import held_out_episodes, labelled_base_stops, load_compared, predicted_chunk, reader_for
 from server.eval.proposals import pause_windows
 
 STOPPED = 0.02  # m/s: a labelled stop
@@ -40,28 +39,17 @@ def paused_ticks(root: Path) -> dict[int, range]:
 
 def main(root: Path, others: list[Path]) -> None:
     paths = [root / "checkpoints" / f"{name}.pt" for name in ("pi_A1", "pi_A3")] + others
-    loaded = [load_model(path) for path in paths]
-    models = {name: model for name, (model, _) in zip(checkpoint_labels(paths), loaded, strict=True)}
-    held_out = {e["index"] for e in loaded[1][1]["manifest"] if e["split"] != "train"}
+    models, records = load_compared(paths)
+    held_out = held_out_episodes(records[1])  # pi_A3's
     first = next(iter(models.values()))
     reader = reader_for(first, root / "dataset", stages=("stage3",), robots=("A",), lead_in=False)
     paused = paused_ticks(root)
     rows: dict[tuple[bool, bool, int], dict[str, list[float]]] = {}
-    run_start: dict[int, int] = {}  # episode -> first tick of the stop run under way
-    previous: tuple[int, int] | None = None
-    for i in range(len(reader)):
-        sample = reader.sample(i)
-        mask, target = sample["loss_mask"], sample["target"]
-        if not (mask[0, 0] and mask[0, 1] and np.hypot(*target[0, :2]) < STOPPED):
-            previous = None
-            continue
+    for sample, run_start in labelled_base_stops(reader, STOPPED):
         episode, tick = int(sample["episode"]), int(sample["tick"])
-        if previous != (episode, tick - 1):
-            run_start[episode] = tick
-        previous = (episode, tick)
-        since = (tick - run_start[episode]) * TICK_S
+        since = (tick - run_start) * TICK_S
         band = next(k for k, (lo, hi) in enumerate(SINCE_S) if lo <= since < hi)
-        in_pause = run_start[episode] in paused.get(episode, range(0))
+        in_pause = run_start in paused.get(episode, range(0))
         cell = rows.setdefault((episode in held_out, not in_pause, band), {name: [] for name in models})
         for name, model in models.items():
             cell[name].append(float(np.hypot(*predicted_chunk(model, sample)[0, :2])))
