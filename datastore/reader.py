@@ -23,8 +23,8 @@ foresee (a partner paused at random) is then not learnt as a stop that may come 
 With `approved_weight` W > 0, a stage 3 episode that succeeded also supervises the policy's own
 ticks, every dim, at weight W: the person watched and let the policy run, an implicit approval
 (Spencer et al., "Learning from Interventions", RSS 2020), except on the APPROVAL_GAP_S before
-each intervention (what the person stepped in on). So the policy learns the corrections against
-what it did, at the same kind of states, where the partner did not need them. A sample at such a
+each intervention (what the person stepped in on): a contrast for the corrections, what the
+policy did where nobody had to step in. A sample at such a
 tick learns its own run of approved ticks without `lead_in`, and everything its chunk reaches
 with it. Off (0, the default), a policy's own rollout is never a label.
 Neither the history nor the chunk crosses an offline gap of the robot (datastore/offline.py):

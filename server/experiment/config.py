@@ -157,9 +157,9 @@ class ExperimentConfig:
     approved_weight: float | None = None
     """Override the preset's (0, off): pi_A(3) also learns, at this loss weight, the policy's own
     ticks of each successful Stage-3 episode, every dim, as the watching person's implicit approval
-    (they let it run), except in the second before each intervention. Then the corrections have
-    their contrast at the same kind of states: where B moved on, A went on. Changed on a finished
-    run, pi_A(3) is trained again and SAI evaluated again."""
+    (they let it run), except in the second before each intervention: a contrast for the
+    corrections, what A did where nobody had to step in. Changed on a finished run, pi_A(3) is
+    trained again and SAI evaluated again."""
     collect_seed: int = 0
     """Episode i of a stage resets the scene with collect_seed + i + the stage's offset
     (stage 1 A 0, stage 1 B 100, stage 2 200, stage 3 300)."""
