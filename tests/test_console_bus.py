@@ -265,8 +265,10 @@ def test_a_frozen_client_that_holds_control_loses_it_within_its_short_lease(rig:
 
 def test_off_loopback_taking_control_needs_the_printed_token(rig: Rig, tmp_path) -> None:
     with console_process(rig.backend, "--name", "public", tmp_path=str(tmp_path), host="0.0.0.0") as public:
+        # The token line comes after the URL line console_process waits for: wait for it too.
+        assert wait_until(lambda: re.search(r"operator token (\S+)", public.log()) is not None, 5.0), public.log()
         token = re.search(r"operator token (\S+)", public.log())
-        assert token, public.log()
+        assert token
         intruder = OperatorClient(rig.robots.bus, "intruder", console="public")
         intruder.wait_console()
         refused = intruder.call("take_control", robot="B", operator="Mallory")
