@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.latency import pct, raw_ping_pong_us
-from server.console.app import SCENE_HZ
 from server.protocol import messages as m
 from server.protocol import topics as t
 from tests.support import OperatorClient, RobotClient, console_process, sim_process, wait_until
+from web_panels.app import SCENE_HZ
 
 SECONDS = 10.0
 CLK_TCK = os.sysconf("SC_CLK_TCK")

@@ -23,8 +23,8 @@ from google.protobuf import descriptor_pb2
 from google.protobuf.descriptor import FileDescriptor
 from google.protobuf.message import Message as ProtoMessage
 
-from server.intervention.stages import STAGES as STAGE_RULES
 from server.protocol import messages as m
+from server.protocol.stages import STAGES as STAGE_RULES
 
 PROFILE = "sai"  # MCAP header profile
 JSON = "json"

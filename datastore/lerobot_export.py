@@ -31,7 +31,7 @@ from . import channels as ch
 from .catalog import EpisodeInfo, list_episodes
 from .episode_arrays import EpisodeArrays, FrameStream, load_episode
 from .export_config import ExportConfig
-from .reader import loss_mask_for
+from .loss_mask import loss_mask_for
 
 CODEBASE_VERSION = "v3.0"
 CHUNK_SIZE = 1000

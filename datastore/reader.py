@@ -22,7 +22,7 @@ intervention's labels to that intervention's end: a correction at a moment the p
 foresee (a partner paused at random) is then not learnt as a stop that may come any time.
 With `approved_weight` W > 0, a stage 3 episode that succeeded also supervises the policy's own
 ticks, every dim, at weight W: the person watched and let the policy run, an implicit approval
-(Spencer et al., "Learning from Interventions", RSS 2020), except on the APPROVAL_GAP_S before
+(Spencer et al., "Learning from Interventions", RSS 2020), except on the APPROVAL_GAP_S (datastore.loss_mask) before
 each intervention (what the person stepped in on): a contrast for the corrections, what the
 policy did where nobody had to step in. A sample at such a
 tick learns its own run of approved ticks without `lead_in`, and everything its chunk reaches
@@ -46,10 +46,8 @@ from server.protocol.layout import BASE
 from . import channels as ch
 from .catalog import EpisodeInfo, list_episodes
 from .episode_arrays import EpisodeArrays, RobotArrays, load_episode
+from .loss_mask import LabelRules, supervision
 from .offline import segment_ends
-
-INTERVENTION_STAGE = "stage3"
-APPROVAL_GAP_S = 1.0  # a policy's own ticks this close before an intervention are what a person stepped in on
 
 
 def log_offsets(history: int, frames: int) -> np.ndarray:
@@ -114,6 +112,10 @@ class ReaderConfig:
         if not (np.isfinite(self.approved_weight) and self.approved_weight >= 0):
             raise ValueError(f"approved_weight must be 0 (off) or more, not {self.approved_weight}")
 
+    @property
+    def supervision(self) -> LabelRules:
+        return LabelRules(self.intervention_weight, self.intervention_ticks, self.lead_in, self.approved_weight)
+
 
 @dataclass
 class _Track:
@@ -137,54 +139,6 @@ def episode_matches(info: EpisodeInfo, config: ReaderConfig) -> bool:
     )
 
 
-def loss_mask_for(recorded: np.ndarray, override: np.ndarray) -> np.ndarray:
-    """Supervise exactly the dims a person drove (the recorded mask), never on ticks a safety
-    override drove. The stage is not consulted: an episode labelled stage1 whose robot a policy
-    drove has an all-false mask, so training on a policy's own rollout cannot happen by accident."""
-    return recorded.astype(bool) & ~override[:, None]
-
-
-def true_runs(flags: np.ndarray) -> list[tuple[int, int]]:
-    """(start, end) of each run of true flags, end one past its last tick."""
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], flags.astype(np.int8), [0]])))
-    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
-
-
-def own_run_ends(flags: np.ndarray) -> np.ndarray:
-    """(T,) for each tick in a run of true flags, one past the run's last tick; for any other
-    tick, the tick itself (an empty span)."""
-    out = np.arange(len(flags))
-    for start, end in true_runs(flags):
-        out[start:end] = end
-    return out
-
-
-def tick_weights(intervening: np.ndarray, weight: float, share_ticks: int) -> np.ndarray:
-    """Each tick's loss weight: `weight` where `intervening`, else 1; with share_ticks N > 0, a
-    run of intervening ticks longer than N spreads weight x N evenly over its ticks."""
-    out = np.where(intervening, weight, 1.0)
-    if share_ticks > 0:
-        for start, end in true_runs(intervening):
-            if end - start > share_ticks:
-                out[start:end] = weight * share_ticks / (end - start)
-    return out
-
-
-def gap_ticks(stamp_ns: np.ndarray) -> int:
-    """APPROVAL_GAP_S in ticks of this robot's control rate (its median tick)."""
-    tick_ns = float(np.median(np.diff(stamp_ns))) if len(stamp_ns) > 1 else 0.0
-    return round(APPROVAL_GAP_S * 1e9 / tick_ns) if tick_ns > 0 else 0
-
-
-def approved_ticks(intervening: np.ndarray, override: np.ndarray, gap_ticks: int) -> np.ndarray:
-    """The policy's own ticks a watching person let run: neither corrected nor a safety
-    override's, and not in the `gap_ticks` before an intervention began."""
-    out = ~intervening & ~override
-    for start, _ in true_runs(intervening):
-        out[max(start - gap_ticks, 0) : start] = False
-    return out
-
-
 def _decode(data: bytes, flags: int, what: str) -> np.ndarray:
     image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if image is None:
@@ -204,25 +158,13 @@ class DatasetReader:
             episode = load_episode(info.path, self.config.robots, images=bool(self.config.cameras))
             for robot, arrays in episode.robots.items():
                 ends = segment_ends(arrays.stretch_start)
-                stage3 = info.stage == INTERVENTION_STAGE
-                intervening = stage3 & arrays.mask.any(axis=1) & ~arrays.override
-                weight = tick_weights(intervening, self.config.intervention_weight, self.config.intervention_ticks)
-                mask = loss_mask_for(arrays.mask, arrays.override)
-                approved = np.zeros(len(intervening), dtype=bool)
-                if stage3 and self.config.approved_weight > 0 and info.outcome == "success":
-                    approved = approved_ticks(intervening, arrays.override, gap_ticks(arrays.stamp_ns))
-                    mask = mask | approved[:, None]
-                    weight = np.where(approved, self.config.approved_weight, weight)
-                labels_end = ends
-                if stage3 and not self.config.lead_in:
-                    own_runs = np.where(approved, own_run_ends(approved), own_run_ends(intervening))
-                    labels_end = np.minimum(ends, own_runs)
-                track = _Track(episode, robot, arrays, mask, ends, labels_end, weight)
+                labels = supervision(arrays, info.stage, info.outcome, ends, self.config.supervision)
+                track = _Track(episode, robot, arrays, labels.loss_mask, ends, labels.label_end, labels.weight)
                 track.camera_topics = [self._camera_topic(episode, robot, name) for name in self.config.cameras]
                 number = len(self._tracks)
                 self._tracks.append(track)
                 for tick in range(len(arrays.stamp_ns)):
-                    if not self.config.supervised_only or track.loss_mask[tick : labels_end[tick]].any():
+                    if not self.config.supervised_only or track.loss_mask[tick : track.label_end[tick]].any():
                         self._index.append((number, tick))
 
     @staticmethod

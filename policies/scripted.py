@@ -20,8 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from datastore.reader import HistoryStart
-from server.protocol.layout import ACTION_DIM, BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
-from server.sim.scenes import GRASP_ARM
+from server.protocol.layout import ACTION_DIM, BASE, GRASP_ARM, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
 
 from .interface import Observation
 

@@ -47,7 +47,7 @@ def run_sim(config: SimConfig) -> None:
 
 
 def run_serve(config: ConsoleConfig) -> None:
-    from server.console.app import ConsoleApp
+    from web_panels.app import ConsoleApp
 
     app = ConsoleApp(config)
     _run_until_stopped(app.run, stop=app.stop, close=app.close)

@@ -19,12 +19,12 @@ import numpy as np
 
 from policies.history import HistoryBuffer
 from policies.interface import Policy
-from server.console.operator_client import START_TIMEOUT_S, OperatorClient
 from server.experiment.processes import free_port
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus, BusConfig, TypedPublisher
 from server.protocol.layout import ACTION_DIM
+from server.protocol.operator_client import START_TIMEOUT_S, OperatorClient
 from server.sim.world import SimWorld
 
 # Set by tests/conftest.py for each test: True when it is marked `realtime`; None outside pytest

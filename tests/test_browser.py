@@ -18,9 +18,7 @@ from datastore.catalog import read_info
 from datastore.layout import DatasetLayout
 from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
-from server.console.app import ConsoleApp
 from server.console.config import ConsoleConfig
-from server.console.tab_lease import MISSES_TO_RELEASE, PERIOD_S, TIMEOUT_S
 from server.eval.checkpoints import checkpoints
 from server.protocol import messages as m
 from server.protocol import topics as t
@@ -39,6 +37,8 @@ from tests.support import (
     wait_until,
 )
 from tests.test_stage3 import SweepWaist
+from web_panels.app import ConsoleApp
+from web_panels.tab_lease import MISSES_TO_RELEASE, PERIOD_S, TIMEOUT_S
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 FLAGS = [

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import viser
 
-from server.console.geom_batches import GeomBatchView, plan_batches
 from server.sim.scenes import build_scene
 from tests.support import free_port
+from web_panels.geom_batches import GeomBatchView, plan_batches
 
 MJCF = """
 <mujoco>

@@ -142,9 +142,9 @@ def test_a_reset_during_a_step_under_way_leaves_the_first_tick_to_the_console(tm
     import random
     import time
 
-    from server.console.operator_client import OperatorClient
     from server.protocol import messages as m
     from server.protocol import topics as t
+    from server.protocol.operator_client import OperatorClient
     from tests.support import wait_until
 
     rig = ProcessRig(tmp_path / "logs")

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from datastore import channels as ch
-from datastore.reader import DatasetReader, ReaderConfig, log_offsets, own_run_ends, tick_weights
+from datastore.loss_mask import own_run_ends, tick_weights
+from datastore.reader import DatasetReader, ReaderConfig, log_offsets
 from datastore.recorder import EpisodeMeta, Recorder
 from server.protocol import messages as m
 from server.protocol.layout import BASE, LEFT_ARM

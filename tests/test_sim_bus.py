@@ -11,8 +11,7 @@ import pytest
 
 from server.protocol import messages as m
 from server.protocol import topics as t
-from server.protocol.layout import LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER, max_step
-from server.sim.scenes import GRASP_ARM
+from server.protocol.layout import GRASP_ARM, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER, max_step
 from tests.support import LockstepDriver, RobotClient, sim_process
 
 # On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.

@@ -10,7 +10,7 @@ from datastore import channels as ch
 from server.console.core import ControlError
 from server.console.episodes import EpisodeControl
 
-from .estop import browser_client_id
+from .clients import browser_client_id
 
 
 class EpisodePanel:

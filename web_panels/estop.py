@@ -9,9 +9,7 @@ import viser
 
 from server.console.core import ConsoleCore, ControlError
 
-
-def browser_client_id(client: viser.ClientHandle | None) -> str:
-    return f"browser:{client.client_id}" if client is not None else "browser:server"
+from .clients import browser_client_id
 
 
 class EStopPanel:

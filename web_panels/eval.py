@@ -8,12 +8,12 @@ from collections.abc import Callable
 
 import viser
 
+from server.console.deploy import PolicyDeployer
 from server.eval.background import BackgroundEval
 from server.eval.config import EvalConfig
 from server.eval.runner import EvalError
-from server.intervention.deploy import PolicyDeployer
 
-from .estop import browser_client_id
+from .clients import browser_client_id
 from .stage import NO_NODE, offer_nodes
 
 EVAL_CLIENT = "eval-panel"  # the runner's operator-API client name, the source of its events

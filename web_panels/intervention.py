@@ -12,7 +12,7 @@ import viser
 from server.console.core import ConsoleCore, ControlError
 from server.protocol.layout import DIMS, GROUP_NAMES, GROUPS
 
-from .estop import browser_client_id
+from .clients import browser_client_id
 
 GROUP_LABELS = {
     "base": "Base",

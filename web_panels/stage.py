@@ -10,12 +10,12 @@ import viser
 
 from server.console.config import VariationBounds
 from server.console.core import ConsoleCore, ControlError
+from server.console.deploy import PolicyDeployer
 from server.console.episodes import EpisodeControl
-from server.intervention.deploy import PolicyDeployer
-from server.intervention.stages import STAGES
 from server.protocol import messages as m
+from server.protocol.stages import STAGES
 
-from .estop import browser_client_id
+from .clients import browser_client_id
 
 NO_NODE: str = "(no policy node on the bus)"
 

@@ -12,7 +12,7 @@ import viser
 from server.console.core import BROWSER, ConsoleCore, ControlError
 from server.protocol.layout import LEFT_GRIPPER, RIGHT_GRIPPER
 
-from .estop import browser_client_id
+from .clients import browser_client_id
 
 NUDGE_SPEED = 0.15  # m/s
 NUDGE_TURN = 0.4  # rad/s

@@ -24,9 +24,9 @@ from typing import Protocol
 
 import numpy as np
 
-from server.intervention.stages import StageRules, stage_rules
 from server.protocol.layout import ACTION_DIM, BASE, ROBOT_IDS
 from server.protocol.messages import DeploymentVariation, PolicyDescription
+from server.protocol.stages import StageRules, stage_rules
 from server.teleop.inputs import BrowserInput, BusDeviceInput, ReplayInput, stop_action
 
 from .limits import CONTROL_HZ, CommandLimiter
@@ -261,7 +261,7 @@ class ConsoleCore:
         return self.stage.name if self.stage is not None else ""
 
     def set_stage(self, client: str, stage: str, robot: str = "") -> StageRules:
-        """Choose the collection stage (server.intervention.stages): it decides which robot is
+        """Choose the collection stage (server.protocol.stages): it decides which robot is
         teleoperated (its commands are labels; `robot` picks it where the stage allows, e.g. B in
         stage 1) and which must run policies for an episode."""
         with self._lock:

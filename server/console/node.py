@@ -16,7 +16,7 @@ import numpy as np
 
 from datastore import channels as ch
 from datastore.recorder import Recorder
-from server.intervention.deploy import PolicyDeployer
+from server.console.deploy import PolicyDeployer
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus, BusError, TypedPublisher

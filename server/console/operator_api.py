@@ -11,7 +11,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from server.intervention.deploy import PolicyDeployer
+from server.console.deploy import PolicyDeployer
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus

@@ -22,11 +22,11 @@ from dataclasses import dataclass, field
 from rich.console import Console
 from rich.progress import Progress
 
-from server.console.operator_client import OperatorClient
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus, BusError
 from server.protocol.lockstep import NEXT_OUTPUT_WAIT_S, LockstepParticipant
+from server.protocol.operator_client import OperatorClient
 
 from .checkpoints import CheckpointTracker, Reached, checkpoints
 from .config import EvalConfig, PausePlan

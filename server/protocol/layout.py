@@ -19,6 +19,9 @@ from dataclasses import dataclass
 ACTION_DIM = 17
 ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 ARM_DOF = len(ARM_JOINTS)
+# The arm pose (ARM_JOINTS order) with the grip point at the shared objects' grasp height: where
+# the simulator's scenes, the scripted policy and the scripted people put the hands to grasp.
+GRASP_ARM = (0.0, -0.15, 1.2, 0.0, 0.5, 0.0)
 TORQUE_DIM = 2 * ARM_DOF
 ROBOT_IDS = ("A", "B")
 

@@ -17,9 +17,9 @@ import viser
 from datastore import channels as ch
 from datastore.catalog import DatasetError, EpisodeInfo, list_episodes, read_info
 from datastore.labels import load_labels, merge
-from server.console.scene_view import ConsoleScene
 from server.eval.proposals import ProposalBuilder
 from server.protocol.layout import GROUP_NAMES
+from web_panels.scene_view import ConsoleScene
 
 from .config import ReviewConfig
 from .labels_panel import LabelsPanel

@@ -12,14 +12,12 @@ from dataclasses import dataclass
 
 import mujoco
 
-from server.protocol.layout import ARM_JOINTS, LEFT_GRIPPER, RIGHT_GRIPPER
+from server.protocol.layout import ARM_JOINTS, GRASP_ARM, LEFT_GRIPPER, RIGHT_GRIPPER
 
 from . import robot_mjcf as rm
 from .scene_spec import ClothSpec, GraspSlot, GripperSpec, PartnerSpec, RobotSpec, SceneSpec
 
-# Arm joints (waist, shoulder, elbow, forearm_roll, wrist_angle, wrist_rotate) with the grip
-# point at the object's grasp height; the home pose is the same with the shoulder raised.
-GRASP_ARM = (0.0, -0.15, 1.2, 0.0, 0.5, 0.0)
+# The home pose is GRASP_ARM (server.protocol.layout) with the shoulder raised.
 HOME_SHOULDER_LIFT = -0.12
 BOARD_SIZE = (0.90, 0.60, 0.024)  # length along x (between robots), width, thickness
 BOARD_GRIP_INSET = 0.05  # grasp points this far inside the board's short edges

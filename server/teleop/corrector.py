@@ -71,8 +71,16 @@ import numpy as np
 from policies.scripted import LIFT_RAD, PHASES
 from server.eval.checkpoints import DOWN_M, OBJECT_PREFIX, board_tilt, holding_sides, table_edge_margin
 from server.protocol import messages as m
-from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
-from server.sim.scenes import GRASP_ARM
+from server.protocol.layout import (
+    ACTION_HIGH,
+    ACTION_LOW,
+    BASE,
+    GRASP_ARM,
+    LEFT_ARM,
+    LEFT_GRIPPER,
+    RIGHT_ARM,
+    RIGHT_GRIPPER,
+)
 
 from .demonstrator import MIRROR_X, TABLE_EDGE_STOP_M, TICK_S, object_height, partner_base_command
 

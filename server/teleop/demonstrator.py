@@ -29,8 +29,16 @@ import numpy as np
 from policies.scripted import CARRY, LIFT_RAD, PHASES, SHOULDER, TICK_S
 from server.eval.checkpoints import OBJECT_PREFIX, holding_sides, table_edge_margin
 from server.protocol import messages as m
-from server.protocol.layout import ACTION_HIGH, ACTION_LOW, BASE, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER
-from server.sim.scenes import GRASP_ARM
+from server.protocol.layout import (
+    ACTION_HIGH,
+    ACTION_LOW,
+    BASE,
+    GRASP_ARM,
+    LEFT_ARM,
+    LEFT_GRIPPER,
+    RIGHT_ARM,
+    RIGHT_GRIPPER,
+)
 
 AT_TARGET_RAD = 0.04  # arm joints this close to the reach target: the hands are at the object
 GATE_TIMEOUT_S = 4.0  # a step whose condition never comes goes on anyway (the recording shows it)

@@ -15,11 +15,11 @@ import time
 
 import numpy as np
 
-from server.console.operator_client import OperatorClient
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus
 from server.protocol.lockstep import NEXT_OUTPUT_WAIT_S
+from server.protocol.operator_client import OperatorClient
 
 from .corrector import Corrector
 from .demonstrator import TICK_S, Demonstrator

@@ -26,6 +26,7 @@ class StageRules:
     policy_robots: tuple[str, ...]  # robots that must run a deployed policy while an episode records
     varied_robot: str  # the robot whose deployment variation the stage exposes; "" for none
     teleoperable: tuple[str, ...] = ()  # robots that may be chosen as the teleoperated one instead
+    interventions: bool = False  # its labels are a person's corrections of a policy rollout (weighted in training)
 
     def is_label(self, robot: str) -> bool:
         return robot == self.teleoperated
@@ -41,7 +42,7 @@ STAGES: dict[str, StageRules] = {
     for rules in (
         StageRules("stage1", "Stage 1 (bootstrap A)", "A", (), "", teleoperable=("A", "B")),
         StageRules("stage2", "Stage 2 (teleoperate B against A's policy)", "B", ("A",), "A"),
-        StageRules("stage3", "Stage 3 (intervene on A)", "A", ("A", "B"), ""),
+        StageRules("stage3", "Stage 3 (intervene on A)", "A", ("A", "B"), "", interventions=True),
         StageRules("eval", "Evaluation (both policies)", "", ("A", "B"), ""),
     )
 }
@@ -61,3 +62,9 @@ def stage_rules(name: str, robot: str = "") -> StageRules:
     return replace(
         rules, teleoperated=robot, title=rules.title.replace(f"bootstrap {rules.teleoperated}", f"bootstrap {robot}")
     )
+
+
+def labels_are_interventions(stage: str) -> bool:
+    """Whether an episode of `stage` labels a person's corrections of a policy rollout (stage 3)."""
+    rules = STAGES.get(stage)
+    return rules is not None and rules.interventions

@@ -11,25 +11,26 @@ import time
 import viser
 
 from datastore.recorder import Recorder
+from server.console.config import ConsoleConfig
+from server.console.core import ConsoleCore
+from server.console.lockstep import LockstepClock
+from server.console.node import ConsoleNode
 from server.eval.background import BackgroundEval
 from server.teleop.inputs import ReplayInput
-from web_panels.cameras import CameraPanel
-from web_panels.control import ControlPanel
-from web_panels.episode import EpisodePanel
-from web_panels.estop import EStopPanel, browser_client_id
-from web_panels.eval import EvalPanel
-from web_panels.health import HealthPanel
-from web_panels.intervention import InterventionPanel
-from web_panels.stage import StagePanel
-from web_panels.teleop import TeleopPanel
 
-from .config import ConsoleConfig
-from .core import ConsoleCore
+from .cameras import CameraPanel
+from .clients import browser_client_id
+from .control import ControlPanel
+from .episode import EpisodePanel
+from .estop import EStopPanel
+from .eval import EvalPanel
 from .gizmos import HandGizmos
-from .lockstep import LockstepClock
-from .node import ConsoleNode
+from .health import HealthPanel
+from .intervention import InterventionPanel
 from .scene_view import ConsoleScene
+from .stage import StagePanel
 from .tab_lease import TabLease
+from .teleop import TeleopPanel
 
 log = logging.getLogger("sai.console")
 SCENE_HZ = 30.0

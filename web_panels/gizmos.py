@@ -10,12 +10,12 @@ import mujoco
 import numpy as np
 import viser
 
+from server.console.core import BROWSER, ConsoleCore, ControlError
 from server.protocol import messages as m
 from server.protocol.layout import LEFT_ARM, RIGHT_ARM
 from server.teleop.arm_ik import ArmChain, ArmIK
-from web_panels.estop import browser_client_id
 
-from .core import BROWSER, ConsoleCore, ControlError
+from .clients import browser_client_id
 from .scene_view import ConsoleScene
 
 SIDES = (("left", LEFT_ARM), ("right", RIGHT_ARM))

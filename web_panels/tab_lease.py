@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import viser
 
-from .core import ConsoleCore
+from server.console.core import ConsoleCore
 
 log = logging.getLogger("sai.console")
 PERIOD_S = 0.5
