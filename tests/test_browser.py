@@ -113,7 +113,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
             robots.wait_ready()
             operator = OperatorClient(robots.bus, "script")
             operator.wait_console()
-            assert wait_until(lambda: app.scene is not None, 30.0, 0.1), "console never got the scene"
+            assert wait_until(lambda: app.web.scene is not None, 30.0, 0.1), "console never got the scene"
             yield Stack(backend, app, robots, operator, app.url)
         finally:
             robots.close()
@@ -211,7 +211,7 @@ def test_take_control_in_the_browser_holds_it_server_side_and_a_second_page_sees
 
 def project(app: ConsoleApp, point: np.ndarray) -> tuple[float, float]:
     """Pixel of a world point in the (only) browser client's camera (OpenCV convention)."""
-    clients = app.server.get_clients()
+    clients = app.web.server.get_clients()
     client = clients[max(clients)]  # the newest page: earlier ones may not have gone yet
     camera = client.camera
     w, x, y, z = camera.wxyz
@@ -234,7 +234,7 @@ def left_arm_joints(stack: Stack) -> np.ndarray:
 def drag_left_gizmo_up(page, stack: Stack) -> np.ndarray:
     """Grab robot A's left-hand gizmo by its z arrow and pull it upwards on screen, as a person
     does; returns where the hand was. The caller holds robot A in this page."""
-    gizmos = stack.app.gizmos
+    gizmos = stack.app.web.gizmos
     assert gizmos is not None
     assert wait_until(lambda: gizmos.handles["left"].visible, 10.0, 0.1)
     time.sleep(2.0)  # the gizmo is drawn and the camera state has reached the server
@@ -260,9 +260,9 @@ def test_dragging_a_hand_gizmo_moves_the_simulated_arm(stack: Stack, browser) ->
             return float(np.abs(left_arm_joints(stack) - start_joints).max()) > 0.05
 
         assert wait_until(arm_moved, 20.0, 0.1), "the simulated left arm did not follow the gizmo"
-        gizmos = stack.app.gizmos
+        gizmos = stack.app.web.gizmos
         assert gizmos is not None
-        site = stack.app.scene.site_pose(gizmos.chains[("A", "left")].site)[0]  # type: ignore[union-attr]
+        site = stack.app.web.scene.site_pose(gizmos.chains[("A", "left")].site)[0]  # type: ignore[union-attr]
         assert site[2] > hand[2] + 0.02, "the hand went up, as the gizmo was pulled"
     finally:
         stack.operator.call(
@@ -379,13 +379,13 @@ def test_stage1_of_robot_b_is_chosen_in_the_page(stack: Stack, browser) -> None:
     page = open_page(browser, stack.url)
     try:
         choose(page, "Stage 1 teleoperates", "B")
-        assert wait_until(lambda: stack.app.stage_panel.stage1_robot.value == "B", 10.0, 0.05)
+        assert wait_until(lambda: stack.app.web.stage_panel.stage1_robot.value == "B", 10.0, 0.05)
         page.get_by_role("button", name="stage1", exact=True).click()
         page.get_by_text("Stage 1 (bootstrap B): robot B is teleoperated").wait_for(timeout=30_000)
         refused = stack.operator.call("take_control", robot="A", operator="Script")
         assert not refused.ok and refused.error.startswith("not_teleoperated")
     finally:
-        stack.app.stage_panel.stage1_robot.value = "A"
+        stack.app.web.stage_panel.stage1_robot.value = "A"
         stack.operator.call("set_stage", stage="stage1")
         page.close()
 
@@ -443,7 +443,7 @@ def test_eval_rollouts_started_in_the_page_are_recorded_with_checkpoints_and_pau
     try:
         assert wait_until(lambda: all(node.proposed > 0 for node in nodes), 20.0)
         page.get_by_text("Eval rollouts", exact=True).click()  # open its folder
-        panel = stack.app.eval_panel
+        panel = stack.app.web.eval_panel
         assert wait_until(lambda: {"pi-A-page", "pi-B-page"} <= set(panel.policy_a.options), 10.0), (
             f"the panel offers {panel.policy_a.options}; the console sees the nodes {panel.deployer.nodes()}"
         )
@@ -458,11 +458,11 @@ def test_eval_rollouts_started_in_the_page_are_recorded_with_checkpoints_and_pau
         page.get_by_role("button", name="Run eval").click()
         page.get_by_text("1/1 rollouts, 1 succeeded. Done.").wait_for(timeout=90_000)
     finally:
-        stack.app.background_eval.stop()
+        stack.app.service.evaluation.stop()
         for node in nodes:
             node.close()
         page.close()
-    (result,) = stack.app.background_eval.progress().done
+    (result,) = stack.app.service.evaluation.progress().done
     assert (result.seed, result.outcome, len(result.reached)) == (5, "success", 5)
     info = read_info(DatasetLayout(stack.app.config.dataset).episode_path(result.episode))
     assert (info.stage, info.outcome, info.meta["seed"]) == ("eval", "success", "5")
@@ -490,17 +490,19 @@ def test_on_a_console_with_a_token_the_page_deploys_a_policy_with_the_token_type
     node.start()
     page = open_page(browser, app.url)
     try:
-        assert wait_until(lambda: "sweep-token" in app.stage_panel.node.options, 20.0)
+        assert wait_until(lambda: "sweep-token" in app.web.stage_panel.node.options, 20.0)
         choose(page, "Policy node", "sweep-token")
         page.get_by_role("button", name="Run policy").click()
         page.get_by_text("needs an operator token to deploy a policy").wait_for(timeout=30_000)
-        assert "A" not in app.core.policies
+        assert "A" not in app.service.core.policies
         row = page.locator("div.mantine-Flex-root", has=page.get_by_text("Operator token", exact=True)).last
         row.locator("input").first.fill("sesame")
         row.locator("input").first.press("Enter")
-        assert wait_until(lambda: app.control_panels and next(iter(app.control_panels.values())).token.value, 10.0)
+        assert wait_until(
+            lambda: app.web.control_panels and next(iter(app.web.control_panels.values())).token.value, 10.0
+        )
         page.get_by_role("button", name="Run policy").click()
-        assert wait_until(lambda: "A" in app.core.policies, 20.0), "deployed with the tab's token"
+        assert wait_until(lambda: "A" in app.service.core.policies, 20.0), "deployed with the tab's token"
     finally:
         page.close()
         app.close()

@@ -13,6 +13,7 @@ import viser
 from viser._gui_handles import GuiEvent
 
 from server.console.core import ConsoleCore
+from server.console.facade import CoreFacade
 from server.experiment.processes import free_port
 from server.protocol.layout import ACTION_DIM, BASE, GROUPS
 from web_panels.intervention import InterventionPanel
@@ -35,7 +36,7 @@ def panel() -> Iterator[InterventionPanel]:
         core.client_connected(f"browser:{tab.client_id}", "browser")
     core.take_control("browser:7", "A", "Hedy")
     try:
-        yield InterventionPanel(server, core)
+        yield InterventionPanel(server, CoreFacade(core))
     finally:
         server.stop()
 
@@ -51,7 +52,7 @@ def click(box: viser.GuiCheckboxHandle, tab: SimpleNamespace, refresh_first: Int
 
 
 def corrected(panel: InterventionPanel) -> set[int]:
-    return {int(d) for d in np.flatnonzero(panel.core.correction)}
+    return {int(d) for d in np.flatnonzero(panel.console.view().correction)}
 
 
 def test_a_click_is_not_undone_by_a_refresh_before_its_callback(panel: InterventionPanel) -> None:
@@ -69,7 +70,7 @@ def test_a_refused_click_and_a_change_from_elsewhere_show_what_the_core_has(pane
     assert corrected(panel) == set(range(ACTION_DIM))
     assert panel.groups["base"].value is True and "Refused" in panel.message.content
 
-    panel.core.set_correction("browser:7", list(GROUPS["left_arm"]))  # the operator API, say
+    panel.console.act.set_correction("browser:7", list(GROUPS["left_arm"]))  # the operator API, say
     panel.refresh()
     assert [box.value for box in panel.groups.values()] == [False, True, False, False, False]
 

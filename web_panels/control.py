@@ -4,19 +4,24 @@ from __future__ import annotations
 
 import viser
 
-from server.console.core import ConsoleCore, ControlError
+from server.console.facade import CoreFacade
+from server.protocol.refusals import ControlError
+
+from .clients import TabCredentials
 
 
 class ControlPanel:
-    def __init__(self, client: viser.ClientHandle, core: ConsoleCore, client_id: str, token_required: bool) -> None:
-        self.core = core
+    def __init__(
+        self, client: viser.ClientHandle, console: CoreFacade, client_id: str, credentials: TabCredentials
+    ) -> None:
+        self.console = console
         self.client_id = client_id
         gui = client.gui
         with gui.add_folder("Control", order=0):
             self.holder_text = gui.add_markdown("**Nobody holds control.**")
             self.operator = gui.add_text("Operator", initial_value="")
-            self.token = gui.add_text("Operator token", initial_value="", visible=token_required)
-            self.robot = gui.add_dropdown("Robot", options=list(core.robots), initial_value=core.robots[0])
+            self.token = gui.add_text("Operator token", initial_value="", visible=console.token_required)
+            self.robot = gui.add_dropdown("Robot", options=list(console.robots), initial_value=console.robots[0])
             self.take = gui.add_button("Take control", color="green")
             self.force = gui.add_checkbox("Confirm take-over from another operator", initial_value=False)
             self.override = gui.add_checkbox(
@@ -26,12 +31,13 @@ class ControlPanel:
             )
             self.release = gui.add_button("Release control")
             self.message = gui.add_markdown("")
+        credentials.add(client_id, self.token, self.operator)
         self.take.on_click(lambda _event: self._take())
         self.release.on_click(lambda _event: self._release())
 
     def _take(self) -> None:
         try:
-            self.core.take_control(
+            self.console.act.take_control(
                 self.client_id,
                 self.robot.value,
                 self.operator.value,
@@ -47,13 +53,14 @@ class ControlPanel:
 
     def _release(self) -> None:
         try:
-            self.core.release(self.client_id)
+            self.console.act.release(self.client_id)
             self.message.content = ""
         except ControlError as refused:
             self.message.content = f"**Refused:** {refused}"
 
     def refresh(self) -> None:
-        holder = self.core.holder
+        view = self.console.view()
+        holder = view.holder
         if holder is None:
             text = "**Nobody holds control.** Robots hold still."
         elif holder.client == self.client_id:
@@ -62,7 +69,7 @@ class ControlPanel:
                 text += "  \n**Safety override**: not recorded as a training label."
         else:
             text = f"**Robot {holder.robot} is held by {holder.operator}.**"
-        if self.core.estop:
+        if view.estop:
             text += "  \n**E-STOP latched**: reset it to move."
         if self.holder_text.content != text:
             self.holder_text.content = text

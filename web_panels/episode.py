@@ -7,8 +7,8 @@ from collections.abc import Callable
 import viser
 
 from datastore import channels as ch
-from server.console.core import ControlError
 from server.console.episodes import EpisodeControl
+from server.protocol.refusals import ControlError
 
 from .clients import browser_client_id
 

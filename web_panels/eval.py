@@ -4,16 +4,13 @@ outcomes as they come."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import viser
 
-from server.console.deploy import PolicyDeployer
-from server.eval.background import BackgroundEval
+from server.console.facade import ConsoleFacade
 from server.eval.config import EvalConfig
 from server.eval.runner import EvalError
 
-from .clients import browser_client_id
+from .clients import TabCredentials, browser_client_id
 from .stage import NO_NODE, offer_nodes
 
 EVAL_CLIENT = "eval-panel"  # the runner's operator-API client name, the source of its events
@@ -23,15 +20,13 @@ class EvalPanel:
     def __init__(
         self,
         server: viser.ViserServer,
-        background: BackgroundEval,
-        deployer: PolicyDeployer,
-        names: tuple[str, str],
-        token_of: Callable[[str], str],
+        console: ConsoleFacade,
+        credentials: TabCredentials,
     ) -> None:
-        self.background = background
-        self.deployer = deployer
-        self.console, self.backend = names
-        self.token_of = token_of
+        self.background = console.evaluation
+        self.deployer = console.deployer
+        self.console, self.backend = console.names
+        self.credentials = credentials
         gui = server.gui
         with gui.add_folder("Eval rollouts", order=1.35, expand_by_default=False):
             self.policy_a = gui.add_dropdown("Policy on A", options=[str(NO_NODE)], initial_value=str(NO_NODE))
@@ -62,7 +57,7 @@ class EvalPanel:
             console=self.console,
             backend=self.backend,
             client=EVAL_CLIENT,
-            token=self.token_of(client),
+            token=self.credentials.token(client),
         )
 
     def _start(self, client: str) -> None:

@@ -10,10 +10,12 @@ import mujoco
 import numpy as np
 import viser
 
-from server.console.core import BROWSER, ConsoleCore, ControlError
+from server.console.facade import CoreFacade
 from server.protocol import messages as m
 from server.protocol.layout import LEFT_ARM, RIGHT_ARM
+from server.protocol.refusals import ControlError
 from server.teleop.arm_ik import ArmChain, ArmIK
+from server.teleop.sources import BROWSER
 
 from .clients import browser_client_id
 from .scene_view import ConsoleScene
@@ -34,10 +36,10 @@ def quat_conj(q: np.ndarray) -> np.ndarray:
 
 class HandGizmos:
     def __init__(
-        self, server: viser.ViserServer, scene: ConsoleScene, core: ConsoleCore, description: m.DescriptionReply
+        self, server: viser.ViserServer, scene: ConsoleScene, console: CoreFacade, description: m.DescriptionReply
     ) -> None:
         self.scene = scene
-        self.core = core
+        self.console = console
         self.ik = ArmIK(scene.model)
         self._lock = threading.Lock()
         self.chains: dict[tuple[str, str], ArmChain] = {}
@@ -58,7 +60,7 @@ class HandGizmos:
             self.handles[side] = handle
 
     def _on_drag(self, event: viser.TransformControlsEvent, side: str, dims: list[int]) -> None:
-        holder = self.core.holder
+        holder = self.console.view().holder
         if holder is None or (holder.robot, side) not in self.chains:
             return
         chain = self.chains[(holder.robot, side)]
@@ -76,12 +78,13 @@ class HandGizmos:
         with self._lock:
             q, _residual = self.ik.solve(self.scene.qpos(), chain, np.array(target.position), hand_target)
         with contextlib.suppress(ControlError):  # somebody else's drag: only the holder steers
-            self.core.browser_targets(browser_client_id(event.client), dims, q)
+            self.console.act.browser_targets(browser_client_id(event.client), dims, q)
 
     def refresh(self) -> None:
-        holder = self.core.holder
+        view = self.console.view()
+        holder = view.holder
         # The gizmos are a browser input: hidden while a bus device or a replay drives the robot.
-        robot = holder.robot if holder and self.core.source == BROWSER else None
+        robot = holder.robot if holder and view.source == BROWSER else None
         for side, handle in self.handles.items():
             chain = self.chains.get((robot, side)) if robot else None
             if chain is None:

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import viser
 
-from server.console.health import StreamMonitor
-from server.protocol import messages as m
-from server.protocol.bus import Bus
+from server.console.facade import StreamsView, WorldView
 
 
 def _fmt(value: float, unit: str) -> str:
@@ -16,14 +15,14 @@ def _fmt(value: float, unit: str) -> str:
 
 
 class HealthPanel:
-    def __init__(self, server: viser.ViserServer, monitor: StreamMonitor, bus: Bus) -> None:
-        self.monitor = monitor
-        self.bus = bus
+    def __init__(self, server: viser.ViserServer, streams: Callable[[], StreamsView]) -> None:
+        self.streams = streams
         with server.gui.add_folder("Health", order=4, expand_by_default=False):
             self.robots = server.gui.add_markdown("waiting for robots ...")
             self.table = server.gui.add_markdown("")
 
-    def refresh(self, states: dict[str, m.RobotState], backend: m.BackendStatus | None) -> None:
+    def refresh(self, world: WorldView) -> None:
+        states, backend = world.states, world.backend
         lines = []
         for robot in ("A", "B"):
             state = states.get(robot)
@@ -41,11 +40,11 @@ class HealthPanel:
         robots = "\n".join(lines)
         if robots != self.robots.content:
             self.robots.content = robots
-        rejected_here = self.bus.stats.snapshot()
+        streams = self.streams()
         rows = ["| stream | rate | age | latency | rejected |", "|---|---|---|---|---|"]
-        for health in self.monitor.snapshot():
+        for health in streams.streams:
             short = health.key.removeprefix("sai/v1/")
-            bad = sum(rejected_here.get(health.key, {}).values())
+            bad = sum(streams.rejected.get(health.key, {}).values())
             rows.append(
                 f"| {short} | {health.rate_hz:.0f} Hz | {_fmt(health.age_s * 1e3, 'ms')} | "
                 f"{_fmt(health.latency_ms, 'ms')} | {bad} |"

@@ -9,8 +9,9 @@ from collections.abc import Callable
 
 import viser
 
-from server.console.core import ConsoleCore, ControlError
+from server.console.facade import ConsoleView, CoreFacade
 from server.protocol.layout import DIMS, GROUP_NAMES, GROUPS
+from server.protocol.refusals import ControlError
 
 from .clients import browser_client_id
 
@@ -38,14 +39,14 @@ def describe_dims(dims: set[int]) -> str:
     return ", ".join(parts) if parts else "nothing"
 
 
-def session_line(core: ConsoleCore) -> str:
-    stage = core.stage.title if core.stage else "No stage"
-    holder = core.holder
+def session_line(view: ConsoleView) -> str:
+    stage = view.stage.title if view.stage else "No stage"
+    holder = view.holder
     if holder is None:
         held = "nobody holds a robot"
     else:
-        dims = describe_dims(_dims(core))
-        if holder.robot in core.policies:  # an intervention: the correction decides who drives what
+        dims = describe_dims(set(view.correction.dims))
+        if holder.robot in view.policies:  # an intervention: the correction decides who drives what
             kind = "safety override" if holder.override else "intervening"
             held = f"**{holder.operator}** holds **{holder.robot}** ({kind}), correcting {dims}"
         else:  # plain teleop: the person drives every dim; the correction waits for a policy
@@ -54,32 +55,30 @@ def session_line(core: ConsoleCore) -> str:
             held = f"**{holder.operator}** holds **{holder.robot}** ({kind}, all dims{preset})"
     pauses = [
         f"**{robot} paused** ({'until resumed' if left < 0 else f'{left:.1f} s left'})"
-        for robot, left in sorted(core.pause_left().items())
+        for robot, left in sorted(view.pause_left.items())
     ]
     parts = [f"**{stage}**", held, *pauses]
-    if core.estop:
+    if view.estop:
         parts.insert(0, "**E-STOP**")
     return " · ".join(parts)
 
 
-def _dims(core: ConsoleCore) -> set[int]:
-    return {int(d) for d, on in enumerate(core.correction) if on}
-
-
 class InterventionPanel:
-    def __init__(self, server: viser.ViserServer, core: ConsoleCore) -> None:
-        self.core = core
+    def __init__(self, server: viser.ViserServer, console: CoreFacade) -> None:
+        self.console = console
         # viser runs callbacks concurrently with each other and with the UI loop's refresh: one
         # read-modify-write of the boxes and the core at a time (re-entered by _call's refresh).
         self._edit = threading.RLock()
         gui = server.gui
-        self.glance = gui.add_markdown(session_line(core), order=-1)
+        self.glance = gui.add_markdown(session_line(console.view()), order=-1)
         with gui.add_folder("Intervention", order=1.8):
             gui.add_markdown("Dims the holder corrects; a deployed policy keeps the others.")
             self.groups = {group: gui.add_checkbox(GROUP_LABELS[group], initial_value=True) for group in GROUP_NAMES}
             with gui.add_folder("Single dims", expand_by_default=False):
                 self.dims = [gui.add_checkbox(dim.name, initial_value=True) for dim in DIMS]
-            self.pause_robot = gui.add_dropdown("Pause robot", options=list(core.robots), initial_value=core.robots[-1])
+            self.pause_robot = gui.add_dropdown(
+                "Pause robot", options=list(console.robots), initial_value=console.robots[-1]
+            )
             self.pause_s = gui.add_number("Pause for (s, 0 = until resumed)", initial_value=1.0, min=0.0, step=0.1)
             self.pause = gui.add_button("Pause")
             self.resume = gui.add_button("Resume")
@@ -123,20 +122,21 @@ class InterventionPanel:
             if on == self._shown[id(box)]:
                 return  # clicked back before this ran: nothing to change
             self._shown[id(box)] = on  # the click is applied (or refused, and refresh reverts it)
-            self._call(lambda c: self.core.set_correction(c, sorted(change(_dims(self.core), on))), client)
+            self._call(lambda c: self.console.act.set_correction(c, sorted(change(self._corrected(), on))), client)
 
     def _pause(self, client: str) -> None:
         seconds = float(self.pause_s.value)
-        self.core.pause(client, self.pause_robot.value, seconds if seconds > 0 else None)
+        self.console.act.pause(client, self.pause_robot.value, seconds if seconds > 0 else None)
 
     def _resume(self, client: str) -> None:
-        self.core.resume(client, self.pause_robot.value)
+        self.console.act.resume(client, self.pause_robot.value)
 
     def refresh(self) -> None:
         """Checkboxes follow the core (a new holder, the API, a refused change), except one whose
         click has not been applied yet; the glance line and the pause countdown follow the session."""
         with self._edit:
-            dims = _dims(self.core)
+            view = self.console.view()
+            dims = set(view.correction.dims)
             wanted = [(box, set(GROUPS[group]) <= dims) for group, box in self.groups.items()]
             wanted += [(box, dim.index in dims) for dim, box in zip(DIMS, self.dims, strict=True)]
             for box, checked in wanted:
@@ -146,9 +146,12 @@ class InterventionPanel:
                 if showing != checked:
                     box.value = checked
                 self._shown[id(box)] = checked
-        text = session_line(self.core)
+        text = session_line(view)
         if self.glance.content != text:
             self.glance.content = text
+
+    def _corrected(self) -> set[int]:
+        return set(self.console.view().correction.dims)
 
     def _boxes(self) -> list[viser.GuiCheckboxHandle]:
         return [*self.groups.values(), *self.dims]

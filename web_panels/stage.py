@@ -4,18 +4,15 @@ the operator API."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import viser
 
 from server.console.config import VariationBounds
-from server.console.core import ConsoleCore, ControlError
-from server.console.deploy import PolicyDeployer
-from server.console.episodes import EpisodeControl
+from server.console.facade import ConsoleFacade
 from server.protocol import messages as m
+from server.protocol.refusals import ControlError
 from server.protocol.stages import STAGES
 
-from .clients import browser_client_id
+from .clients import TabCredentials, browser_client_id
 
 NO_NODE: str = "(no policy node on the bus)"
 
@@ -32,16 +29,14 @@ class StagePanel:
     def __init__(
         self,
         server: viser.ViserServer,
-        core: ConsoleCore,
-        episodes: EpisodeControl,
-        deployer: PolicyDeployer,
+        console: ConsoleFacade,
         bounds: VariationBounds,
-        token_of: Callable[[str], str] = lambda _client: "",
+        credentials: TabCredentials,
     ) -> None:
-        self.core = core
-        self.token_of = token_of  # the operator token the tab typed, for a console that needs one
-        self.episodes = episodes
-        self.deployer = deployer
+        self.console = console.core
+        self.credentials = credentials  # the operator token each tab typed, for a console that needs one
+        self.episodes = console.episodes
+        self.deployer = console.deployer
         gui = server.gui
         with gui.add_folder("Stage", order=1.2):
             self.stages = gui.add_button_group("Stage", options=list(STAGES))
@@ -53,7 +48,9 @@ class StagePanel:
                 hint="B: demonstrate robot B, with the compliant partner standing in for A",
             )
             self.summary = gui.add_markdown("No stage chosen: free driving, no episodes.")
-            self.robot = gui.add_dropdown("Policy robot", options=list(core.robots), initial_value=core.robots[0])
+            self.robot = gui.add_dropdown(
+                "Policy robot", options=list(console.core.robots), initial_value=console.core.robots[0]
+            )
             self.node = gui.add_dropdown("Policy node", options=[str(NO_NODE)], initial_value=str(NO_NODE))
             # Stage 2's deployment variation of robot A's policy; shown only in that stage.
             self.speed = gui.add_slider(
@@ -89,7 +86,7 @@ class StagePanel:
         self.episodes.set_stage(client, stage, robot)
 
     def _variation(self) -> m.DeploymentVariation:
-        stage = self.core.stage
+        stage = self.console.view().stage
         if stage is None or stage.varied_robot != self.robot.value:
             return m.DeploymentVariation()
         try:
@@ -105,19 +102,20 @@ class StagePanel:
     def _deploy(self, client: str) -> None:
         if self.node.value == NO_NODE:
             raise ControlError("unknown_source", "no policy node is on the bus: start one (sai-console policy)")
-        token = self.token_of(client)
+        token = self.credentials.token(client)
         self.deployer.deploy(client, self.robot.value, self.node.value, token, variation=self._variation())
 
     def _stop(self, client: str) -> None:
-        self.core.stop_policy(client, self.robot.value)
+        self.console.act.stop_policy(client, self.robot.value)
 
     def refresh(self) -> None:
-        stage = self.core.stage
+        view = self.console.view()
+        stage = view.stage
         offer_nodes(self.node, self.deployer.nodes())
         lines = [f"**{stage.describe()}**" if stage else "No stage chosen: free driving, no episodes."]
-        deployments = self.core.deployments
-        for robot in self.core.robots:
-            policy = self.core.policies.get(robot)
+        deployments = view.deployments
+        for robot in view.robots:
+            policy = view.policies.get(robot)
             if policy is None:
                 lines.append(f"- Robot {robot}: no policy")
                 continue
@@ -127,8 +125,8 @@ class StagePanel:
             if described is not None and described.variation != m.DeploymentVariation():
                 v = described.variation
                 varied = f" (speed {v.speed:g}, noise {v.noise_std:g}, offset {v.delay_ticks} ticks)"
-            lines.append(f"- Robot {robot}: policy **{policy.device}**{checkpoint}{varied}")
-        missing = self.core.missing_policies()
+            lines.append(f"- Robot {robot}: policy **{policy}**{checkpoint}{varied}")
+        missing = view.missing_policies
         if missing:
             lines.append(f"- Needs a policy on {' and '.join(missing)} before an episode")
         text = "\n".join(lines)

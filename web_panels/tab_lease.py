@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import viser
 
-from server.console.core import ConsoleCore
+from server.console.facade import CoreFacade
 
 log = logging.getLogger("sai.console")
 PERIOD_S = 0.5
@@ -26,10 +26,10 @@ HEARTBEAT_KEY = "sai-console-heartbeat"
 
 class TabLease:
     def __init__(
-        self, server: viser.ViserServer, core: ConsoleCore, client_id: Callable[[viser.ClientHandle], str]
+        self, server: viser.ViserServer, console: CoreFacade, client_id: Callable[[viser.ClientHandle], str]
     ) -> None:
         self.server = server
-        self.core = core
+        self.console = console
         self.client_id = client_id
         self.released = 0
         self._stop = threading.Event()
@@ -42,7 +42,7 @@ class TabLease:
         self._stop.set()
 
     def _holding_tab(self) -> viser.ClientHandle | None:
-        holder = self.core.holder
+        holder = self.console.view().holder
         if holder is None:
             return None
         for client in self.server.get_clients().values():
@@ -71,7 +71,7 @@ class TabLease:
                         self.client_id(tab),
                         misses * TIMEOUT_S,
                     )
-                    self.core.client_unresponsive(self.client_id(tab))
+                    self.console.act.client_unresponsive(self.client_id(tab))
                     self.released += 1
                     misses, watched = 0, None
             except RuntimeError:

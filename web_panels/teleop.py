@@ -9,8 +9,10 @@ from __future__ import annotations
 import numpy as np
 import viser
 
-from server.console.core import BROWSER, ConsoleCore, ControlError
+from server.console.facade import CoreFacade
 from server.protocol.layout import LEFT_GRIPPER, RIGHT_GRIPPER
+from server.protocol.refusals import ControlError
+from server.teleop.sources import BROWSER
 
 from .clients import browser_client_id
 
@@ -27,8 +29,8 @@ NUDGES = {
 
 
 class TeleopPanel:
-    def __init__(self, server: viser.ViserServer, core: ConsoleCore) -> None:
-        self.core = core
+    def __init__(self, server: viser.ViserServer, console: CoreFacade) -> None:
+        self.console = console
         gui = server.gui
         with gui.add_folder("Teleop", order=2):
             initial: list[str] = [BROWSER]
@@ -56,25 +58,22 @@ class TeleopPanel:
             self.message.content = f"**Refused:** {refused}"
 
     def _nudge(self, client: viser.ClientHandle | None, velocity: tuple[float, float, float]) -> None:
-        self._call(self.core.browser_nudge, browser_client_id(client), np.array(velocity))
+        self._call(self.console.act.browser_nudge, browser_client_id(client), np.array(velocity))
 
     def _grip(self, client: viser.ClientHandle | None, index: int, value: float) -> None:
         if client is None:
             return  # set from the server side (refresh), not by an operator
-        self._call(self.core.browser_targets, browser_client_id(client), [index], np.array([value]))
+        self._call(self.console.act.browser_targets, browser_client_id(client), [index], np.array([value]))
 
     def _select(self, client: viser.ClientHandle | None, source: str) -> None:
-        if client is None or source == self.core.source:
+        if client is None or source == self.console.view().source:
             return
-        self._call(self.core.select_source, browser_client_id(client), source)
+        self._call(self.console.act.select_source, browser_client_id(client), source)
 
     def refresh(self) -> None:
-        options = [
-            BROWSER,
-            *(f"bus:{d}" for d in sorted(self.core.devices)),
-            *(f"replay:{r}" for r in sorted(self.core.replays)),
-        ]
+        view = self.console.view()
+        options = list(view.sources)
         if tuple(options) != tuple(self.source.options):
             self.source.options = options
-        if self.source.value != self.core.source and self.core.source in options:
-            self.source.value = self.core.source
+        if self.source.value != view.source and view.source in options:
+            self.source.value = view.source

@@ -6,14 +6,36 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import Protocol
 
-from server.console.core import ConsoleCore, ControlError, VariationLimits
+from server.console.core import ConsoleCore
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus, BusError
+from server.protocol.refusals import ControlError
 
 POLICY_PREFIX = t.liveliness_key(t.Role.POLICY, "")
 CONFIGURE_TIMEOUT_S = 2.0
+
+
+class VariationLimits(Protocol):
+    speed_low: float
+    speed_high: float
+    noise_std_max: float
+    delay_ticks_max: int
+
+
+def check_variation(variation: m.DeploymentVariation, bounds: VariationLimits) -> None:
+    """Refuse a deployment variation outside the console's bounds (out_of_bounds)."""
+    problems = []
+    if not bounds.speed_low <= variation.speed <= bounds.speed_high:
+        problems.append(f"speed {variation.speed:g} outside [{bounds.speed_low:g}, {bounds.speed_high:g}]")
+    if variation.noise_std > bounds.noise_std_max:
+        problems.append(f"noise_std {variation.noise_std:g} above {bounds.noise_std_max:g}")
+    if variation.delay_ticks > bounds.delay_ticks_max:
+        problems.append(f"delay_ticks {variation.delay_ticks} above {bounds.delay_ticks_max}")
+    if problems:
+        raise ControlError("out_of_bounds", "; ".join(problems))
 
 
 class PolicyDeployer:
@@ -45,7 +67,7 @@ class PolicyDeployer:
     ) -> m.PolicyDescription:
         variation = variation or m.DeploymentVariation()
         self.core.check_deploy(client, robot, policy, token)
-        self.core.check_variation(variation, self.bounds)
+        check_variation(variation, self.bounds)
         configure = m.PolicyConfigure(
             header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID), variation=variation
         )

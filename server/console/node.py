@@ -198,7 +198,7 @@ class ConsoleNode:
             input_fresh=core.input_fresh(),
             robots_online=core.ready_robots(),
             clamped=core.limiter.clamp_counts(),
-            token_required=core.token is not None,
+            token_required=core.access.token is not None,
             episode=episode.index,
             episode_stage=episode.stage,
             recording_error=episode.error,
