@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -12,6 +13,7 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from . import channels as ch
+from .decode import DECODE_ERRORS, EpisodeDecoders, episode_reader
 from .layout import DatasetLayout, episode_index
 from .offline import METADATA_KEY as OFFLINE_KEY
 from .offline import OfflineSpan, parse_spans
@@ -138,18 +140,27 @@ def check_file(path: Path) -> list[str]:
     if not info.end:
         problems.append(f"{path}: no '{ch.OUTCOME_METADATA}' metadata record (the episode never ended)")
     counted = 0
+    factory = EpisodeDecoders()
+    decoders: dict[int, Callable[[bytes], object] | None] = {}
     try:
         with open(path, "rb") as stream:
-            for _schema, channel, message in make_reader(stream, validate_crcs=True).iter_messages(
+            for schema, channel, message in episode_reader(stream, validate_crcs=True).iter_messages(
                 log_time_order=False
             ):
                 counted += 1
-                if channel.message_encoding == ch.JSON:
-                    try:
-                        json.loads(message.data)
-                    except ValueError:
-                        problems.append(f"{path}: message {message.sequence} on {channel.topic} is not JSON")
-                        break
+                if channel.id not in decoders:
+                    decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
+                decode = decoders[channel.id]
+                name = schema.name if schema is not None else "none"
+                if decode is None:
+                    problems.append(f"{path}: {channel.topic} has schema {name!r}, which the recorder never writes")
+                    break
+                try:
+                    decode(message.data)
+                except DECODE_ERRORS as error:
+                    where = f"message {message.sequence} on {channel.topic}"
+                    problems.append(f"{path}: {where} does not decode as {name}: {error}")
+                    break
     except READ_ERRORS as error:
         problems.append(f"{path}: reading failed after {counted} messages: {error}")
     if counted != info.messages:

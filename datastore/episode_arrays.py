@@ -11,19 +11,18 @@ robot (offline.py), which no sample may cross.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-import msgspec
 import numpy as np
-from mcap.reader import make_reader
 
 from server.protocol import messages as m
 from server.protocol.layout import ACTION_DIM, TORQUE_DIM
 
 from . import channels as ch
 from .catalog import EpisodeInfo, read_info
+from .decode import decoded, episode_reader
 from .offline import OfflineTracker, segment_starts
 
 
@@ -74,55 +73,53 @@ def _hold(values: np.ndarray, index: np.ndarray, width: int) -> np.ndarray:
 
 def load_events(path: Path) -> list[m.Event]:
     """The console's events recorded in an episode (pauses, interventions, grasps...), in order."""
-    decode = msgspec.json.Decoder(m.Event)
     with open(path, "rb") as stream:
-        messages = make_reader(stream).iter_messages(topics=[ch.EVENTS.key()], log_time_order=True)
-        return [decode.decode(message.data) for _, _, message in messages]
+        return [event for _, _, _, event in decoded(episode_reader(stream), [ch.EVENTS.key()])]
 
 
 def load_episode(path: Path, robots: tuple[str, ...] = ("A", "B"), images: bool = False) -> EpisodeArrays:
     info = read_info(path)
-    rows: dict[str, list[tuple[int, int, dict]]] = {}
+    rows: dict[str, list[tuple[int, int, Any]]] = {}
     frames: dict[str, tuple[list[int], list[bytes], list[str], list[int]]] = {}
     wanted = {channel.key(robot) for robot in robots for channel in (ch.STATE, ch.TORQUES, ch.EXECUTED, ch.MASK)}
+    cameras = [topic for topic in info.channels if "/camera/" in topic] if images else []
     offline = OfflineTracker()
     with open(path, "rb") as stream:
-        for _schema, channel, message in make_reader(stream).iter_messages(log_time_order=True):
-            if channel.topic == ch.EVENTS.key():
-                offline.feed_recorded(message.data, message.log_time)
-            elif channel.topic in wanted:
-                rows.setdefault(channel.topic, []).append(
-                    (message.log_time, message.publish_time, json.loads(message.data))
-                )
-            elif images and "/camera/" in channel.topic:
-                image = ch.decode_image(message.data)
-                entry = frames.setdefault(channel.topic, ([], [], [], []))
-                entry[0].append(message.log_time)
-                entry[1].append(image.data)
-                entry[2].append(image.format)
-                entry[3].append(message.publish_time)
+        topics = sorted({*wanted, ch.EVENTS.key(), *cameras})
+        for topic, log_ns, publish_ns, message in decoded(episode_reader(stream), topics):
+            if isinstance(message, m.Event):
+                offline.feed_event(message, log_ns)
+            elif topic in wanted:
+                rows.setdefault(topic, []).append((log_ns, publish_ns, message))
+            else:  # a camera frame (foxglove.CompressedImage)
+                entry = frames.setdefault(topic, ([], [], [], []))
+                entry[0].append(log_ns)
+                entry[1].append(message.data)
+                entry[2].append(message.format)
+                entry[3].append(publish_ns)
     arrays: dict[str, RobotArrays] = {}
     for robot in robots:
-        executed = rows.get(ch.EXECUTED.key(robot), [])
+        executed: list[tuple[int, int, m.ExecutedCommand]] = rows.get(ch.EXECUTED.key(robot), [])
         if not executed:
             continue
         executed.sort(key=lambda row: row[1])
         stamps = np.array([row[1] for row in executed], dtype=np.int64)
-        states = sorted(rows.get(ch.STATE.key(robot), []), key=lambda row: row[1])
-        torques = sorted(rows.get(ch.TORQUES.key(robot), []), key=lambda row: row[1])
+        states: list[tuple[int, int, m.RobotState]] = sorted(rows.get(ch.STATE.key(robot), []), key=lambda row: row[1])
+        torques: list[tuple[int, int, m.ArmTorques]] = sorted(
+            rows.get(ch.TORQUES.key(robot), []), key=lambda row: row[1]
+        )
         state_at = _latest_at_or_before(np.array([row[1] for row in states], dtype=np.int64), stamps)
         torque_at = _latest_at_or_before(np.array([row[1] for row in torques], dtype=np.int64), stamps)
-        masks = {row[2]["header"]["seq"]: row[2] for row in rows.get(ch.MASK.key(robot), [])}
-        no_mask = {"mask": [False] * ACTION_DIM, "label": True}
-        tick_masks = [masks.get(row[2]["command_seq"], no_mask) for row in executed]
+        masks: dict[int, m.InterventionMask] = {row[2].header.seq: row[2] for row in rows.get(ch.MASK.key(robot), [])}
+        tick_masks = [masks.get(row[2].command_seq) for row in executed]
         arrays[robot] = RobotArrays(
             stamp_ns=stamps,
-            position=_hold(np.array([row[2]["position"] for row in states]), state_at, ACTION_DIM),
-            velocity=_hold(np.array([row[2]["velocity"] for row in states]), state_at, ACTION_DIM),
-            torques=_hold(np.array([row[2]["torques"] for row in torques]), torque_at, TORQUE_DIM),
-            action=np.array([row[2]["action"] for row in executed], dtype=np.float64),
-            mask=np.array([mask["mask"] for mask in tick_masks], dtype=bool),
-            override=np.array([not mask.get("label", True) for mask in tick_masks], dtype=bool),
+            position=_hold(np.array([row[2].position for row in states]), state_at, ACTION_DIM),
+            velocity=_hold(np.array([row[2].velocity for row in states]), state_at, ACTION_DIM),
+            torques=_hold(np.array([row[2].torques for row in torques]), torque_at, TORQUE_DIM),
+            action=np.array([row[2].action for row in executed], dtype=np.float64),
+            mask=np.array([mask.mask if mask else [False] * ACTION_DIM for mask in tick_masks], dtype=bool),
+            override=np.array([bool(mask) and not mask.label for mask in tick_masks], dtype=bool),
             log_ns=np.array([row[0] for row in executed], dtype=np.int64),
             stretch_start=segment_starts(
                 stamps,

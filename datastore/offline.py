@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from server.protocol import messages as m
+
 OFFLINE_EVENT = "robot_offline"
 ONLINE_EVENT = "robot_online"
 STATE_GAP_S = 0.25  # the robots' 200 ms watchdog and a tick: a gap this long splits a robot's ticks
@@ -41,10 +43,9 @@ class OfflineTracker:
         elif kind == ONLINE_EVENT and robot in self._open:
             self._closed.append(OfflineSpan(robot, self._open.pop(robot), log_ns))
 
-    def feed_recorded(self, data: bytes, log_ns: int) -> None:
-        """An event as the recorder wrote it to /events (JSON), for readers of a finished file."""
-        event = json.loads(data)
-        self.feed(event["kind"], event["detail"].get("robot", ""), log_ns)
+    def feed_event(self, event: m.Event, log_ns: int) -> None:
+        """An event as recorded on /events."""
+        self.feed(event.kind, event.detail.get("robot", ""), log_ns)
 
     def spans(self) -> list[OfflineSpan]:
         still = [OfflineSpan(robot, start, -1) for robot, start in self._open.items()]

@@ -16,7 +16,10 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from server.protocol import messages as m
+
 from . import channels as ch
+from .decode import decoder_of
 from .layout import PARTIAL, finished_path
 from .offline import METADATA_KEY, OfflineTracker
 
@@ -82,7 +85,7 @@ def recover_file(source: Path, target: Path) -> RecoverReport:
                         messages += 1
                         last_log_ns = max(last_log_ns, record.log_time)
                         if events.get(record.channel_id):
-                            offline.feed_recorded(record.data, record.log_time)
+                            offline.feed_event(decoder_of(m.Event)(record.data), record.log_time)
                 elif isinstance(record, Metadata):
                     writer.add_metadata(record.name, record.metadata)
                     metadata_names.add(record.name)

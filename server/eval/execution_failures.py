@@ -17,10 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import msgspec
-from mcap.reader import make_reader
-
 from datastore import channels as ch
+from datastore.decode import decoded, episode_reader
 from server.protocol import messages as m
 from server.protocol.layout import ROBOT_IDS
 
@@ -91,8 +89,7 @@ class ExecutionFailureTracker:
 def execution_failures(path: Path, task: str) -> ExecutionFailures:
     """One recorded episode's execution failures, from its /env/state stream."""
     tracker = ExecutionFailureTracker(task)
-    decoder = msgspec.json.Decoder(m.EnvState)
     with open(path, "rb") as stream:
-        for _, _, message in make_reader(stream).iter_messages(topics=[ch.ENV_STATE.key()], log_time_order=True):
-            tracker.update(decoder.decode(message.data))
+        for _, _, _, env in decoded(episode_reader(stream), [ch.ENV_STATE.key()]):
+            tracker.update(env)
     return tracker.result

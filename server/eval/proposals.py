@@ -15,12 +15,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import msgspec
 import numpy as np
-from mcap.reader import make_reader
 
 from datastore import channels as ch
 from datastore.catalog import EpisodeInfo, read_info
+from datastore.decode import decoded, episode_reader
 from datastore.labels import AUTO, CheckpointLabel, EpisodeLabels, YieldLabel
 from server.protocol import messages as m
 from server.protocol.layout import ACTION_DIM, ARM_DOF, BASE, LEFT_ARM, RIGHT_ARM, ROBOT_IDS
@@ -133,20 +132,17 @@ class ProposalBuilder:
         self._saw_env = False
         self._events: list[m.Event] = []
         self._executed: dict[str, list[tuple[int, list[float]]]] = {robot: [] for robot in ROBOT_IDS}
-        self._env_decoder = msgspec.json.Decoder(m.EnvState)
-        self._event_decoder = msgspec.json.Decoder(m.Event)
-        self._executed_decoder = msgspec.json.Decoder(m.ExecutedCommand)
 
-    def feed(self, topic: str, data: bytes) -> None:
-        if topic == ch.ENV_STATE.key():
+    def feed(self, topic: str, message: object) -> None:
+        """One recorded message, decoded (datastore.decode)."""
+        if isinstance(message, m.EnvState):
             self._saw_env = True
             if self._checkpoints is not None:
-                self._checkpoints.update(self._env_decoder.decode(data))
-        elif topic == ch.EVENTS.key():
-            self._events.append(self._event_decoder.decode(data))
-        elif topic in self.topics:
-            executed = self._executed_decoder.decode(data)
-            self._executed[executed.header.robot].append((executed.header.stamp_ns, executed.action))
+                self._checkpoints.update(message)
+        elif isinstance(message, m.Event):
+            self._events.append(message)
+        elif isinstance(message, m.ExecutedCommand) and topic in self.topics:
+            self._executed[message.header.robot].append((message.header.stamp_ns, message.action))
 
     def labels(self) -> EpisodeLabels:
         proposed_checkpoints: list[CheckpointLabel] = []
@@ -190,6 +186,6 @@ def propose(path: Path, info: EpisodeInfo | None = None) -> EpisodeLabels:
     recording has environment state."""
     builder = ProposalBuilder(info or read_info(path))
     with open(path, "rb") as stream:
-        for _, channel, message in make_reader(stream).iter_messages(topics=list(builder.topics), log_time_order=True):
-            builder.feed(channel.topic, message.data)
+        for topic, _, _, message in decoded(episode_reader(stream), list(builder.topics)):
+            builder.feed(topic, message)
     return builder.labels()

@@ -30,11 +30,10 @@ from dataclasses import asdict, fields, replace
 from pathlib import Path
 from typing import Any
 
-from mcap.reader import make_reader
 from rich.console import Console
 
-from datastore import channels as ch
 from datastore.catalog import DatasetError, EpisodeInfo, list_episodes
+from datastore.episode_arrays import load_events
 from datastore.labels import EpisodeLabels
 from server.eval.checkpoints import checkpoints
 from server.eval.config import EvalConfig, MetricsConfig
@@ -777,9 +776,7 @@ class Experiment:
 
 def interventions_in(path: Path) -> int:
     """How many times a person (here: the corrector) took over during a recorded episode."""
-    with open(path, "rb") as stream:
-        messages = make_reader(stream).iter_messages(topics=[ch.EVENTS.key()])
-        return sum(json.loads(message.data)["kind"] == "intervention_started" for _, _, message in messages)
+    return sum(event.kind == "intervention_started" for event in load_events(path))
 
 
 def command_line(config: ExperimentConfig) -> str:

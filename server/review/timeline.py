@@ -16,10 +16,12 @@ from typing import Protocol
 
 import msgspec
 import numpy as np
-from mcap.reader import SeekingReader, make_reader
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Schema
 
 from datastore import channels as ch
 from datastore.catalog import EpisodeInfo, read_info
+from datastore.decode import decode_one, decoded, episode_reader
 from server.protocol import messages as m
 
 LOOKBACK_NS = 2_000_000_000  # the latest message of each stream is searched this far back
@@ -64,7 +66,7 @@ class StreamListener(Protocol):
 
     topics: tuple[str, ...]
 
-    def feed(self, topic: str, data: bytes) -> None: ...
+    def feed(self, topic: str, message: object) -> None: ...
 
 
 class EpisodeTimeline:
@@ -73,7 +75,7 @@ class EpisodeTimeline:
         self.info: EpisodeInfo = info or read_info(self.path)
         self.start_ns, self.end_ns = self.info.start_ns, self.info.end_ns
         self._stream = open(self.path, "rb")  # noqa: SIM115  (held for seeks; closed by close())
-        self._reader = make_reader(self._stream)
+        self._reader = episode_reader(self._stream)
         assert isinstance(self._reader, SeekingReader)
         self._lock = threading.Lock()  # one seek at a time on the shared file handle
         self.description = scene_description(self._reader)
@@ -81,35 +83,29 @@ class EpisodeTimeline:
         self.events: list[m.Event] = []
         self.robots = self._plot_arrays(robots, listeners)
         self.cameras = sorted(t for t in self.info.channels if "/camera/" in t and not t.endswith("_partner_mask"))
-        self._decoders = {ch.STATE.key(r): msgspec.json.Decoder(m.RobotState) for r in robots}
-        self._env_decoder = msgspec.json.Decoder(m.EnvState)
+        self._states = {ch.STATE.key(r): r for r in robots}
 
     def _plot_arrays(self, robots: tuple[str, ...], listeners: Sequence[StreamListener]) -> dict[str, PlotArrays]:
-        """One pass over the small streams: executed actions, masks, events (typed decoders), and
-        whatever the listeners want."""
+        """One pass over the small streams: executed actions, masks, events, and whatever the
+        listeners want."""
         executed = {ch.EXECUTED.key(r): r for r in robots}
         masks = {ch.MASK.key(r): r for r in robots}
         rows: dict[str, list[tuple[int, m.ExecutedCommand]]] = {r: [] for r in robots}
         by_seq: dict[str, dict[int, m.InterventionMask]] = {r: {} for r in robots}
-        decode_executed = msgspec.json.Decoder(m.ExecutedCommand)
-        decode_mask = msgspec.json.Decoder(m.InterventionMask)
-        decode_event = msgspec.json.Decoder(m.Event)
         wanted: dict[str, list[StreamListener]] = {}
         for listener in listeners:
             for topic in listener.topics:
                 wanted.setdefault(topic, []).append(listener)
         topics = sorted({*executed, *masks, ch.EVENTS.key(), *wanted})
-        for _, channel, message in self._reader.iter_messages(topics=topics, log_time_order=True):
-            topic = channel.topic
+        for topic, log_ns, _, message in decoded(self._reader, topics):
             for listener in wanted.get(topic, ()):
-                listener.feed(topic, message.data)
+                listener.feed(topic, message)
             if topic in executed:
-                rows[executed[topic]].append((message.log_time, decode_executed.decode(message.data)))
+                rows[executed[topic]].append((log_ns, message))
             elif topic in masks:
-                mask = decode_mask.decode(message.data)
-                by_seq[masks[topic]][mask.header.seq] = mask
+                by_seq[masks[topic]][message.header.seq] = message
             elif topic == ch.EVENTS.key():
-                self.events.append(decode_event.decode(message.data))
+                self.events.append(message)
         out = {}
         for robot in robots:
             ticks = rows[robot]
@@ -132,32 +128,30 @@ class EpisodeTimeline:
         `t_s` (each stream starts a tick or so after the episode's first message) shows that
         first message, so the opening view never shows a robot that has no pose yet."""
         t_ns = self.start_ns + int(max(0.0, min(t_s, self.duration_s)) * 1e9)
-        wanted = {*self._decoders, ch.ENV_STATE.key(), *self.cameras}
-        found: dict[str, bytes] = {}
+        wanted = {*self._states, ch.ENV_STATE.key(), *self.cameras}
+        found: dict[str, tuple[Schema | None, Channel, bytes]] = {}
         with self._lock:
-            for _, channel, message in self._reader.iter_messages(
+            for schema, channel, message in self._reader.iter_messages(
                 topics=list(wanted), starting_at=t_ns - LOOKBACK_NS, ending_at=t_ns, reverse=True
             ):
                 if channel.topic not in found:
-                    found[channel.topic] = message.data
+                    found[channel.topic] = (schema, channel, message.data)
                     if len(found) == len(wanted):
                         break
             not_started = wanted - found.keys()
             if not_started and t_ns - self.start_ns < LOOKBACK_NS:
-                for _, channel, message in self._reader.iter_messages(
+                for schema, channel, message in self._reader.iter_messages(
                     topics=list(not_started), starting_at=t_ns, ending_before=t_ns + LOOKBACK_NS, log_time_order=True
                 ):
                     if channel.topic not in found:
-                        found[channel.topic] = message.data
+                        found[channel.topic] = (schema, channel, message.data)
                         if len(found) == len(wanted):
                             break
-        states = {
-            topic.split("/")[2]: decoder.decode(found[topic])
-            for topic, decoder in self._decoders.items()
-            if topic in found
-        }
-        env = self._env_decoder.decode(found[ch.ENV_STATE.key()]) if ch.ENV_STATE.key() in found else None
-        frames = {topic: ch.decode_image(found[topic]).data for topic in self.cameras if topic in found}
+        # Only the messages shown are decoded (a seek passes many camera frames on its way back).
+        value = {topic: decode_one(*record) for topic, record in found.items()}
+        states = {robot: value[topic] for topic, robot in self._states.items() if topic in value}
+        env = value.get(ch.ENV_STATE.key())
+        frames = {topic: value[topic].data for topic in self.cameras if topic in value}
         return Moment(t_ns, states, env, frames)
 
     def close(self) -> None:
