@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.latency import pct, raw_ping_pong_us
+from harness.processes import OperatorClient, RobotClient, console_process, sim_process, wait_until
 from server.protocol import messages as m
 from server.protocol import topics as t
-from tests.support import OperatorClient, RobotClient, console_process, sim_process, wait_until
 from web_panels.app import SCENE_HZ
 
 SECONDS = 10.0
@@ -49,7 +49,7 @@ SMALL_VIEWPORT = {"width": 800, "height": 500}
 def run() -> dict[str, float]:
     from playwright.sync_api import sync_playwright
 
-    from tests.test_browser import CHROMIUM, DRAW_COUNTERS, FLAGS, VIEWPORT
+    from harness.browser import CHROMIUM, DRAW_COUNTERS, FLAGS, VIEWPORT
 
     ping = raw_ping_pong_us()
     results: dict[str, dict[str, float]] = {}
@@ -109,7 +109,7 @@ def run() -> dict[str, float]:
 
 
 def _measure(robots: RobotClient, operator: OperatorClient, page, sim_pid: int, console_pid: int) -> dict[str, float]:
-    from tests.test_browser import READ_COUNTERS
+    from harness.browser import READ_COUNTERS
 
     start_action = robots.hold_pose_action("A")
     waist = start_action[3]

@@ -24,7 +24,7 @@ from datastore import channels as ch
 from datastore.layout import DatasetLayout
 from datastore.recorder import CRASH_LOSS_BOUND_S, FLUSH_S
 from datastore.recover import recover_partial
-from tests.support import OperatorClient, RobotClient, console_process, sim_process
+from harness.processes import OperatorClient, RobotClient, console_process, sim_process
 
 KILLS = 20
 

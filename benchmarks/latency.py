@@ -11,10 +11,10 @@ import time
 
 import zenoh
 
+from harness.processes import LockstepDriver, RobotClient, free_port, sim_process, stop_process, wait_until
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus, BusConfig
-from tests.support import LockstepDriver, RobotClient, free_port, sim_process, stop_process, wait_until
 
 SAMPLES = 300
 

@@ -16,13 +16,13 @@ import numpy as np
 import torch
 
 from datastore.reader import log_offsets
+from harness.datasets import record_demo
+from harness.processes import RobotClient, client_bus, sim_process, wait_until
 from policies.backbones import build_model, model_config
 from policies.checkpoint_policy import CheckpointPolicy
 from policies.node import PolicyNode
 from policies.train_config import TrainConfig
 from policies.training import train
-from tests.support import RobotClient, client_bus, sim_process, wait_until
-from tests.test_reader import record_demo
 
 CAMERAS = {"top": (240, 320), "left_wrist": (120, 160), "right_wrist": (120, 160)}
 REPEATS = 7

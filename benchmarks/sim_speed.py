@@ -7,9 +7,9 @@ import time
 
 import numpy as np
 
+from harness.processes import LockstepDriver, RobotClient, sim_process
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from tests.support import LockstepDriver, RobotClient, sim_process
 
 TICKS = 250  # 5 s of simulated time
 REPEATS = 3

@@ -24,10 +24,10 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 
 @pytest.fixture(autouse=True)
 def _realtime_lane(request: pytest.FixtureRequest) -> Iterator[None]:
-    """Tells tests.support whether this test is marked `realtime` (./test.sh runs those alone), so
+    """Tells harness.processes whether this test is marked `realtime` (./test.sh runs those alone), so
     that starting a real-time simulator from an unmarked test fails at once instead of missing its
     timing, now and then, beside the CPU-heavy tests."""
-    from tests import support  # here, not at the top: it imports mujoco, before MUJOCO_GL is set
+    from harness import processes as support  # here, not at the top: it imports mujoco, before MUJOCO_GL is set
 
     support.realtime_lane = request.node.get_closest_marker("realtime") is not None
     yield

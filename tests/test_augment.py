@@ -13,11 +13,11 @@ import pytest
 from datastore import channels as ch
 from datastore.reader import DatasetReader, ReaderConfig
 from datastore.recorder import EpisodeMeta, Recorder
+from harness.datasets import record_robot
 from policies.augment import METHODS, PartnerMasking, dilate, mask_partner, mask_partner_in_batch, replace_region
 from policies.train_config import TrainConfig
 from policies.training import train
 from server.protocol import messages as m
-from tests.test_reader import record_robot
 
 H, W = 48, 64
 PARTNER = (slice(10, 30), slice(20, 36))  # the partner's pixels in every test image

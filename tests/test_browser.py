@@ -8,7 +8,6 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Final
 
 import numpy as np
 import pytest
@@ -16,15 +15,8 @@ import pytest
 from datastore import channels as ch
 from datastore.catalog import read_info
 from datastore.layout import DatasetLayout
-from policies.node import PolicyNode
-from policies.scripted import ScriptedPolicy
-from server.console.config import ConsoleConfig
-from server.eval.checkpoints import checkpoints
-from server.protocol import messages as m
-from server.protocol import topics as t
-from server.protocol.bus import BusConfig
-from server.protocol.layout import BASE, LEFT_ARM
-from tests.support import (
+from harness.browser import CHROMIUM, DRAW_COUNTERS, FLAGS, READ_COUNTERS, VIEWPORT
+from harness.processes import (
     BackendProcess,
     OperatorClient,
     RobotClient,
@@ -36,50 +28,18 @@ from tests.support import (
     stop_process,
     wait_until,
 )
+from policies.node import PolicyNode
+from policies.scripted import ScriptedPolicy
+from server.console.config import ConsoleConfig
+from server.eval.checkpoints import checkpoints
+from server.protocol import messages as m
+from server.protocol import topics as t
+from server.protocol.bus import BusConfig
+from server.protocol.layout import BASE, LEFT_ARM
 from tests.test_stage3 import SweepWaist
 from web_panels.app import ConsoleApp
 from web_panels.tab_lease import MISSES_TO_RELEASE, PERIOD_S, TIMEOUT_S
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
-VIEWPORT: Final = {"width": 1280, "height": 800}
-# Counts frames in which the page drew new WebGL content (viser renders on demand: an animation
-# frame without a draw call shows nothing new) and the draw calls they took.
-DRAW_COUNTERS = """
-window.__rafFrames = 0;
-window.__drawnFrames = 0;
-window.__drawCalls = 0;
-let drewThisFrame = false;
-for (const C of [WebGLRenderingContext, WebGL2RenderingContext]) {
-  for (const name of ["drawElements", "drawArrays", "drawElementsInstanced", "drawArraysInstanced"]) {
-    const original = C.prototype[name];
-    C.prototype[name] = function (...args) {
-      drewThisFrame = true;
-      window.__drawCalls += 1;
-      return original.apply(this, args);
-    };
-  }
-}
-const tick = () => {
-  window.__rafFrames += 1;
-  if (drewThisFrame) window.__drawnFrames += 1;
-  drewThisFrame = false;
-  requestAnimationFrame(tick);
-};
-requestAnimationFrame(tick);
-"""
-READ_COUNTERS = "[window.__rafFrames, window.__drawnFrames, window.__drawCalls]"
-# A few instanced meshes (geom_batches.py) plus floor grid, background and cloth; one mesh per
-# body would be ~35 for two robots and a table.
 MAX_DRAW_CALLS_PER_FRAME = 8
 # The control panel's first text input; viser's connection popover has one holding the ws:// URL.
 OPERATOR_INPUT = "input.mantine-TextInput-input:visible:not([value^='ws://'])"

@@ -8,9 +8,9 @@ import time
 
 import pytest
 
+from harness.processes import BackendProcess, RobotClient, free_port, sim_process, spawn_cli, stop_process, wait_until
 from server.protocol import topics as t
 from server.protocol.bus import Bus, BusConfig
-from tests.support import BackendProcess, RobotClient, free_port, sim_process, spawn_cli, stop_process, wait_until
 
 # On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
 pytestmark = pytest.mark.realtime

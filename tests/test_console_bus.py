@@ -15,10 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from server.protocol import messages as m
-from server.protocol import topics as t
-from server.protocol.bus import SHORT_LEASE_MS
-from tests.support import (
+from harness.processes import (
     BackendProcess,
     ConsoleProcess,
     OperatorClient,
@@ -29,6 +26,9 @@ from tests.support import (
     stop_process,
     wait_until,
 )
+from server.protocol import messages as m
+from server.protocol import topics as t
+from server.protocol.bus import SHORT_LEASE_MS
 
 # On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
 pytestmark = pytest.mark.realtime
@@ -207,7 +207,7 @@ def test_commands_beyond_limits_are_clamped(rig: Rig) -> None:
 KILLABLE_CLIENT = textwrap.dedent("""
     import sys, time
     import numpy as np
-    from tests.support import OperatorClient, client_bus
+    from harness.processes import OperatorClient, client_bus
     bus = client_bus(sys.argv[1])
     client = OperatorClient(bus, "doomed")
     client.wait_console()

@@ -627,9 +627,9 @@ def corrected_session(
     in, up to OVERRUN_S more (a slow machine stretches the scripted run). Returns the dataset, the
     episode and the corrector."""
     from datastore.layout import DatasetLayout
+    from harness.processes import client_bus, console_process, sim_process, wait_until
     from policies.node import PolicyNode
     from server.teleop.scripted_operator import ScriptedOperator
-    from tests.support import client_bus, console_process, sim_process, wait_until
 
     dataset = Path(tmp_path) / "dataset"
     with (
@@ -682,7 +682,7 @@ def test_a_stage3_session_through_the_console_records_exactly_the_corrected_dims
     masks are sparse, cover only the base and only on A, and the reader up-weights those ticks."""
     from datastore.episode_arrays import load_episode
     from datastore.reader import DatasetReader, ReaderConfig
-    from tests.support import recorded_events
+    from harness.processes import recorded_events
 
     # B's scripted carry starts at 4.0 s.
     dataset, path, corrector = corrected_session(tmp_path, "painting", pause_at=4.3, pause_s=PAUSE_S, seconds=13.0)
@@ -718,7 +718,7 @@ def test_a_correction_that_takes_the_grippers_on_grows_the_recorded_mask(tmp_pat
     machine A may still be backing away when the pause begins: the intervention then starts on
     the base and grows to the arms first.)"""
     from datastore.episode_arrays import load_episode
-    from tests.support import recorded_events
+    from harness.processes import recorded_events
 
     # A's settle begins at 4.6 s (reach 2.0, grasp 0.6, lift 1.4, back away 0.6).
     _, path, corrector = corrected_session(

@@ -21,8 +21,8 @@ from datastore.catalog import DatasetError, check_file, read_info
 from datastore.layout import DatasetLayout
 from datastore.mcap_file import RecordingError
 from datastore.recorder import FLUSH_S, FRAME_QUEUE, EpisodeMeta, Recorder
+from harness.processes import read_log, spawn_cli
 from server.protocol import messages as m
-from tests.support import read_log, spawn_cli
 
 
 def header(robot: str, seq: int) -> m.Header:

@@ -11,6 +11,7 @@ import pytest
 from datastore.catalog import read_info
 from datastore.layout import DatasetLayout
 from datastore.reader import DatasetReader, ReaderConfig
+from harness.processes import RobotClient, client_bus, console_process, sim_process, wait_until
 from policies.history import HistoryBuffer
 from policies.scripted import PHASES, Phase, ScriptedPolicy
 from server.eval.checkpoints import PAINTING_TABLE_HALF_M, CheckpointTracker, checkpoints
@@ -22,7 +23,6 @@ from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
 from server.teleop.demonstrator import TABLE_EDGE_STOP_M, TICK_S, Demonstrator, DemoStyle
 from server.teleop.scripted_operator import ScriptedOperator
-from tests.support import RobotClient, client_bus, console_process, sim_process, wait_until
 
 
 def demonstrate(task: str, robot: str, seed: int) -> tuple[list[str], np.ndarray, Demonstrator]:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from datastore.catalog import list_episodes
+from harness.processes import PolicyStack, policy_stack, recorded_events, run_in_world, wait_until
 from policies.interface import Observation
 from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
@@ -25,7 +26,6 @@ from server.protocol import messages as m
 from server.sim.backend import env_state_of
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from tests.support import PolicyStack, policy_stack, recorded_events, run_in_world, wait_until
 
 TICK_S = 0.02
 # The scripted phase during which each checkpoint must first hold.

@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import pytest
 
+from harness.processes import run_in_world
 from policies.scripted import Phase, ScriptedPolicy
 from server.eval.execution_failures import ExecutionFailures, ExecutionFailureTracker
 from server.protocol import messages as m
 from server.sim.backend import env_state_of
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from tests.support import run_in_world
 
 
 def scripted_rollout(task: str, carry_s: float | None = None, seconds: float = 13.0) -> ExecutionFailures:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from datastore.catalog import list_episodes
+from harness.processes import recorded_events
 from policies.training import load_model
 from server.eval.execution_failures import execution_failures
 from server.eval.proposals import method_of
@@ -21,7 +22,6 @@ from server.experiment.config import ExperimentConfig, Variation
 from server.experiment.report import ABLATED, ABLATIONS, PIPELINES, SCRIPTED, SOLO, ordering, wilson
 from server.experiment.run import Experiment, command_line
 from server.experiment.step_graph import StepError, built_on, needed_for
-from tests.support import recorded_events
 
 TINY_TIMEOUT_S = 900
 # One rollout per pipeline in the end-to-end run: its ten evals are most of its time (a failing

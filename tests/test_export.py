@@ -14,10 +14,10 @@ import pytest
 
 from datastore import channels as ch
 from datastore.recorder import EpisodeMeta, Recorder
+from harness.datasets import T0, TICK_NS, record_robot
+from harness.processes import read_log, spawn_cli
 from server.protocol import messages as m
 from server.protocol.layout import BASE
-from tests.support import read_log, spawn_cli
-from tests.test_reader import T0, TICK_NS, record_robot
 
 TICKS = 30
 FRAME_NS = 40_000_000  # the top camera at 25 Hz

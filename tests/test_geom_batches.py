@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import viser
 
+from harness.processes import free_port
 from server.sim.scenes import build_scene
-from tests.support import free_port
 from web_panels.geom_batches import GeomBatchView, plan_batches
 
 MJCF = """

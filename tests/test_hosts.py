@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from datastore.catalog import list_episodes
+from harness.processes import wait_until
 from server.experiment.config import ExperimentConfig
 from server.experiment.processes import ProcessRig, free_port
 from server.experiment.run import Experiment
@@ -23,7 +24,6 @@ from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus
 from server.protocol.bus_config import BusConfig
-from tests.support import wait_until
 
 
 @contextmanager

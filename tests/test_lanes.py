@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.support import sim_process
+from harness.processes import sim_process
 
 
 def test_an_unmarked_test_cannot_start_a_real_time_simulator(tmp_path) -> None:

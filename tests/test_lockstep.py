@@ -142,10 +142,10 @@ def test_a_reset_during_a_step_under_way_leaves_the_first_tick_to_the_console(tm
     import random
     import time
 
+    from harness.processes import wait_until
     from server.protocol import messages as m
     from server.protocol import topics as t
     from server.protocol.operator_client import OperatorClient
-    from tests.support import wait_until
 
     rig = ProcessRig(tmp_path / "logs")
     bus: Bus | None = None
@@ -189,9 +189,9 @@ def test_a_participant_that_stops_acking_is_stepped_past_after_the_lockstep_wait
     once the next output comes."""
     import time
 
+    from harness.processes import wait_until
     from server.protocol import topics as t
     from server.protocol.lockstep import NEXT_OUTPUT_WAIT_S, LockstepParticipant
-    from tests.support import wait_until
 
     wait_s = 1.0
     assert NEXT_OUTPUT_WAIT_S > 10.0, "participants must outwait the console's default --lockstep-wait-s"

@@ -10,7 +10,7 @@ import pytest
 
 from datastore.labels import CheckpointLabel, EpisodeLabels, YieldLabel, load_labels, merge, save_labels
 from datastore.recorder import EpisodeMeta, Recorder
-from tests.support import read_log, spawn_cli
+from harness.processes import read_log, spawn_cli
 
 POLICIES = {
     "A": {"policy": "pi-A", "checkpoint": "runs/a3.pt", "sha256": "", "backbone": "act"},

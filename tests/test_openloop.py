@@ -22,8 +22,8 @@ def test_labelled_base_stops_are_the_supervised_base_stops_with_the_start_of_the
     2) and 8-9 (from 8), not tick 20, nor the policy's own ticks."""
     from datastore.reader import DatasetReader, ReaderConfig
     from datastore.recorder import EpisodeMeta, Recorder
+    from harness.datasets import base_only, record_robot
     from policies.openloop import labelled_base_stops
-    from tests.test_reader import base_only, record_robot
 
     recorder = Recorder(tmp_path)
     try:

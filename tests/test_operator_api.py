@@ -10,9 +10,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from server.protocol import messages as m
-from server.protocol import topics as t
-from tests.support import (
+from harness.processes import (
     OperatorClient,
     client_bus,
     console_process,
@@ -21,6 +19,8 @@ from tests.support import (
     stop_process,
     wait_until,
 )
+from server.protocol import messages as m
+from server.protocol import topics as t
 
 # On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
 pytestmark = pytest.mark.realtime

@@ -15,6 +15,8 @@ import pytest
 import torch
 
 from datastore.reader import DatasetReader, ReaderConfig
+from harness.datasets import record_demo
+from harness.processes import read_log, spawn_cli
 from policies.act import ActConfig, ActPolicyModel, action_error
 from policies.checkpoint_policy import CheckpointPolicy
 from policies.diffusion import DiffusionConfig, DiffusionPolicyModel, squared_cosine_alphas_cumprod
@@ -25,8 +27,6 @@ from policies.interface import Observation
 from policies.openloop import predicted_chunk, reader_for
 from policies.training import TrainConfig, heldout_by_stage, heldout_episodes, heldout_loss, load_model, train
 from server.protocol.layout import BASE
-from tests.support import read_log, spawn_cli
-from tests.test_reader import record_demo
 
 K = 10
 

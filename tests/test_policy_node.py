@@ -15,13 +15,8 @@ from datastore import channels as ch
 from datastore.catalog import read_info
 from datastore.layout import DatasetLayout
 from datastore.reader import HistoryStart
-from policies.interface import Observation
-from policies.node import PolicyNode
-from policies.training import TrainConfig, train
-from server.protocol import messages as m
-from server.protocol import topics as t
-from server.protocol.layout import BASE, LEFT_ARM
-from tests.support import (
+from harness.datasets import record_demo
+from harness.processes import (
     RobotClient,
     policy_stack,
     read_log,
@@ -29,7 +24,12 @@ from tests.support import (
     spawn_cli,
     wait_until,
 )
-from tests.test_reader import record_demo
+from policies.interface import Observation
+from policies.node import PolicyNode
+from policies.training import TrainConfig, train
+from server.protocol import messages as m
+from server.protocol import topics as t
+from server.protocol.layout import BASE, LEFT_ARM
 
 # On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
 pytestmark = pytest.mark.realtime

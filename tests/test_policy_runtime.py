@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 
 from datastore.reader import DatasetReader, HistoryStart, ReaderConfig
+from harness.datasets import record_demo
+from harness.processes import wait_until
 from policies.async_runner import AsyncPolicyRunner
 from policies.executors import ChunkExecutor, TemporalEnsembler
 from policies.history import HistoryBuffer
 from policies.interface import Observation
 from policies.variation import VariationApplier, time_warp
 from server.protocol import messages as m
-from tests.support import wait_until
-from tests.test_reader import record_demo
 
 # On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
 pytestmark = pytest.mark.realtime

@@ -19,7 +19,7 @@ from datastore.catalog import check_file, list_episodes, read_info
 from datastore.episode_arrays import load_episode
 from datastore.layout import DatasetLayout
 from datastore.reader import DatasetReader, ReaderConfig
-from tests.support import (
+from harness.processes import (
     ConsoleProcess,
     OperatorClient,
     RobotClient,

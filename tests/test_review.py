@@ -30,6 +30,9 @@ from datastore.labels import (
     load_labels,
 )
 from datastore.recorder import EpisodeMeta, Recorder
+from harness.browser import CHROMIUM, FLAGS
+from harness.datasets import T0, TICK_NS
+from harness.processes import free_port, run_in_world, wait_until
 from policies.scripted import ScriptedPolicy
 from server.eval.config import MetricsConfig
 from server.eval.metrics_cli import run_metrics
@@ -42,9 +45,6 @@ from server.review.timeline import EpisodeTimeline
 from server.sim.backend import describe_world, env_state_of
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from tests.support import free_port, run_in_world, wait_until
-from tests.test_browser import CHROMIUM, FLAGS
-from tests.test_reader import T0, TICK_NS
 
 # On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
 pytestmark = pytest.mark.realtime

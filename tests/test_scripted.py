@@ -10,12 +10,12 @@ import mujoco
 import numpy as np
 import pytest
 
+from harness.processes import policy_stack, read_log, run_in_world, spawn_cli, stop_process, wait_until
 from policies.history import HistoryBuffer
 from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
 from server.sim.scenes import build_scene
 from server.sim.world import SimWorld
-from tests.support import policy_stack, read_log, run_in_world, spawn_cli, stop_process, wait_until
 
 SECONDS = 13.0
 

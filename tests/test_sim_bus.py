@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
+from harness.processes import LockstepDriver, RobotClient, sim_process
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.layout import GRASP_ARM, LEFT_ARM, LEFT_GRIPPER, RIGHT_ARM, RIGHT_GRIPPER, max_step
-from tests.support import LockstepDriver, RobotClient, sim_process
 
 # On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
 pytestmark = pytest.mark.realtime

@@ -8,10 +8,10 @@ import time
 
 import pytest
 
+from harness.processes import RobotClient, sim_process, wait_until
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.sim.status_line import format_status
-from tests.support import RobotClient, sim_process, wait_until
 
 # On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
 pytestmark = pytest.mark.realtime

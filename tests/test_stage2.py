@@ -17,11 +17,11 @@ from datastore.catalog import read_info
 from datastore.episode_arrays import load_episode
 from datastore.layout import DatasetLayout
 from datastore.reader import DatasetReader, HistoryStart, ReaderConfig
+from harness.processes import PolicyStack, policy_stack, wait_until
 from policies.interface import Observation
 from policies.node import PolicyNode
 from server.protocol import messages as m
 from server.protocol.layout import BASE, LEFT_ARM, RIGHT_ARM
-from tests.support import PolicyStack, policy_stack, wait_until
 
 # On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
 pytestmark = pytest.mark.realtime

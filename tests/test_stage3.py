@@ -15,13 +15,13 @@ from datastore import channels as ch
 from datastore.episode_arrays import load_events
 from datastore.layout import DatasetLayout
 from datastore.reader import DatasetReader, HistoryStart, ReaderConfig
+from harness.processes import policy_stack, wait_until
 from policies.interface import Observation
 from policies.node import PolicyNode
 from policies.scripted import ScriptedPolicy
 from server.console.limits import CommandLimiter, default_max_step
 from server.eval.proposals import pause_windows
 from server.protocol.layout import BASE, LEFT_ARM
-from tests.support import policy_stack, wait_until
 
 # On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
 pytestmark = pytest.mark.realtime

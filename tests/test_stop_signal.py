@@ -10,7 +10,7 @@ import textwrap
 
 import pytest
 
-from tests.support import sim_process
+from harness.processes import sim_process
 
 # On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
 pytestmark = pytest.mark.realtime

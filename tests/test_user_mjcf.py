@@ -9,9 +9,9 @@ import sys
 import numpy as np
 import pytest
 
+from harness.processes import LockstepDriver, RobotClient, sim_process
 from server.sim.config import ExportSceneConfig
 from server.sim.export import export_scene
-from tests.support import LockstepDriver, RobotClient, sim_process
 
 # On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
 pytestmark = pytest.mark.realtime

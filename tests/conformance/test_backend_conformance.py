@@ -20,10 +20,10 @@ import msgspec
 import numpy as np
 import pytest
 
+from harness.processes import BackendProcess, RobotClient, sim_process, wait_until
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.layout import ACTION_DIM, LEFT_ARM, max_step
-from tests.support import BackendProcess, RobotClient, sim_process, wait_until
 
 # On wall-clock time (real-time processes, timing bounds): run alone, never beside the suite's CPU-heavy tests.
 pytestmark = pytest.mark.realtime

@@ -1,5 +1,5 @@
-"""Test support: start real backends as processes on free loopback ports, and a bus client
-that records what it hears. Nothing here is imported by production code."""
+"""Real backends as processes on free loopback ports, and bus clients that record what they
+hear, for the tests and the benchmarks. Nothing here is imported by production code."""
 
 from __future__ import annotations
 
