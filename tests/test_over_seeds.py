@@ -20,7 +20,8 @@ from datastore.episode_arrays import load_episode
 from policies.training import load_model
 from server.experiment.config import ExperimentConfig
 from server.experiment.over_seeds import run_over_seeds
-from server.experiment.run import Experiment, command_line
+from server.experiment.run import Experiment
+from server.experiment.run_report import command_line
 from server.experiment.seed_report import SeedRun, t_quantile_975, write_seed_report
 
 

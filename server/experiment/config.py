@@ -12,7 +12,7 @@ from typing import Literal
 from server.eval.checkpoints import checkpoints
 from server.eval.config import PausePlan
 from server.protocol.bus_config import DEFAULT_ENDPOINT, BusConfig
-from server.protocol.messages import NAME, as_name
+from server.protocol.checks import NAME, as_name
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,10 @@ from pathlib import Path
 from rich.console import Console
 
 from .config import ExperimentConfig
-from .run import RETRAINED, STATE_FILE, Experiment, command_line, machine, shown
+from .curriculum import RETRAINED
+from .run import Experiment, shown
+from .run_report import command_line, machine
+from .run_state import STATE_FILE
 from .seed_report import SeedRun, write_seed_report
 
 

@@ -22,6 +22,7 @@ from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus import Bus, BusError
 from server.protocol.bus_config import BusConfig
+from server.protocol.checks import as_name
 
 from .processes import START_TIMEOUT_S, ConsoleArgs, ProcessRig, SimArgs, connect_argv, policy_argv
 
@@ -187,7 +188,7 @@ class HostedStack:
 
 def stack_namespace(owner: str, name: str) -> str:
     """The Zenoh namespace of one hosted stack: the experiment's, then the stack's name."""
-    return f"{owner}/{m.as_name(name)}"
+    return f"{owner}/{as_name(name)}"
 
 
 @contextmanager

@@ -13,32 +13,17 @@ Error texts start with a reason tag (``wrong_size:``, ``non_finite:``, ``out_of_
 from __future__ import annotations
 
 import math
-import re
-from collections.abc import Sequence
 
 import msgspec
 
-from .layout import ACTION_DIM, ACTION_HIGH, ACTION_LOW, DIM_NAMES, ROBOT_IDS, TORQUE_DIM
+from .checks import ENV_ID, NAME, NAMESPACE, SHA256, check_pattern, check_robot, check_vector
+from .layout import ACTION_DIM, ACTION_HIGH, ACTION_LOW, TORQUE_DIM
 
 SCHEMA_VERSION = 1
-ENV_ID = "env"  # Header.robot for messages that belong to no single robot
-LIMIT_TOLERANCE = 1e-9
 MAX_CAMERA_BYTES = 8 * 1024 * 1024
 CAMERA_ENCODINGS = ("jpeg", "png")
 MAX_CHECKPOINT_BYTES = 512 * 1024 * 1024
 STALE_STEP = "stale_step"  # a lockstep step refused: a reset came after the output it follows
-NAME_CHARACTERS = "A-Za-z0-9_.-"  # a Zenoh key chunk's, without wildcards
-NAME_CHUNK = rf"[{NAME_CHARACTERS}]+"
-NAME = re.compile(NAME_CHUNK)  # node, host, experiment, task and file names
-NAMESPACE = re.compile(rf"{NAME_CHUNK}(/{NAME_CHUNK})*")  # a stack's Zenoh namespace
-SHA256 = re.compile(r"[0-9a-f]{64}")
-
-
-def as_name(text: str) -> str:
-    """`text` made a NAME: every run of other characters becomes "-" ("-" if nothing is left)."""
-    return re.sub(rf"[^{NAME_CHARACTERS}]+", "-", text) or "-"
-
-
 EVENT_KINDS = (
     "backend_started",
     "backend_stopping",
@@ -49,32 +34,6 @@ EVENT_KINDS = (
     "release",
     "rejected",
 )
-
-
-def check_vector(
-    field: str,
-    values: Sequence[float],
-    size: int,
-    low: Sequence[float] | None = None,
-    high: Sequence[float] | None = None,
-) -> None:
-    if len(values) != size:
-        raise ValueError(f"wrong_size: {field} has {len(values)} values, expected {size}")
-    for i, v in enumerate(values):
-        if not math.isfinite(v):
-            raise ValueError(f"non_finite: {field}[{i}] is {v}")
-    if low is None or high is None:
-        return
-    for i, v in enumerate(values):
-        if v < low[i] - LIMIT_TOLERANCE or v > high[i] + LIMIT_TOLERANCE:
-            name = DIM_NAMES[i] if size == ACTION_DIM else str(i)
-            raise ValueError(f"out_of_limits: {field}[{i}] ({name}) = {v:.6g} outside [{low[i]:.6g}, {high[i]:.6g}]")
-
-
-def _check_robot(robot: str, allow_env: bool) -> None:
-    if robot in ROBOT_IDS or (allow_env and robot == ENV_ID):
-        return
-    raise ValueError(f"invalid: unknown robot id {robot!r}")
 
 
 class _Base(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -101,7 +60,7 @@ class RobotCommand(_Base):
     action: list[float]
 
     def __post_init__(self) -> None:
-        _check_robot(self.header.robot, allow_env=False)
+        check_robot(self.header.robot, allow_env=False)
         check_vector("action", self.action, ACTION_DIM, ACTION_LOW, ACTION_HIGH)
 
 
@@ -115,7 +74,7 @@ class RobotState(_Base):
     hold_reason: str = ""  # "startup", "watchdog", "reset", "" when active
 
     def __post_init__(self) -> None:
-        _check_robot(self.header.robot, allow_env=False)
+        check_robot(self.header.robot, allow_env=False)
         check_vector("position", self.position, ACTION_DIM)
         check_vector("velocity", self.velocity, ACTION_DIM)
 
@@ -133,7 +92,7 @@ class ArmTorques(_Base):
     torques: list[float]
 
     def __post_init__(self) -> None:
-        _check_robot(self.header.robot, allow_env=False)
+        check_robot(self.header.robot, allow_env=False)
         check_vector("torques", self.torques, TORQUE_DIM)
 
 
@@ -146,7 +105,7 @@ class ExecutedCommand(_Base):
     holding: bool
 
     def __post_init__(self) -> None:
-        _check_robot(self.header.robot, allow_env=False)
+        check_robot(self.header.robot, allow_env=False)
         check_vector("action", self.action, ACTION_DIM, ACTION_LOW, ACTION_HIGH)
 
 
@@ -161,7 +120,7 @@ class CameraFrame(_Base):
     data: bytes
 
     def __post_init__(self) -> None:
-        _check_robot(self.header.robot, allow_env=True)
+        check_robot(self.header.robot, allow_env=True)
         if self.encoding not in CAMERA_ENCODINGS:
             raise ValueError(f"invalid: encoding {self.encoding!r} not in {CAMERA_ENCODINGS}")
         if not (0 < self.width <= 8192 and 0 < self.height <= 8192):
@@ -312,7 +271,7 @@ class TeleopCommand(_Base):
     action: list[float]
 
     def __post_init__(self) -> None:
-        _check_robot(self.header.robot, allow_env=False)
+        check_robot(self.header.robot, allow_env=False)
         check_vector("action", self.action, ACTION_DIM, ACTION_LOW, ACTION_HIGH)
 
 
@@ -363,7 +322,7 @@ class PolicyProposal(_Base):
     latency_ms: float = 0.0  # the forward pass that produced it (0 for an ensembled reuse)
 
     def __post_init__(self) -> None:
-        _check_robot(self.header.robot, allow_env=False)
+        check_robot(self.header.robot, allow_env=False)
         check_vector("action", self.action, ACTION_DIM, ACTION_LOW, ACTION_HIGH)
         if not math.isfinite(self.latency_ms) or self.latency_ms < 0:
             raise ValueError("invalid: latency_ms must be finite and >= 0")
@@ -390,7 +349,7 @@ class InterventionMask(_Base):
     label: bool = True  # False: a safety override (a robot the stage does not teleoperate), never a label
 
     def __post_init__(self) -> None:
-        _check_robot(self.header.robot, allow_env=False)
+        check_robot(self.header.robot, allow_env=False)
         if len(self.mask) != ACTION_DIM:
             raise ValueError(f"wrong_size: mask has {len(self.mask)} values, expected {ACTION_DIM}")
 
@@ -457,11 +416,6 @@ class OperatorReply(_Base):
 
 
 # ---------------------------------------------------------------- experiment hosts (section 11)
-def _check_pattern(field: str, value: str, pattern: re.Pattern[str]) -> None:
-    if not pattern.fullmatch(value) or value in (".", ".."):
-        raise ValueError(f"invalid: {field} {value!r} must match {pattern.pattern}")
-
-
 class _HostStart(_Base):
     header: Header
     stack: str  # the stack's Zenoh namespace: each of its nodes runs in it
@@ -469,8 +423,8 @@ class _HostStart(_Base):
     lockstep: bool = False
 
     def __post_init__(self) -> None:
-        _check_pattern("stack", self.stack, NAMESPACE)
-        _check_pattern("owner", self.owner, NAME)
+        check_pattern("stack", self.stack, NAMESPACE)
+        check_pattern("owner", self.owner, NAME)
 
 
 class HostStartSim(_HostStart, kw_only=True):
@@ -480,9 +434,9 @@ class HostStartSim(_HostStart, kw_only=True):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _check_pattern("task", self.task, NAME)
+        check_pattern("task", self.task, NAME)
         if self.human_for:
-            _check_robot(self.human_for, allow_env=False)
+            check_robot(self.human_for, allow_env=False)
 
 
 class HostStartPolicy(_HostStart, kw_only=True):
@@ -494,15 +448,15 @@ class HostStartPolicy(_HostStart, kw_only=True):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _check_robot(self.robot, allow_env=False)
-        _check_pattern("name", self.name, NAME)
+        check_robot(self.robot, allow_env=False)
+        check_pattern("name", self.name, NAME)
         if bool(self.checkpoint_sha256) == bool(self.scripted):
             raise ValueError("invalid: exactly one of checkpoint_sha256 and scripted")
         if self.checkpoint_sha256:
-            _check_pattern("checkpoint_sha256", self.checkpoint_sha256, SHA256)
-            _check_pattern("checkpoint_name", self.checkpoint_name, NAME)
+            check_pattern("checkpoint_sha256", self.checkpoint_sha256, SHA256)
+            check_pattern("checkpoint_name", self.checkpoint_name, NAME)
         else:
-            _check_pattern("scripted", self.scripted, NAME)
+            check_pattern("scripted", self.scripted, NAME)
 
 
 class HostStop(_Base):
@@ -510,7 +464,7 @@ class HostStop(_Base):
     stack: str
 
     def __post_init__(self) -> None:
-        _check_pattern("stack", self.stack, NAMESPACE)
+        check_pattern("stack", self.stack, NAMESPACE)
 
 
 class CheckpointUpload(_Base):
@@ -520,7 +474,7 @@ class CheckpointUpload(_Base):
     data: bytes
 
     def __post_init__(self) -> None:
-        _check_pattern("sha256", self.sha256, SHA256)
-        _check_pattern("filename", self.filename, NAME)
+        check_pattern("sha256", self.sha256, SHA256)
+        check_pattern("filename", self.filename, NAME)
         if len(self.data) > MAX_CHECKPOINT_BYTES:
             raise ValueError(f"out_of_limits: checkpoint of {len(self.data)} bytes, at most {MAX_CHECKPOINT_BYTES}")
