@@ -1,1 +1,2 @@
-"""Stage-labelled MCAP episodes, catalogue and the training reader: issue 4."""
+"""Stage-labelled MCAP episodes: the recorder, recovery, the catalogue, the one typed decode path,
+the loss mask, the training reader and the LeRobot export."""

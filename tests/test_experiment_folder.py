@@ -288,12 +288,12 @@ def test_a_solo_eval_cut_short_gets_no_verdict_until_every_rollout_is_in(tmp_pat
     from server.eval.metrics import MetricRow
 
     experiment = Experiment(ExperimentConfig(out=tmp_path, preset="tiny", rollouts=5))
-    experiment._finished = lambda key: [SimpleNamespace(outcome="success")] * 2  # type: ignore[method-assign]
+    experiment.finished = lambda key: [SimpleNamespace(outcome="success")] * 2  # type: ignore[method-assign]
     rows = [MetricRow("painting", "pi_A1.pt", rollouts=4, successes=4), MetricRow("painting", "pi_B1.pt", 5, 4)]
     table = "\n".join(RunReport(experiment).solo_table(rows))
     assert "| 100.0% (2/2) | 1.00 | not yet: 4 of 5 rollouts |" in table
     assert "| 100.0% (2/2) | 0.80 | no |" in table
-    experiment._finished = lambda key: []  # type: ignore[method-assign]  # Stage 1 not collected (--only)
+    experiment.finished = lambda key: []  # type: ignore[method-assign]  # Stage 1 not collected (--only)
     table = "\n".join(RunReport(experiment).solo_table([]))
     assert "| pi_B(1) with the compliant partner | - | - | - | - |" in table, table
 

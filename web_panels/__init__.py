@@ -1,1 +1,2 @@
-"""viser panels: one class per panel, each a view over the console core: issue 3."""
+"""The console's web front end: the viser app, the 3D scene, hand gizmos, the tab lease and one class
+per panel, all over the console's facade (server.console.facade), never the bus."""

@@ -1,1 +1,4 @@
-"""Teleop sources routed to the held robot (bus devices, browser gizmos, scripted replay): issue 3."""
+"""Teleop: the inputs a held robot takes (bus devices, browser targets and nudges, command-file
+replays) and which one drives it (sources.py), arm IK for the browser's hand gizmos, and the
+scripted people of the curriculum (the demonstrator, the Stage-3 corrector, the operator API
+client that drives them)."""
