@@ -8,7 +8,10 @@ Layout (LeRobot's `lerobot.datasets.utils` constants):
 Features: observation.state (17 joint positions), observation.velocity (17),
 observation.effort (12 arm torques), action (17, what the robot applied), one video per
 camera, and SAI's extras: intervention (a person drove a dim this tick, not a safety
-override), action_mask (the training reader's 17-dim loss mask), stage and robot_id.
+override), loss_mask (the training reader's 17-dim loss mask: named so that LeRobot's feature
+rules, which take every key starting with "action" for an action, do not), stage and robot_id.
+Each episode's row carries its own stats (stats/<feature>/<stat>, as LeRobot's writer adds them),
+so that LeRobot's tools that drop episodes can aggregate stats.json again from what is left.
 A file rolls over once it passes its size limit, always at an episode boundary.
 """
 
@@ -87,6 +90,10 @@ class _Stats:
 
     def add(self, key: str, column: np.ndarray) -> None:
         self.values.setdefault(key, []).append(np.asarray(column, dtype=np.float64))
+
+    def add_all(self, columns: dict[str, np.ndarray]) -> None:
+        for key, column in columns.items():
+            self.add(key, column)
 
     def result(self) -> dict[str, dict[str, list]]:
         out: dict[str, dict[str, list]] = {}
@@ -249,7 +256,7 @@ class LeRobotExporter:
                     for key, values in columns.items()
                 },
                 "intervention": pa.array(intervention, type=pa.bool_()),
-                "action_mask": _fixed_list(loss_mask, pa.bool_()),
+                "loss_mask": _fixed_list(loss_mask, pa.bool_()),
                 "stage": pa.array([info.stage] * n, type=pa.string()),
                 "robot_id": pa.array([robot] * n, type=pa.string()),
                 "timestamp": pa.array(timestamps, type=pa.float32()),
@@ -264,12 +271,16 @@ class LeRobotExporter:
             self._flush_data()
         self._data_place = (chunk, file)
         self._table.append(table)
-        for key, values in columns.items():
-            self.stats.add(key, values)
-        self.stats.add("intervention", intervention.astype(np.float64))
-        self.stats.add("timestamp", timestamps)
-        for key in ("frame_index", "episode_index", "index", "task_index"):
-            self.stats.add(key, table.column(key).to_numpy())
+        # stats.json and each episode's own stats: every feature but the mask and the strings.
+        described = {
+            **columns,
+            "intervention": intervention.astype(np.float64),
+            "timestamp": timestamps,
+            **{key: table.column(key).to_numpy() for key in ("frame_index", "episode_index", "index", "task_index")},
+        }
+        episode_stats = _Stats()
+        for stats in (self.stats, episode_stats):
+            stats.add_all(described)
         row: dict = {
             "episode_index": index,
             "tasks": [task_text],
@@ -287,7 +298,12 @@ class LeRobotExporter:
         }
         when = arrays.log_ns[ticks]
         for camera, topic in sorted(cameras.items()):
-            row |= self._video(camera, episode.frames[topic], when, n)
+            row |= self._video(camera, episode.frames[topic], when, n, episode_stats)
+        row |= {
+            f"stats/{feature}/{name}": value
+            for feature, summary in episode_stats.result().items()
+            for name, value in summary.items()
+        }
         self.episode_rows.append(row)
         self.frames += n
 
@@ -300,7 +316,7 @@ class LeRobotExporter:
         pq.write_table(pa.concat_tables(self._table), path)
         self._table = []
 
-    def _video(self, camera: str, stream: FrameStream, when_ns: np.ndarray, n: int) -> dict:
+    def _video(self, camera: str, stream: FrameStream, when_ns: np.ndarray, n: int, episode_stats: _Stats) -> dict:
         key = video_key(camera)
         indices = stream.index_at(when_ns).tolist()
         images = {}
@@ -330,7 +346,8 @@ class LeRobotExporter:
             video.writer.write(images[i])
         video.frames += n
         sampled = [cv2.cvtColor(images[i], cv2.COLOR_BGR2RGB)[::8, ::8] / 255.0 for i in indices[:: max(1, n // 10)]]
-        self.stats.images.setdefault(key, []).extend(sampled)
+        for stats in (self.stats, episode_stats):
+            stats.images.setdefault(key, []).extend(sampled)
         return {
             f"videos/{key}/chunk_index": place[0],
             f"videos/{key}/file_index": place[1],
@@ -349,7 +366,7 @@ class LeRobotExporter:
             "observation.effort": {"dtype": "float32", "shape": [12], "names": TORQUE_NAMES},
             "action": {"dtype": "float32", "shape": [17], "names": list(DIM_NAMES)},
             "intervention": {"dtype": "bool", "shape": [1], "names": None},
-            "action_mask": {"dtype": "bool", "shape": [17], "names": list(DIM_NAMES)},
+            "loss_mask": {"dtype": "bool", "shape": [17], "names": list(DIM_NAMES)},
             "stage": {"dtype": "string", "shape": [1], "names": None},
             "robot_id": {"dtype": "string", "shape": [1], "names": None},
         }

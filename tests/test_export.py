@@ -9,11 +9,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
 from datastore import channels as ch
 from datastore.recorder import EpisodeMeta, Recorder
+from harness import lerobot_format
 from harness.datasets import T0, TICK_NS, record_robot
 from harness.processes import read_log, spawn_cli
 from server.protocol import messages as m
@@ -87,7 +89,7 @@ def test_the_export_follows_the_lerobot_v3_layout_field_by_field(dataset: Path, 
     for key, dtype in {**DEFAULT_FEATURES, "task_index": "int64"}.items():
         assert features[key] == {"dtype": dtype, "shape": [1], "names": None}
     assert features["action"]["shape"] == [17] and features["action"]["names"][0] == "base_vx"
-    assert features["action_mask"]["dtype"] == "bool" and features["action_mask"]["shape"] == [17]
+    assert features["loss_mask"]["dtype"] == "bool" and features["loss_mask"]["shape"] == [17]
     video = features["observation.images.top"]
     assert video["dtype"] == "video" and video["shape"] == [48, 64, 3]
     assert video["names"] == ["height", "width", "channels"] and video["info"]["video.fps"] == 50
@@ -107,9 +109,9 @@ def test_the_export_follows_the_lerobot_v3_layout_field_by_field(dataset: Path, 
     # SAI's extras: the intervention flag and mask of stage 3, never the safety override.
     second = slice(30, 60)
     assert [i for i, flag in enumerate(rows["intervention"][second]) if flag] == list(range(10, 15))
-    assert rows["action_mask"][30 + 12] == [d in BASE for d in range(17)]
-    assert not any(rows["action_mask"][30 + 20]), "a safety override is never a label"
-    assert all(rows["action_mask"][5]), "a stage 1 demonstration is supervised everywhere"
+    assert rows["loss_mask"][30 + 12] == [d in BASE for d in range(17)]
+    assert not any(rows["loss_mask"][30 + 20]), "a safety override is never a label"
+    assert all(rows["loss_mask"][5]), "a stage 1 demonstration is supervised everywhere"
     assert set(rows["stage"][second]) == {"stage3"} and set(rows["robot_id"]) == {"A"}
 
     # Episodes and tasks metadata.
@@ -125,7 +127,7 @@ def test_the_export_follows_the_lerobot_v3_layout_field_by_field(dataset: Path, 
     assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
 
     stats = json.loads((out / "meta/stats.json").read_text())
-    assert set(stats) == non_video - {"action_mask", "stage", "robot_id"} | {"observation.images.top"}
+    assert set(stats) == non_video - {"loss_mask", "stage", "robot_id"} | {"observation.images.top"}
     assert len(stats["action"]["mean"]) == 17 and stats["action"]["count"] == [60]
     assert np.array(stats["observation.images.top"]["mean"]).shape == (3, 1, 1)
 
@@ -141,6 +143,35 @@ def test_the_export_follows_the_lerobot_v3_layout_field_by_field(dataset: Path, 
     for tick in (0, 7, 29):  # tick t (20 ms) shows the last frame received (40 ms apart)
         frame_index = (tick * TICK_NS + 1_000_000) // FRAME_NS
         assert abs(levels[tick] - shade(frame_index)) < 4, (tick, levels[tick], shade(frame_index))
+
+
+def test_the_export_conforms_to_lerobots_v3_format_and_its_feature_rules(dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "lerobot"
+    assert export(dataset, out)[0] == 0
+    assert lerobot_format.problems(out) == []
+    features = json.loads((out / "meta/info.json").read_text())["features"]
+    kinds = {key: lerobot_format.policy_feature_type(key, feature) for key, feature in features.items()}
+    assert [key for key, kind in kinds.items() if kind == "ACTION"] == ["action"], "the mask is no action"
+    assert kinds["loss_mask"] is None and kinds["observation.images.top"] == "VISUAL"
+    episodes = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert episodes[1]["stats/intervention/mean"] == pytest.approx([5 / 30])  # ticks 10..14 of 30
+
+    # The checker is not blind: an episode's stats that no longer add up, a timestamp off.
+    path = out / "meta/episodes/chunk-000/file-000.parquet"
+    table = pq.read_table(path)
+    column = table.column("stats/action/mean").to_pylist()
+    column[0] = [value + 1.0 for value in column[0]]
+    at = table.column_names.index("stats/action/mean")
+    pq.write_table(table.set_column(at, "stats/action/mean", pa.array(column, table.schema.field(at).type)), path)
+    data_path = out / "data/chunk-000/file-000.parquet"
+    data = pq.read_table(data_path)
+    stamps = data.column("timestamp").to_numpy().copy()
+    stamps[3] += 0.001
+    at = data.column_names.index("timestamp")
+    pq.write_table(data.set_column(at, "timestamp", pa.array(stamps, pa.float32())), data_path)
+    found = lerobot_format.problems(out)
+    assert "stats.json action/mean is not the aggregate of the episodes' stats" in found
+    assert any(problem.startswith("timestamp differs from frame_index / fps") for problem in found), found
 
 
 def rows_task(out: Path) -> str:
