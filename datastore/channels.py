@@ -3,8 +3,10 @@
 Bus messages (server.protocol.messages) are stored as JSON with a JSON Schema generated from the
 same msgspec Struct, so Foxglove shows every field and the training reader decodes with the same
 types. Where a Foxglove well-known schema fits, it is used (protobuf; Foxglove cannot decode
-msgpack): camera frames are foxglove.CompressedImage, and robot bases and the board
-are foxglove.FrameTransforms on /tf, derived from the states, so Foxglove's 3D panel moves them.
+msgpack): camera frames are foxglove.CompressedImage, robot bases and the board are
+foxglove.FrameTransforms on /tf, derived from the states, and with the backend's model every
+body's frame (/tf/links), its geometry (/scene/geometry) and the cloth (/env/cloth), so that
+Foxglove's 3D panel shows both robots link by link (foxglove_scene.py).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import msgspec
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf import descriptor_pb2
 from google.protobuf.descriptor import FileDescriptor
 from google.protobuf.message import Message as ProtoMessage
@@ -67,6 +70,9 @@ POLICY = Channel("/robot/{robot}/policy", m.PolicyProposal)  # a deployed policy
 POLICY_ACTION = Channel("/robot/{robot}/policy_action", m.PolicyProposal)  # the one used per tick
 CAMERA = Channel("/robot/{robot}/camera/{camera}", None, CompressedImage)  # robot "env": shared cameras
 TF = Channel("/tf", None, FrameTransforms)  # world -> "{robot}/base", world -> "board"
+LINKS = Channel("/tf/links", None, FrameTransforms)  # every body from its parent body (foxglove_scene.py)
+GEOMETRY = Channel("/scene/geometry", None, SceneUpdate)  # every body's geoms, once per episode
+CLOTH = Channel("/env/cloth", None, SceneUpdate)  # the cloth's triangles
 ENV_STATE = Channel("/env/state", m.EnvState)
 EVENTS = Channel("/events", m.Event)
 CONSOLE_STATUS = Channel("/console/status", m.ConsoleStatus)  # session log, 1 Hz
@@ -83,6 +89,9 @@ CHANNELS = (
     POLICY,
     CAMERA,
     TF,
+    LINKS,
+    GEOMETRY,
+    CLOTH,
     ENV_STATE,
     EVENTS,
     CONSOLE_STATUS,

@@ -1,4 +1,4 @@
-"""`sai-console data ls|info|check|recover`: the dataset from a terminal. Bad paths and broken
+"""`sai-console data ls|info|check|recover|foxglove-layout`: the dataset from a terminal. Bad paths and broken
 files give one clear line each and a non-zero exit, never a traceback."""
 
 from __future__ import annotations
@@ -13,8 +13,11 @@ import tyro
 from rich.console import Console
 from rich.table import Table
 
+from server.protocol.layout import ROBOT_IDS
+
 from .catalog import DatasetError, EpisodeInfo, check_file, list_episodes, read_info
 from .file_locks import abandoned
+from .foxglove_layout import write_layout
 from .layout import PARTIAL, DatasetLayout
 from .recover import RecoveryError, recover_file, recover_partial
 
@@ -53,11 +56,22 @@ class DataRecover:
     """Where to write the rebuilt file when PATH is not a .partial file (default NAME.recovered.mcap)."""
 
 
+@dataclass
+class DataFoxgloveLayout:
+    """Write a Foxglove layout for SAI recordings: both robots in 3D, the cameras, one robot's
+    actions with who drove each dim, and the events (import it in Foxglove, then open an episode)."""
+
+    out: Path = Path("sai.layout.json")
+    robot: str = "A"
+    """The robot whose wrist cameras, actions and mask the layout shows."""
+
+
 DataCommand = (
     Annotated[DataLs, tyro.conf.subcommand("ls")]
     | Annotated[DataInfo, tyro.conf.subcommand("info")]
     | Annotated[DataCheck, tyro.conf.subcommand("check")]
     | Annotated[DataRecover, tyro.conf.subcommand("recover")]
+    | Annotated[DataFoxgloveLayout, tyro.conf.subcommand("foxglove-layout")]
 )
 
 
@@ -92,6 +106,10 @@ def run_data(config: DataConfig) -> None:
             _check(console, command.paths)
         elif isinstance(command, DataRecover):
             _recover(console, command)
+        elif isinstance(command, DataFoxgloveLayout):
+            if command.robot not in ROBOT_IDS:
+                raise SystemExit(f"sai-console data: no robot {command.robot!r}; robots: {', '.join(ROBOT_IDS)}")
+            console.print(f"wrote {write_layout(command.out, command.robot)}")
     except (DatasetError, RecoveryError) as error:
         raise SystemExit(f"sai-console data: {error}") from None
 

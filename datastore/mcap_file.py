@@ -83,12 +83,17 @@ class McapFile:
         self._channels[topic] = channel_id
         return channel_id
 
-    def write(self, topic: str, message: msgspec.Struct | ProtoMessage, log_ns: int, publish_ns: int = 0) -> None:
+    def write(
+        self, topic: str, message: msgspec.Struct | ProtoMessage | bytes, log_ns: int, publish_ns: int = 0
+    ) -> None:
         """log_ns: when the console received it; publish time: the source stamp in the message's
-        header (`publish_ns` for protobuf messages, which have none of ours)."""
+        header (`publish_ns` for protobuf messages, which have none of ours). `bytes` are a
+        message already encoded as the channel's schema."""
         header = getattr(message, "header", None)
         publish_ns = header.stamp_ns if isinstance(header, m.Header) else (publish_ns or log_ns)
-        if isinstance(message, ProtoMessage):
+        if isinstance(message, bytes):
+            data = message
+        elif isinstance(message, ProtoMessage):
             data = message.SerializeToString()
         elif isinstance(message, m.CameraFrame):
             data = ch.encode_image(message)

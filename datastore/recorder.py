@@ -29,6 +29,7 @@ from server.protocol import messages as m
 
 from . import channels as ch
 from .file_locks import abandoned
+from .foxglove_scene import CLOTH_HZ, FoxgloveScene
 from .layout import DatasetLayout
 from .mcap_file import McapFile, RecordingError, claim_file
 from .offline import METADATA_KEY, OfflineTracker
@@ -105,6 +106,9 @@ class _Episode:
     dropped: dict[str, list[int]] = field(default_factory=dict)  # topic -> [count, first_ns, last_ns]
     frames_dropped: int = 0
     offline: OfflineTracker = field(default_factory=OfflineTracker)  # robots off the bus, for the end record
+    scene: FoxgloveScene | None = None  # the model's links and cloth for Foxglove, when the model is known
+    cloth_ns: int = -(10**18)  # source stamp of the cloth last written
+    scene_written: bool = False  # the geometry and the fixed scenery's frames, written once
 
 
 class Recorder:
@@ -121,6 +125,7 @@ class Recorder:
         except OSError as error:
             raise RecordingError(f"cannot use {dataset} as a dataset directory: {error.strerror or error}") from None
         self.model = model
+        self._scene: tuple[m.DescriptionReply, FoxgloveScene | None] | None = None
         self._opener = opener
         self.recovered: list[RecoverReport] = []
         for partial in self.layout.partial_files():
@@ -284,8 +289,27 @@ class Recorder:
             if transforms is not None:
                 stamp = message.header.stamp_ns  # type: ignore[attr-defined]  states and env states have one
                 episode.file.write(ch.TF.key(), transforms, log_ns, stamp)
+            if episode.scene is not None and isinstance(message, m.RobotState | m.EnvState):
+                self._write_scene(episode, episode.scene, message, log_ns)
         except RecordingError as error:
             self._fail(str(error))
+
+    def _write_scene(
+        self, episode: _Episode, scene: FoxgloveScene, message: m.RobotState | m.EnvState, log_ns: int
+    ) -> None:
+        stamp = message.header.stamp_ns
+        if not episode.scene_written:  # with the episode's first state: at its time, like the rest
+            episode.file.write(ch.GEOMETRY.key(), scene.geometry(stamp), log_ns, stamp)
+            episode.file.write(ch.LINKS.key(), scene.static_links(stamp), log_ns, stamp)
+            episode.scene_written = True
+        links = scene.links(message)
+        if links is not None:
+            episode.file.write(ch.LINKS.key(), links, log_ns, stamp)
+        if isinstance(message, m.EnvState) and stamp - episode.cloth_ns >= 1e9 / CLOTH_HZ:
+            cloth = scene.cloth(message)
+            if cloth is not None:
+                episode.file.write(ch.CLOTH.key(), cloth, log_ns, stamp)
+                episode.cloth_ns = stamp
 
     def _count_drop(self, topic: str, log_ns: int) -> None:
         episode = self._episode
@@ -317,6 +341,7 @@ class Recorder:
         file, index = self._claim_episode_file()
         try:
             file.metadata(ch.EPISODE_METADATA, meta.record(index, started_ns))
+            scene = None
             if self.model is not None:
                 model = self.model
                 file.attachment(ch.MODEL_ATTACHMENT, "application/xml", model.mjcf.encode(), started_ns)
@@ -324,16 +349,28 @@ class Recorder:
                     file.attachment(f"assets/{name}", "application/octet-stream", data, started_ns)
                 rest = msgspec.json.encode(msgspec.structs.replace(model, mjcf="", assets={}))
                 file.attachment(ch.SCENE_ATTACHMENT, "application/json", rest, started_ns)
+                scene = self._scene_of(model)
             file.flush()
         except RecordingError:
             file.discard()  # it holds no data: a failed start leaves nothing, and its number stays free
             raise
         self._next_index = index + 1
-        self._episode = _Episode(index, file, started_ns)
+        self._episode = _Episode(index, file, started_ns, scene=scene)
         with self._lock:
             self.episode_index = index
             self.error = ""
         return index
+
+    def _scene_of(self, model: m.DescriptionReply) -> FoxgloveScene | None:
+        """The model's Foxglove scene (built once per model); None, with a warning, for a model
+        MuJoCo cannot load: the episode records all the same, without links."""
+        if self._scene is None or self._scene[0] is not model:
+            try:
+                self._scene = (model, FoxgloveScene(model))
+            except (ValueError, KeyError, StopIteration) as error:
+                log.warning("no Foxglove links for this model: %s", error)
+                self._scene = (model, None)
+        return self._scene[1]
 
     def _new_session_file(self, now: float) -> McapFile:
         """This process's session log; a second recorder of it within the same second takes _PID-1."""

@@ -21,9 +21,10 @@ import numpy as np
 import trimesh
 import viser
 
+from server.sim.model_view import VISIBLE_GROUPS, geom_color
+
 log = logging.getLogger(__name__)
 
-VISIBLE_GROUPS = (0, 1, 2)  # what MuJoCo's own viewer shows by default
 FLOOR_HALF = 4.0  # [m]
 FLOOR_SPACING = 0.5  # [m]
 FLOOR_COLOR = (175, 180, 188)
@@ -58,12 +59,6 @@ class GeomBatch:
         self.geoms.append(geom)
         self.scales.append(np.asarray(scale, dtype=np.float32))
         self.offsets.append(offset)
-
-
-def geom_color(model: mujoco.MjModel, geom: int) -> np.ndarray:
-    """RGBA in 0..1: the material's colour when the geom has a material, as MuJoCo draws it."""
-    matid = int(model.geom_matid[geom])
-    return np.array(model.mat_rgba[matid] if matid >= 0 else model.geom_rgba[geom], dtype=np.float64)
 
 
 def plan_batches(model: mujoco.MjModel) -> tuple[list[GeomBatch], list[int], list[int]]:

@@ -14,47 +14,12 @@ import numpy as np
 import viser
 
 from server.protocol import messages as m
-from server.protocol.layout import LEFT_GRIPPER, RIGHT_GRIPPER
+from server.sim.model_view import RobotPoser
 
 from .geom_batches import GeomBatchView
 
 CLOTH_COLOR = (235, 235, 245)
 MOTION_EPS = 1e-5  # [m, rad]: smaller changes are not worth a browser redraw
-
-
-class RobotPoser:
-    """Writes bus states into a model's qpos via the description's joint mapping."""
-
-    def __init__(self, model: mujoco.MjModel, description: m.DescriptionReply) -> None:
-        self.model = model
-        self._qadr: dict[str, np.ndarray] = {}
-        self._grip: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        for robot in description.robots:
-            self._qadr[robot.robot] = np.array([model.joint(j).qposadr[0] for j in robot.state_joints])
-            self._grip[robot.robot] = (np.array(robot.gripper_qpos_open), np.array(robot.gripper_qpos_closed))
-        free = [j for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
-        self._object_qadr = int(model.jnt_qposadr[free[0]]) if free else -1
-
-    @property
-    def robots(self) -> list[str]:
-        return list(self._qadr)
-
-    def qpos_for(self, robot: str) -> np.ndarray:
-        return self._qadr[robot]
-
-    def pose(self, data: mujoco.MjData, states: dict[str, m.RobotState], env: m.EnvState | None) -> None:
-        for robot, qadr in self._qadr.items():
-            state = states.get(robot)
-            if state is None:
-                continue
-            position = np.array(state.position)
-            opened, closed = self._grip[robot]
-            grippers = position[[LEFT_GRIPPER, RIGHT_GRIPPER]]
-            position[[LEFT_GRIPPER, RIGHT_GRIPPER]] = opened + grippers * (closed - opened)
-            data.qpos[qadr] = position
-        if env is not None and env.object_pose and self._object_qadr >= 0:
-            data.qpos[self._object_qadr : self._object_qadr + 7] = env.object_pose
-        mujoco.mj_kinematics(self.model, data)
 
 
 class ConsoleScene:

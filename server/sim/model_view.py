@@ -1,0 +1,54 @@
+"""A backend's MJCF as something to show: which geoms are visible and in what colour, and how bus
+messages pose it (each robot's 17 state joints, the object's free joint). The console's 3D view
+and the recorder's Foxglove scene both draw the recorded model this way."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from server.protocol import messages as m
+from server.protocol.layout import LEFT_GRIPPER, RIGHT_GRIPPER
+
+VISIBLE_GROUPS = (0, 1, 2)  # what MuJoCo's own viewer shows by default
+
+
+def geom_color(model: mujoco.MjModel, geom: int) -> np.ndarray:
+    """RGBA in 0..1: the material's colour when the geom has a material, as MuJoCo draws it."""
+    matid = int(model.geom_matid[geom])
+    return np.array(model.mat_rgba[matid] if matid >= 0 else model.geom_rgba[geom], dtype=np.float64)
+
+
+class RobotPoser:
+    """Writes bus states into a model's qpos via the description's joint mapping."""
+
+    def __init__(self, model: mujoco.MjModel, description: m.DescriptionReply) -> None:
+        self.model = model
+        self._qadr: dict[str, np.ndarray] = {}
+        self._grip: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for robot in description.robots:
+            self._qadr[robot.robot] = np.array([model.joint(j).qposadr[0] for j in robot.state_joints])
+            self._grip[robot.robot] = (np.array(robot.gripper_qpos_open), np.array(robot.gripper_qpos_closed))
+        free = [j for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+        self._object_qadr = int(model.jnt_qposadr[free[0]]) if free else -1
+
+    @property
+    def robots(self) -> list[str]:
+        return list(self._qadr)
+
+    def qpos_for(self, robot: str) -> np.ndarray:
+        return self._qadr[robot]
+
+    def pose(self, data: mujoco.MjData, states: dict[str, m.RobotState], env: m.EnvState | None) -> None:
+        for robot, qadr in self._qadr.items():
+            state = states.get(robot)
+            if state is None:
+                continue
+            position = np.array(state.position)
+            opened, closed = self._grip[robot]
+            grippers = position[[LEFT_GRIPPER, RIGHT_GRIPPER]]
+            position[[LEFT_GRIPPER, RIGHT_GRIPPER]] = opened + grippers * (closed - opened)
+            data.qpos[qadr] = position
+        if env is not None and env.object_pose and self._object_qadr >= 0:
+            data.qpos[self._object_qadr : self._object_qadr + 7] = env.object_pose
+        mujoco.mj_kinematics(self.model, data)
