@@ -23,6 +23,7 @@ from server.review.config import ReviewConfig
 from server.router import RouterConfig, run_router
 from server.sim.config import ExportSceneConfig, SimConfig
 from server.stop_signal import stop_on_sigterm
+from server.teleop.device_config import TeleopDeviceConfig
 
 
 def _run_until_stopped(run: Callable[[], None], stop: Callable[[], None], close: Callable[[], None]) -> None:
@@ -143,6 +144,32 @@ def run_review(config: ReviewConfig) -> None:
     _run_until_stopped(app.run, stop=app.close, close=app.close)
 
 
+def run_teleop(config: TeleopDeviceConfig) -> None:
+    from server.protocol.bus import Bus
+    from server.teleop.device_node import GamepadNode
+    from server.teleop.gamepad import GamepadMapping, GamepadState, device_events, load_recording
+
+    if config.replay is not None:
+        ranges, events = load_recording(config.replay)
+    elif config.path:
+        try:
+            ranges, events = device_events(config.path)
+        except OSError as error:
+            raise ValueError(f"cannot open {config.path}: {error.strerror or error}") from None
+    else:
+        raise ValueError("give --path /dev/input/eventN (the gamepad) or --replay FILE (a recorded event stream)")
+    mapping = GamepadMapping()
+    mapping = GamepadMapping(ranges={**mapping.ranges, **ranges})
+    bus = Bus(config.bus)
+    node = GamepadNode(bus, config.robot, config.name, GamepadState(mapping), config.control_hz)
+    print(f"teleop: {config.device} on the bus as bus:{config.name}, for robot {config.robot}", flush=True)
+    print("teleop: hold the left bumper to drive; select the source in the console's Teleop panel", flush=True)
+    try:
+        _run_until_stopped(lambda: node.run(events, paced=config.replay is not None), stop=node.stop, close=node.stop)
+    finally:
+        bus.close()
+
+
 def run_export_scene(config: ExportSceneConfig) -> None:
     from server.sim.export import export_scene
 
@@ -168,6 +195,11 @@ COMMANDS: dict[str, tuple[type, Callable[[Any], object], str]] = {
         "the SAI curriculum end to end: stages 1-3, training, the three pipelines evaluated, a report",
     ),
     "host": (HostConfig, run_experiment_host, "run experiment stacks on this machine for an experiment on another"),
+    "teleop": (
+        TeleopDeviceConfig,
+        run_teleop,
+        "a gamepad (Linux input events, or a recording of them) as a bus teleop device",
+    ),
 }
 
 

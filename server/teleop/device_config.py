@@ -1,0 +1,25 @@
+"""`sai-console teleop`: a teleop device on the bus (the console routes it to the robot held)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from server.protocol.bus_config import DEFAULT_ENDPOINT, BusConfig
+
+
+@dataclass
+class TeleopDeviceConfig:
+    device: Literal["gamepad"] = "gamepad"
+    robot: Literal["A", "B"] = "A"
+    """The robot the device's commands are for (the console uses them while that robot is held
+    with this device as its source: `bus:NAME`)."""
+    name: str = "gamepad"
+    """The device's name on the bus (sai/v1/teleop/NAME/command)."""
+    path: str = ""
+    """The Linux input device (/dev/input/eventN); "" with --replay."""
+    replay: Path | None = None
+    """A recorded event stream (JSON lines) to play instead of a device, at its own pace."""
+    control_hz: float = 50.0
+    bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))

@@ -1,0 +1,119 @@
+"""A gamepad as a teleop device: its mapping on recorded Linux input-event streams, and a recorded
+stream driving the simulated robot through the console, with the deadman's release stopping it."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from evdev import ecodes
+
+from harness.processes import OperatorClient, RobotClient, console_process, first_executed_ns, sim_process
+from server.protocol.layout import ACTION_DIM, LEFT_GRIPPER, RIGHT_GRIPPER
+from server.teleop.device_node import GamepadNode
+from server.teleop.gamepad import GamepadMapping, GamepadState, InputEvent, load_recording
+
+HELD = np.linspace(-0.5, 0.5, ACTION_DIM)  # a measured position: the arms must stay at it
+
+
+def write_recording(path: Path, events: list[tuple[float, str, str, int]]) -> Path:
+    lines = [json.dumps({"device": "Microsoft X-Box 360 pad", "absinfo": {"ABS_Y": [-32768, 32767]}})]
+    lines += [json.dumps({"t": t, "type": kind, "code": code, "value": value}) for t, kind, code, value in events]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def commands_after(events: list[InputEvent], pad: GamepadState) -> list[np.ndarray]:
+    out = []
+    for event in events:
+        pad.apply(event)
+        out.append(pad.command(HELD))
+    return out
+
+
+def test_the_sticks_drive_the_base_only_while_the_deadman_is_held(tmp_path: Path) -> None:
+    path = write_recording(
+        tmp_path / "pad.jsonl",
+        [
+            (0.00, "EV_ABS", "ABS_Y", -32768),  # full forward, deadman not held: nothing moves
+            (0.10, "EV_KEY", "BTN_TL", 1),
+            (0.20, "EV_ABS", "ABS_X", -16384),  # half left: past the 10% deadzone
+            (0.30, "EV_ABS", "ABS_RX", 32767),  # turn right, full
+            (0.40, "EV_ABS", "ABS_Z", 1023),  # left trigger: close the left gripper
+            (0.50, "EV_ABS", "ABS_Y", -2000),  # inside the deadzone
+            (0.60, "EV_KEY", "BTN_TL", 0),
+        ],
+    )
+    ranges, events = load_recording(path)
+    assert ranges == {ecodes.ABS_Y: (-32768, 32767)}
+    pad = GamepadState(GamepadMapping(ranges={**GamepadMapping().ranges, **ranges}))
+    unarmed, armed, half_left, turning, gripping, dead, released = commands_after(events, pad)
+    assert not unarmed[:3].any(), "no deadman, no motion"
+    assert armed[0] == pytest.approx(0.3) and armed[1] == 0.0
+    assert half_left[1] == pytest.approx(0.3 * (0.5 - 0.1) / 0.9, abs=1e-3)
+    assert turning[2] == pytest.approx(-0.8)
+    assert gripping[LEFT_GRIPPER] == pytest.approx(1.0) and gripping[RIGHT_GRIPPER] == 0.0
+    assert dead[0] == 0.0
+    assert not released[:3].any() and released[LEFT_GRIPPER] == pytest.approx(1.0)
+    for command in (unarmed, armed, turning, released):
+        np.testing.assert_array_equal(command[3:LEFT_GRIPPER], HELD[3:LEFT_GRIPPER])  # the arms hold
+        np.testing.assert_array_equal(command[LEFT_GRIPPER + 1 : RIGHT_GRIPPER], HELD[LEFT_GRIPPER + 1 : RIGHT_GRIPPER])
+
+
+def test_a_broken_recording_names_its_line(tmp_path: Path) -> None:
+    path = tmp_path / "bad.jsonl"
+    path.write_text('{"t": 0.0, "type": "EV_KEY", "code": "BTN_TL", "value": 1}\n{"t": 0.1, "type": "EV_NOPE"}\n')
+    with pytest.raises(ValueError, match=r"bad.jsonl:2: not an input event"):
+        load_recording(path)
+
+
+@pytest.fixture
+def rig(tmp_path: Path) -> Iterator[tuple[RobotClient, OperatorClient]]:
+    with (
+        sim_process("--cameras.no-enabled", tmp_path=str(tmp_path)) as backend,
+        console_process(backend, tmp_path=str(tmp_path)),
+    ):
+        robots = RobotClient(backend)
+        try:
+            robots.wait_ready()
+            operator = OperatorClient(robots.bus, "pad-operator")
+            operator.wait_console()
+            yield robots, operator
+        finally:
+            robots.close()
+
+
+@pytest.mark.realtime
+def test_a_recorded_gamepad_stream_drives_the_robot_through_the_console_until_the_deadman_is_let_go(
+    rig: tuple[RobotClient, OperatorClient], tmp_path: Path
+) -> None:
+    robots, operator = rig
+    assert operator.call("take_control", robot="A", operator="Pat").ok
+    assert operator.call("select_source", source="bus:gamepad").ok
+    start = np.array(robots.rx.latest_state("A").position)  # type: ignore[union-attr]
+    path = write_recording(
+        tmp_path / "drive.jsonl",
+        [(0.0, "EV_KEY", "BTN_TL", 1), (0.0, "EV_ABS", "ABS_Y", -32768), (1.5, "EV_KEY", "BTN_TL", 0)],
+    )
+    ranges, events = load_recording(path)
+    node = GamepadNode(
+        robots.bus, "A", "gamepad", GamepadState(GamepadMapping(ranges={**GamepadMapping().ranges, **ranges}))
+    )
+    node.run(events, paced=True)
+    (released_ns,) = node.released_ns
+    moved = np.array(robots.rx.latest_state("A").position) - start  # type: ignore[union-attr]
+    assert moved[0] > 0.2, f"A drove forward on the pad's stick: {moved[0]:.3f} m"
+    executed = robots.rx.executed["A"]
+    full = max(e.action[0] for e in executed if e.header.stamp_ns < released_ns)
+    assert full == pytest.approx(0.3, abs=1e-6), "full stick is the mapping's 0.3 m/s"
+    # The stop is the operator's input from the console's next tick: the base then slows at the
+    # protocol's step limit (0.05 m/s a tick at 50 Hz) to a standstill.
+    slowing = first_executed_ns(executed, released_ns, lambda e: e.action[0] < full - 1e-9)
+    stopped = first_executed_ns(executed, released_ns, lambda e: e.action[0] == 0.0)
+    assert (slowing - released_ns) / 1e6 <= 20.0 + 20.0, (
+        "the release reached the robot within a tick (+ a tick's transport)"
+    )
+    assert (stopped - slowing) / 1e6 <= 6 * 20.0 + 1.0, "then at most the step limit's six ticks to a stop"
