@@ -22,7 +22,7 @@ from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from server.protocol import messages as m
-from server.sim.model_view import VISIBLE_GROUPS, RobotPoser, geom_color
+from server.sim.model_view import VISIBLE_GROUPS, RobotPoser, cloth_faces, geom_color
 
 from .channels import WORLD_FRAME
 
@@ -108,6 +108,7 @@ class FoxgloveScene:
             _field(2, self._frames[int(parent_ids[b])].encode()) + _field(3, self._frames[b].encode())
             for b in range(self.model.nbody)
         ]
+        self._cloth_faces = cloth_faces(self.model)
         self._states: dict[str, m.RobotState] = {}
         self._env: m.EnvState | None = None
         model = self.model
@@ -247,8 +248,7 @@ class FoxgloveScene:
         if not env.cloth_vertices or self.model.nflex == 0:
             return None
         vertices = np.asarray(env.cloth_vertices, dtype=np.float64).reshape(-1, 3)
-        first = int(self.model.flex_elemdataadr[0])
-        elements = self.model.flex_elem[first : first + int(self.model.flex_elemnum[0]) * 3].reshape(-1, 3)
+        elements = self._cloth_faces
         if elements.size == 0 or int(elements.max()) >= len(vertices):
             return None
         update = SceneUpdate()

@@ -1,7 +1,8 @@
 """The 3D view: the backend's own MJCF (from its description query), posed from the bus.
 
 Robots are posed from their RobotState through the description's 17 state joints; the board
-from EnvState.object_pose; the cloth drawn from EnvState.cloth_vertices. Geometry goes to the
+from EnvState.object_pose; the cloth as a surface (its flex's triangles over EnvState.cloth_vertices,
+not a cloud of points). Geometry goes to the
 browser as a few instanced meshes re-posed in one batch per update (geom_batches.py).
 """
 
@@ -14,7 +15,7 @@ import numpy as np
 import viser
 
 from server.protocol import messages as m
-from server.sim.model_view import RobotPoser
+from server.sim.model_view import RobotPoser, cloth_faces
 
 from .geom_batches import GeomBatchView
 
@@ -36,7 +37,8 @@ class ConsoleScene:
         server.scene.configure_environment_map(hdri=None)
         server.scene.add_light_ambient("/lights/ambient", intensity=1.6)
         server.scene.add_light_directional("/lights/sun", intensity=1.8, position=(1.0, -2.0, 4.0))
-        self._cloth: viser.PointCloudHandle | None = None
+        self._cloth: viser.MeshHandle | None = None
+        self._cloth_faces = cloth_faces(self.model)
         self._lock = threading.Lock()
         self._last_qpos: np.ndarray | None = None
         self._last_cloth = np.zeros(0)
@@ -68,12 +70,16 @@ class ConsoleScene:
             return True
 
     def _update_cloth(self, vertices: np.ndarray) -> None:
+        """The cloth as a surface: its flex's triangles over the vertices (both sides lit)."""
+        faces = self._cloth_faces
+        if faces.size == 0 or int(faces.max()) >= len(vertices):
+            return  # a state whose vertices are not this model's cloth
         if self._cloth is None:
-            self._cloth = self.server.scene.add_point_cloud(
-                "/cloth", points=vertices, colors=CLOTH_COLOR, point_size=0.03, point_shape="circle"
+            self._cloth = self.server.scene.add_mesh_simple(
+                "/cloth", vertices=vertices, faces=faces, color=CLOTH_COLOR, side="double", cast_shadow=False
             )
         else:
-            self._cloth.points = vertices
+            self._cloth.vertices = vertices
 
     def site_pose(self, site: str) -> tuple[np.ndarray, np.ndarray]:
         """World position and wxyz of a site in the currently posed model."""

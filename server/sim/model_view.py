@@ -52,3 +52,11 @@ class RobotPoser:
         if env is not None and env.object_pose and self._object_qadr >= 0:
             data.qpos[self._object_qadr : self._object_qadr + 7] = env.object_pose
         mujoco.mj_kinematics(self.model, data)
+
+
+def cloth_faces(model: mujoco.MjModel) -> np.ndarray:
+    """(F, 3) vertex indices of the first flex's triangles (a 2-D flex: the cloth); (0, 3) without one."""
+    if model.nflex == 0 or int(model.flex_dim[0]) != 2:
+        return np.zeros((0, 3), dtype=np.uint32)
+    first = int(model.flex_elemdataadr[0])
+    return model.flex_elem[first : first + 3 * int(model.flex_elemnum[0])].reshape(-1, 3).astype(np.uint32)
