@@ -4,8 +4,17 @@ draw calls."""
 
 from __future__ import annotations
 
+import contextlib
 import shutil
-from typing import Final
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Final
+
+from harness.processes import BackendProcess, OperatorClient, RobotClient, wait_until
+from server.console.config import ConsoleConfig
+
+if TYPE_CHECKING:
+    from web_panels.app import ConsoleApp
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 FLAGS = [
@@ -47,3 +56,30 @@ requestAnimationFrame(tick);
 READ_COUNTERS = "[window.__rafFrames, window.__drawnFrames, window.__drawCalls]"
 # A few instanced meshes (geom_batches.py) plus floor grid, background and cloth; one mesh per
 # body would be ~35 for two robots and a table.
+
+
+@dataclass
+class WebStack:
+    app: ConsoleApp
+    robots: RobotClient  # watches the robots' own topics
+    operator: OperatorClient  # a script's operator-API client ("script")
+
+
+@contextlib.contextmanager
+def console_with_web_ui(config: ConsoleConfig, backend: BackendProcess) -> Iterator[WebStack]:
+    """The console and its web UI in this process (the browser tests reach into it), on `backend`,
+    with a robot-watching client and an operator-API client; yields once the UI has the scene."""
+    from web_panels.app import ConsoleApp  # viser: only where a web UI runs
+
+    app = ConsoleApp(config)
+    app.start()
+    robots = RobotClient(backend)
+    try:
+        robots.wait_ready()
+        operator = OperatorClient(robots.bus, "script")
+        operator.wait_console()
+        assert wait_until(lambda: app.web.scene is not None, 30.0, 0.1), "console never got the scene"
+        yield WebStack(app, robots, operator)
+    finally:
+        robots.close()
+        app.close()

@@ -15,7 +15,7 @@ import pytest
 from datastore import channels as ch
 from datastore.catalog import read_info
 from datastore.layout import DatasetLayout
-from harness.browser import CHROMIUM, DRAW_COUNTERS, FLAGS, READ_COUNTERS, VIEWPORT
+from harness.browser import CHROMIUM, DRAW_COUNTERS, FLAGS, READ_COUNTERS, VIEWPORT, console_with_web_ui
 from harness.processes import (
     BackendProcess,
     OperatorClient,
@@ -66,18 +66,8 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         config = ConsoleConfig(
             port=free_port(), dataset=Path(tmp) / "dataset", bus=BusConfig(connect=[backend.endpoint])
         )
-        app = ConsoleApp(config)
-        app.start()
-        robots = RobotClient(backend)
-        try:
-            robots.wait_ready()
-            operator = OperatorClient(robots.bus, "script")
-            operator.wait_console()
-            assert wait_until(lambda: app.web.scene is not None, 30.0, 0.1), "console never got the scene"
-            yield Stack(backend, app, robots, operator, app.url)
-        finally:
-            robots.close()
-            app.close()
+        with console_with_web_ui(config, backend) as web:
+            yield Stack(backend, web.app, web.robots, web.operator, web.app.url)
 
 
 @pytest.fixture(scope="module")

@@ -15,6 +15,7 @@ from server.console.config import ConsoleConfig
 from server.console.facade import ConsoleFacade
 from server.console.service import ConsoleService
 
+from .camera_strip import CameraStrip
 from .cameras import CameraPanel
 from .clients import TabCredentials, browser_client_id
 from .control import ControlPanel
@@ -50,7 +51,8 @@ class WebConsole:
         self.eval_panel = EvalPanel(self.server, console, self.credentials)
         self.intervention_panel = InterventionPanel(self.server, core)
         self.episode_panel = EpisodePanel(self.server, console.episodes)
-        self.camera_panel = CameraPanel(self.server)
+        self.camera_strip = CameraStrip(self.server)  # the first screen: above every control
+        self.camera_panel = CameraPanel(self.server)  # every camera, folded away
         self.health_panel = HealthPanel(self.server, console.streams)
         self.control_panels: dict[str, ControlPanel] = {}
         self.scene: ConsoleScene | None = None
@@ -98,6 +100,8 @@ class WebConsole:
             try:
                 world = self.console.world()
                 self.scene.update(world.states, world.env)
+                holder = self.console.core.view().holder
+                self.camera_strip.refresh(world.frames, holder.robot if holder else "A")
                 if count % PANEL_EVERY == 0:
                     self._refresh_panels()
             except Exception:

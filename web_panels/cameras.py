@@ -12,7 +12,7 @@ from server.protocol import messages as m
 class CameraPanel:
     def __init__(self, server: viser.ViserServer) -> None:
         self.server = server
-        self._folder = server.gui.add_folder("Cameras", order=3)
+        self._folder = server.gui.add_folder("All cameras", order=3, expand_by_default=False)
         self._images: dict[str, viser.GuiImageHandle] = {}
         self._shown_seq: dict[str, int] = {}
 

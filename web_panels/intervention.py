@@ -71,7 +71,7 @@ class InterventionPanel:
         self._edit = threading.RLock()
         gui = server.gui
         self.glance = gui.add_markdown(session_line(console.view()), order=-1)
-        with gui.add_folder("Intervention", order=1.8):
+        with gui.add_folder("Intervention", order=1.1):  # the first screen: correction groups and pauses
             gui.add_markdown("Dims the holder corrects; a deployed policy keeps the others.")
             self.groups = {group: gui.add_checkbox(GROUP_LABELS[group], initial_value=True) for group in GROUP_NAMES}
             with gui.add_folder("Single dims", expand_by_default=False):
