@@ -146,8 +146,24 @@ def run_review(config: ReviewConfig) -> None:
 
 def run_teleop(config: TeleopDeviceConfig) -> None:
     from server.protocol.bus import Bus
-    from server.teleop.device_node import GamepadNode
+    from server.teleop.device_node import GamepadNode, LeaderArmNode
     from server.teleop.gamepad import GamepadMapping, GamepadState, device_events, load_recording
+    from server.teleop.leader_arm import LeaderArmCalibration, load_readings, stdin_readings
+
+    if config.device == "leader":
+        if config.calibration is None or config.replay is None:
+            raise ValueError("leader arms need --calibration FILE and --replay FILE (or - for a live reader on stdin)")
+        calibration = LeaderArmCalibration.load(config.calibration)
+        live = str(config.replay) == "-"
+        frames = stdin_readings() if live else load_readings(config.replay)
+        bus = Bus(config.bus)
+        leader = LeaderArmNode(bus, config.robot, config.name, calibration)
+        print(f"teleop: leader arms on the bus as bus:{config.name}, for robot {config.robot}", flush=True)
+        try:
+            _run_until_stopped(lambda: leader.run(frames, paced=not live), stop=leader.stop, close=leader.stop)
+        finally:
+            bus.close()
+        return
 
     if config.replay is not None:
         ranges, events = load_recording(config.replay)

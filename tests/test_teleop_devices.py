@@ -1,9 +1,11 @@
-"""A gamepad as a teleop device: its mapping on recorded Linux input-event streams, and a recorded
-stream driving the simulated robot through the console, with the deadman's release stopping it."""
+"""Teleop devices: a gamepad's mapping on recorded Linux input-event streams, and a recorded stream
+driving the simulated robot through the console, with the deadman's release stopping it; leader
+arms' calibration, and recorded leader readings moving the simulated arm joint for joint."""
 
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -13,8 +15,9 @@ from evdev import ecodes
 
 from harness.processes import OperatorClient, RobotClient, console_process, first_executed_ns, sim_process
 from server.protocol.layout import ACTION_DIM, LEFT_GRIPPER, RIGHT_GRIPPER
-from server.teleop.device_node import GamepadNode
+from server.teleop.device_node import GamepadNode, LeaderArmNode
 from server.teleop.gamepad import GamepadMapping, GamepadState, InputEvent, load_recording
+from server.teleop.leader_arm import ARM_DIMS, LeaderArmCalibration, load_readings
 
 HELD = np.linspace(-0.5, 0.5, ACTION_DIM)  # a measured position: the arms must stay at it
 
@@ -116,4 +119,65 @@ def test_a_recorded_gamepad_stream_drives_the_robot_through_the_console_until_th
     assert (slowing - released_ns) / 1e6 <= 20.0 + 20.0, (
         "the release reached the robot within a tick (+ a tick's transport)"
     )
-    assert (stopped - slowing) / 1e6 <= 6 * 20.0 + 1.0, "then at most the step limit's six ticks to a stop"
+    # 0.3 m/s down by 0.05 a tick: five ticks from the first slower command to zero (two more
+    # for late ticks: a late console tick makes the robot run a command twice).
+    assert (stopped - slowing) / 1e6 <= 5 * 20.0 + 40.0, "then the step limit's five ticks to a stop"
+
+
+def write_calibration(path: Path, drop: str = "") -> Path:
+    """A leader with its readings in the robot's order (left arm 0-5, right 7-12, grippers 6 and
+    13), the right arm mounted mirrored (sign -1), each joint's zero at 0.1 rad."""
+    joints = {
+        name: {"reading": i if i < 6 else i + 1, "sign": 1 if name.startswith("left") else -1, "offset": 0.1}
+        for i, name in enumerate(ARM_DIMS)
+        if name != drop
+    }
+    grippers = {
+        "left_gripper": {"reading": 6, "open": 0.2, "closed": 1.0},
+        "right_gripper": {"reading": 13, "open": 1.0, "closed": 0.2},
+    }
+    path.write_text(json.dumps({"robot": "A", "joints": joints, "grippers": grippers}))
+    return path
+
+
+def test_a_leader_frame_becomes_the_robots_joint_targets_through_its_calibration(tmp_path: Path) -> None:
+    calibration = LeaderArmCalibration.load(write_calibration(tmp_path / "cal.json"))
+    readings = np.full(14, 0.1)
+    readings[0], readings[7] = 0.6, 0.6  # both waists 0.5 rad from their zero
+    readings[6], readings[13] = 0.6, 0.6  # both handles half closed
+    readings[1] = 9.0  # a shoulder far past the robot's limit
+    command = calibration.command(readings)
+    assert not command[:3].any(), "leader arms never drive the base"
+    assert command[3] == pytest.approx(0.5) and command[10] == pytest.approx(-0.5), "the mirrored arm's sign"
+    assert command[4] == pytest.approx(1.9), "clipped to the robot's limit"
+    assert command[LEFT_GRIPPER] == pytest.approx(0.5) and command[RIGHT_GRIPPER] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="12 readings, the calibration uses 14"):
+        calibration.command(np.zeros(12))
+    with pytest.raises(ValueError, match=r"missing \['right_elbow'\]"):
+        LeaderArmCalibration.load(write_calibration(tmp_path / "short.json", drop="right_elbow"))
+
+
+@pytest.mark.realtime
+def test_recorded_leader_readings_move_the_robots_arm_through_the_console(
+    rig: tuple[RobotClient, OperatorClient], tmp_path: Path
+) -> None:
+    robots, operator = rig
+    assert operator.call("take_control", robot="A", operator="Lee").ok
+    assert operator.call("select_source", source="bus:leader").ok
+    start = np.array(robots.rx.latest_state("A").position)  # type: ignore[union-attr]
+    rest = np.full(14, 0.1)  # the robot's zero pose, as the calibration reads it
+    rest[[0, 1, 2, 3, 4, 5]] = start[3:9] + 0.1
+    rest[[7, 8, 9, 10, 11, 12]] = -start[10:16] + 0.1
+    lines = []
+    for k in range(100):  # 2 s: the left waist swings 0.4 rad out, as a person moves the leader
+        frame = rest.copy()
+        frame[0] += 0.4 * min(1.0, k / 50)
+        frame[6], frame[13] = 0.2, 1.0  # both handles open
+        lines.append(json.dumps({"t": k * 0.02, "positions": frame.tolist()}))
+    (tmp_path / "leader.jsonl").write_text("\n".join(lines) + "\n")
+    calibration = LeaderArmCalibration.load(write_calibration(tmp_path / "cal.json"))
+    LeaderArmNode(robots.bus, "A", "leader", calibration).run(load_readings(tmp_path / "leader.jsonl"), paced=True)
+    time.sleep(0.5)
+    now = np.array(robots.rx.latest_state("A").position)  # type: ignore[union-attr]
+    assert now[3] - start[3] == pytest.approx(0.4, abs=0.03), "the robot's left waist followed the leader's"
+    assert np.abs(now[10:16] - start[10:16]).max() < 0.02, "the right arm stayed where its leader was"

@@ -11,7 +11,9 @@ from server.protocol.bus_config import DEFAULT_ENDPOINT, BusConfig
 
 @dataclass
 class TeleopDeviceConfig:
-    device: Literal["gamepad"] = "gamepad"
+    device: Literal["gamepad", "leader"] = "gamepad"
+    """gamepad: Linux input events (--path) or a recording of them; leader: leader arms' joint
+    readings through --calibration, from a recording or a live reader on standard input (--replay -)."""
     robot: Literal["A", "B"] = "A"
     """The robot the device's commands are for (the console uses them while that robot is held
     with this device as its source: `bus:NAME`)."""
@@ -20,6 +22,9 @@ class TeleopDeviceConfig:
     path: str = ""
     """The Linux input device (/dev/input/eventN); "" with --replay."""
     replay: Path | None = None
-    """A recorded event stream (JSON lines) to play instead of a device, at its own pace."""
+    """A recorded stream (JSON lines) to play instead of a device, at its own pace; "-": a live
+    reader's lines on standard input, as they come (leader arms)."""
+    calibration: Path | None = None
+    """Leader arms: the calibration file (server/teleop/leader_arm.py has its format)."""
     control_hz: float = 50.0
     bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))

@@ -1,4 +1,5 @@
-"""A teleop device node: a gamepad's events in, TeleopCommand on the bus out.
+"""Teleop device nodes: a gamepad's events, or leader arms' joint readings, in; TeleopCommand on
+the bus out.
 
 While the deadman is held it publishes the pad's command at the control rate, arms held at the
 robot's measured joints (from its state); on release it publishes one command with the base
@@ -21,6 +22,7 @@ from server.protocol import topics as t
 from server.protocol.bus import Bus
 
 from .gamepad import GamepadState, InputEvent
+from .leader_arm import LeaderArmCalibration
 
 log = logging.getLogger("sai.teleop")
 
@@ -92,6 +94,39 @@ class GamepadNode:
             self.tick()
             next_tick += self.period_s
             self._stop.wait(max(0.0, next_tick - time.monotonic()))
+
+    def stop(self) -> None:
+        self._stop.set()
+
+
+class LeaderArmNode:
+    """Leader arms on the bus: each frame of readings, through the calibration, as one
+    TeleopCommand. No deadman: a leader that stops sending leaves the robot to the console's
+    device timeout, which holds it."""
+
+    def __init__(self, bus: Bus, robot: str, name: str, calibration: LeaderArmCalibration) -> None:
+        self.robot = robot
+        self.calibration = calibration
+        self._publisher = bus.publisher(t.TELEOP, device=name)
+        self.sent = 0
+        self._stop = threading.Event()
+
+    def send(self, readings: np.ndarray) -> None:
+        action = self.calibration.command(readings)
+        header = m.Header(stamp_ns=time.time_ns(), seq=self._publisher.seq.next(), robot=self.robot)
+        self._publisher.put(m.TeleopCommand(header=header, action=action.tolist()))
+        self.sent += 1
+
+    def run(self, frames: Iterable[tuple[float, np.ndarray]], paced: bool) -> None:
+        """Send `frames` (a recording's at their own pace when `paced`; a live reader's as they come)."""
+        start, first = time.monotonic(), None
+        for time_s, readings in frames:
+            if self._stop.is_set():
+                return
+            if paced:
+                first = time_s if first is None else first
+                self._stop.wait(max(0.0, start + (time_s - first) - time.monotonic()))
+            self.send(readings)
 
     def stop(self) -> None:
         self._stop.set()
