@@ -157,8 +157,8 @@ def run_teleop(config: TeleopDeviceConfig) -> None:
         live = str(config.replay) == "-"
         frames = stdin_readings() if live else load_readings(config.replay)
         bus = Bus(config.bus)
-        leader = LeaderArmNode(bus, config.robot, config.name, calibration)
-        print(f"teleop: leader arms on the bus as bus:{config.name}, for robot {config.robot}", flush=True)
+        leader = LeaderArmNode(bus, config.robot, config.device_name, calibration)
+        print(f"teleop: leader arms on the bus as bus:{config.device_name}, for robot {config.robot}", flush=True)
         try:
             _run_until_stopped(lambda: leader.run(frames, paced=not live), stop=leader.stop, close=leader.stop)
         finally:
@@ -177,8 +177,8 @@ def run_teleop(config: TeleopDeviceConfig) -> None:
     mapping = GamepadMapping()
     mapping = GamepadMapping(ranges={**mapping.ranges, **ranges})
     bus = Bus(config.bus)
-    node = GamepadNode(bus, config.robot, config.name, GamepadState(mapping), config.control_hz)
-    print(f"teleop: {config.device} on the bus as bus:{config.name}, for robot {config.robot}", flush=True)
+    node = GamepadNode(bus, config.robot, config.device_name, GamepadState(mapping), config.control_hz)
+    print(f"teleop: {config.device} on the bus as bus:{config.device_name}, for robot {config.robot}", flush=True)
     print("teleop: hold the left bumper to drive; select the source in the console's Teleop panel", flush=True)
     try:
         _run_until_stopped(lambda: node.run(events, paced=config.replay is not None), stop=node.stop, close=node.stop)

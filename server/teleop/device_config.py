@@ -17,8 +17,9 @@ class TeleopDeviceConfig:
     robot: Literal["A", "B"] = "A"
     """The robot the device's commands are for (the console uses them while that robot is held
     with this device as its source: `bus:NAME`)."""
-    name: str = "gamepad"
-    """The device's name on the bus (sai/v1/teleop/NAME/command)."""
+    name: str = ""
+    """The device's name on the bus (sai/v1/teleop/NAME/command; the console's source bus:NAME);
+    "" names it after the device: gamepad, leader."""
     path: str = ""
     """The Linux input device (/dev/input/eventN); "" with --replay."""
     replay: Path | None = None
@@ -28,3 +29,7 @@ class TeleopDeviceConfig:
     """Leader arms: the calibration file (server/teleop/leader_arm.py has its format)."""
     control_hz: float = 50.0
     bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))
+
+    @property
+    def device_name(self) -> str:
+        return self.name or self.device
