@@ -290,7 +290,13 @@ class Recorder:
                 stamp = message.header.stamp_ns  # type: ignore[attr-defined]  states and env states have one
                 episode.file.write(ch.TF.key(), transforms, log_ns, stamp)
             if episode.scene is not None and isinstance(message, m.RobotState | m.EnvState):
-                self._write_scene(episode, episode.scene, message, log_ns)
+                try:
+                    self._write_scene(episode, episode.scene, message, log_ns)
+                except RecordingError:
+                    raise
+                except Exception:  # derived for Foxglove: never worth the recording itself
+                    log.exception("Foxglove links stop for episode %d", episode.index)
+                    episode.scene = None
         except RecordingError as error:
             self._fail(str(error))
 
