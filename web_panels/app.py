@@ -58,6 +58,7 @@ class WebConsole:
         self.scene: ConsoleScene | None = None
         self.gizmos: HandGizmos | None = None
         self._stop = threading.Event()
+        self._ui_thread = threading.Thread(target=self._ui_loop, name="console-ui", daemon=True)
         self.tab_lease = TabLease(self.server, core, browser_client_id)
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
@@ -75,7 +76,7 @@ class WebConsole:
 
     def start(self) -> None:
         self.tab_lease.start()
-        threading.Thread(target=self._ui_loop, name="console-ui", daemon=True).start()
+        self._ui_thread.start()
 
     def _ensure_scene(self) -> bool:
         if self.scene is not None:
@@ -127,6 +128,8 @@ class WebConsole:
     def close(self) -> None:
         self._stop.set()
         self.tab_lease.stop()
+        if self._ui_thread.is_alive():  # its last refresh before the server stops, not after
+            self._ui_thread.join(timeout=2.0)
         self.server.stop()
 
 
