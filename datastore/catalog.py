@@ -5,15 +5,14 @@ from __future__ import annotations
 
 import json
 import struct
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mcap.exceptions import McapError
+from mcap.exceptions import DecoderNotFoundError, McapError
 from mcap.reader import make_reader
 
 from . import channels as ch
-from .decode import DECODE_ERRORS, EpisodeDecoders, episode_reader
+from .decode import DECODE_ERRORS, decode_one, episode_reader
 from .layout import DatasetLayout, episode_index
 from .offline import METADATA_KEY as OFFLINE_KEY
 from .offline import OfflineSpan, parse_spans
@@ -140,23 +139,18 @@ def check_file(path: Path) -> list[str]:
     if not info.end:
         problems.append(f"{path}: no '{ch.OUTCOME_METADATA}' metadata record (the episode never ended)")
     counted = 0
-    factory = EpisodeDecoders()
-    decoders: dict[int, Callable[[bytes], object] | None] = {}
     try:
         with open(path, "rb") as stream:
             for schema, channel, message in episode_reader(stream, validate_crcs=True).iter_messages(
                 log_time_order=False
             ):
                 counted += 1
-                if channel.id not in decoders:
-                    decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
-                decode = decoders[channel.id]
                 name = schema.name if schema is not None else "none"
-                if decode is None:
+                try:
+                    decode_one(schema, channel, message.data)
+                except DecoderNotFoundError:
                     problems.append(f"{path}: {channel.topic} has schema {name!r}, which the recorder never writes")
                     break
-                try:
-                    decode(message.data)
                 except DECODE_ERRORS as error:
                     where = f"message {message.sequence} on {channel.topic}"
                     problems.append(f"{path}: {where} does not decode as {name}: {error}")

@@ -113,9 +113,8 @@ class FoxgloveScene:
         self._env: m.EnvState | None = None
         model = self.model
         roots = {robot: self._root_of(description, robot) for robot in self.poser.robots}
-        free = [j for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
-        if free:  # the object EnvState.object_pose poses (RobotPoser's rule: the first free joint)
-            roots[OBJECT] = int(model.body_rootid[model.jnt_bodyid[free[0]]])
+        if self.poser.object_joint >= 0:  # the object EnvState.object_pose poses
+            roots[OBJECT] = int(model.body_rootid[model.jnt_bodyid[self.poser.object_joint]])
         # Each robot's bodies, the object's, and the fixed scenery's (never moving). Bodies that
         # are cloth vertices have no geometry: the cloth is drawn from its triangles.
         self.bodies: dict[str, list[int]] = {owner: [] for owner in roots}

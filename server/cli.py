@@ -147,7 +147,7 @@ def run_review(config: ReviewConfig) -> None:
 def run_teleop(config: TeleopDeviceConfig) -> None:
     from server.protocol.bus import Bus
     from server.teleop.device_node import GamepadNode, LeaderArmNode
-    from server.teleop.gamepad import GamepadMapping, GamepadState, device_events, load_recording
+    from server.teleop.gamepad import GamepadState, device_events, load_recording, mapping_with_ranges
     from server.teleop.leader_arm import LeaderArmCalibration, load_readings, stdin_readings
 
     if config.device == "leader":
@@ -174,8 +174,7 @@ def run_teleop(config: TeleopDeviceConfig) -> None:
             raise ValueError(f"cannot open {config.path}: {error.strerror or error}") from None
     else:
         raise ValueError("give --path /dev/input/eventN (the gamepad) or --replay FILE (a recorded event stream)")
-    mapping = GamepadMapping()
-    mapping = GamepadMapping(ranges={**mapping.ranges, **ranges})
+    mapping = mapping_with_ranges(ranges)
     bus = Bus(config.bus)
     node = GamepadNode(bus, config.robot, config.device_name, GamepadState(mapping), config.control_hz)
     print(f"teleop: {config.device} on the bus as bus:{config.device_name}, for robot {config.robot}", flush=True)

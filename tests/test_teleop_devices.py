@@ -16,7 +16,7 @@ from evdev import ecodes
 from harness.processes import OperatorClient, RobotClient, console_process, first_executed_ns, sim_process
 from server.protocol.layout import ACTION_DIM, LEFT_GRIPPER, RIGHT_GRIPPER
 from server.teleop.device_node import GamepadNode, LeaderArmNode
-from server.teleop.gamepad import GamepadMapping, GamepadState, InputEvent, load_recording
+from server.teleop.gamepad import GamepadState, InputEvent, load_recording, mapping_with_ranges
 from server.teleop.leader_arm import ARM_DIMS, LeaderArmCalibration, load_readings
 
 HELD = np.linspace(-0.5, 0.5, ACTION_DIM)  # a measured position: the arms must stay at it
@@ -52,7 +52,7 @@ def test_the_sticks_drive_the_base_only_while_the_deadman_is_held(tmp_path: Path
     )
     ranges, events = load_recording(path)
     assert ranges == {ecodes.ABS_Y: (-32768, 32767)}
-    pad = GamepadState(GamepadMapping(ranges={**GamepadMapping().ranges, **ranges}))
+    pad = GamepadState(mapping_with_ranges(ranges))
     unarmed, armed, half_left, turning, gripping, dead, released = commands_after(events, pad)
     assert not unarmed[:3].any(), "no deadman, no motion"
     assert armed[0] == pytest.approx(0.3) and armed[1] == 0.0
@@ -102,9 +102,7 @@ def test_a_recorded_gamepad_stream_drives_the_robot_through_the_console_until_th
         [(0.0, "EV_KEY", "BTN_TL", 1), (0.0, "EV_ABS", "ABS_Y", -32768), (1.5, "EV_KEY", "BTN_TL", 0)],
     )
     ranges, events = load_recording(path)
-    node = GamepadNode(
-        robots.bus, "A", "gamepad", GamepadState(GamepadMapping(ranges={**GamepadMapping().ranges, **ranges}))
-    )
+    node = GamepadNode(robots.bus, "A", "gamepad", GamepadState(mapping_with_ranges(ranges)))
     node.run(events, paced=True)
     (released_ns,) = node.released_ns
     moved = np.array(robots.rx.latest_state("A").position) - start  # type: ignore[union-attr]

@@ -30,6 +30,7 @@ class RobotPoser:
             self._qadr[robot.robot] = np.array([model.joint(j).qposadr[0] for j in robot.state_joints])
             self._grip[robot.robot] = (np.array(robot.gripper_qpos_open), np.array(robot.gripper_qpos_closed))
         free = [j for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+        self.object_joint = free[0] if free else -1  # the joint EnvState.object_pose poses
         self._object_qadr = int(model.jnt_qposadr[free[0]]) if free else -1
 
     @property

@@ -58,6 +58,11 @@ class GamepadMapping:
     )
 
 
+def mapping_with_ranges(ranges: dict[int, AxisRange]) -> GamepadMapping:
+    """The default mapping with the axis ranges a device (or a recording's header) reports."""
+    return GamepadMapping(ranges={**GamepadMapping().ranges, **ranges})
+
+
 class GamepadState:
     """The pad as its events have left it, and the command that makes."""
 
