@@ -397,6 +397,26 @@ def console_process(
         stop_process(process)
 
 
+@contextlib.contextmanager
+def teleop_rig(tmp_path: str, operator: str, source: str) -> Iterator[RobotClient]:
+    """A real-time simulator without cameras and a console on it, robot A taken by `operator`
+    with `source` (a bus device: "bus:NAME") driving it: the rig a teleop device is tried on."""
+    with (
+        sim_process("--cameras.no-enabled", tmp_path=tmp_path) as backend,
+        console_process(backend, tmp_path=tmp_path),
+    ):
+        robots = RobotClient(backend)
+        try:
+            robots.wait_ready()
+            client = OperatorClient(robots.bus, f"{operator}-client")
+            client.wait_console()
+            assert client.call("take_control", robot="A", operator=operator).ok
+            assert client.call("select_source", source=source).ok
+            yield robots
+        finally:
+            robots.close()
+
+
 @dataclass
 class PolicyStack:
     """The real simulator (no cameras) and console, a test's view of the robots (states and an

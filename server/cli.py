@@ -146,9 +146,11 @@ def run_review(config: ReviewConfig) -> None:
 
 def run_teleop(config: TeleopDeviceConfig) -> None:
     from server.protocol.bus import Bus
-    from server.teleop.device_node import GamepadNode, LeaderArmNode
+    from server.teleop.device_node import HandDeviceNode, LeaderArmNode, fetch_hand_ik
     from server.teleop.gamepad import GamepadState, device_events, load_recording, mapping_with_ranges
+    from server.teleop.hand_jog import DeviceCommander
     from server.teleop.leader_arm import LeaderArmCalibration, load_readings, stdin_readings
+    from server.teleop.spacemouse import SpaceMouseMapping, SpaceMouseState
 
     if config.device == "leader":
         if config.calibration is None or config.replay is None:
@@ -173,16 +175,31 @@ def run_teleop(config: TeleopDeviceConfig) -> None:
         except OSError as error:
             raise ValueError(f"cannot open {config.path}: {error.strerror or error}") from None
     else:
-        raise ValueError("give --path /dev/input/eventN (the gamepad) or --replay FILE (a recorded event stream)")
-    mapping = mapping_with_ranges(ranges)
+        raise ValueError(
+            f"give --path /dev/input/eventN (the {config.device}) or --replay FILE (a recorded event stream)"
+        )
     bus = Bus(config.bus)
-    node = GamepadNode(bus, config.robot, config.device_name, GamepadState(mapping), config.control_hz)
-    print(f"teleop: {config.device} on the bus as bus:{config.device_name}, for robot {config.robot}", flush=True)
-    print("teleop: hold the left bumper to drive; select the source in the console's Teleop panel", flush=True)
     try:
+        ik = fetch_hand_ik(bus, config.backend, config.robot, config.description_timeout_s)
+        if ik is None and config.device == "spacemouse":
+            raise ValueError(f"a space mouse only jogs the hands: no scene description from backend {config.backend!r}")
+        device = (
+            SpaceMouseState(SpaceMouseMapping(ranges=ranges))
+            if config.device == "spacemouse"
+            else GamepadState(mapping_with_ranges(ranges))
+        )
+        node = HandDeviceNode(bus, config.robot, config.device_name, device, DeviceCommander(ik), config.control_hz)
+        print(f"teleop: {config.device} on the bus as bus:{config.device_name}, for robot {config.robot}", flush=True)
+        print(f"teleop: {HOLD_TO_DRIVE[config.device]}; select the source in the console's Teleop panel", flush=True)
         _run_until_stopped(lambda: node.run(events, paced=config.replay is not None), stop=node.stop, close=node.stop)
     finally:
         bus.close()
+
+
+HOLD_TO_DRIVE = {
+    "gamepad": "hold the left bumper to drive, with the right bumper too to move the hands",
+    "spacemouse": "hold a button (left, right or both) to move that hand with the puck",
+}
 
 
 def run_export_scene(config: ExportSceneConfig) -> None:
@@ -213,7 +230,7 @@ COMMANDS: dict[str, tuple[type, Callable[[Any], object], str]] = {
     "teleop": (
         TeleopDeviceConfig,
         run_teleop,
-        "a gamepad (Linux input events, or a recording of them) as a bus teleop device",
+        "a gamepad, space mouse (Linux input events, or a recording of them) or leader arms as a bus teleop device",
     ),
 }
 

@@ -6,34 +6,33 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 from evdev import ecodes
 
-from harness.processes import OperatorClient, RobotClient, console_process, first_executed_ns, sim_process
+from harness.input_events import write_event_recording
+from harness.processes import first_executed_ns, teleop_rig
 from server.protocol.layout import ACTION_DIM, LEFT_GRIPPER, RIGHT_GRIPPER
-from server.teleop.device_node import GamepadNode, LeaderArmNode
+from server.teleop.device_node import HandDeviceNode, LeaderArmNode
 from server.teleop.gamepad import GamepadState, InputEvent, load_recording, mapping_with_ranges
+from server.teleop.hand_jog import DeviceCommander
 from server.teleop.leader_arm import ARM_DIMS, LeaderArmCalibration, load_readings
 
 HELD = np.linspace(-0.5, 0.5, ACTION_DIM)  # a measured position: the arms must stay at it
 
 
 def write_recording(path: Path, events: list[tuple[float, str, str, int]]) -> Path:
-    lines = [json.dumps({"device": "Microsoft X-Box 360 pad", "absinfo": {"ABS_Y": [-32768, 32767]}})]
-    lines += [json.dumps({"t": t, "type": kind, "code": code, "value": value}) for t, kind, code, value in events]
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return write_event_recording(path, "Microsoft X-Box 360 pad", {"ABS_Y": [-32768, 32767]}, events)
 
 
 def commands_after(events: list[InputEvent], pad: GamepadState) -> list[np.ndarray]:
+    commander = DeviceCommander()
     out = []
     for event in events:
         pad.apply(event)
-        out.append(pad.command(HELD))
+        out.append(commander.command(pad.intent(), HELD, 0.02))
     return out
 
 
@@ -73,53 +72,35 @@ def test_a_broken_recording_names_its_line(tmp_path: Path) -> None:
         load_recording(path)
 
 
-@pytest.fixture
-def rig(tmp_path: Path) -> Iterator[tuple[RobotClient, OperatorClient]]:
-    with (
-        sim_process("--cameras.no-enabled", tmp_path=str(tmp_path)) as backend,
-        console_process(backend, tmp_path=str(tmp_path)),
-    ):
-        robots = RobotClient(backend)
-        try:
-            robots.wait_ready()
-            operator = OperatorClient(robots.bus, "pad-operator")
-            operator.wait_console()
-            yield robots, operator
-        finally:
-            robots.close()
-
-
 @pytest.mark.realtime
 def test_a_recorded_gamepad_stream_drives_the_robot_through_the_console_until_the_deadman_is_let_go(
-    rig: tuple[RobotClient, OperatorClient], tmp_path: Path
+    tmp_path: Path,
 ) -> None:
-    robots, operator = rig
-    assert operator.call("take_control", robot="A", operator="Pat").ok
-    assert operator.call("select_source", source="bus:gamepad").ok
-    start = np.array(robots.rx.latest_state("A").position)  # type: ignore[union-attr]
-    path = write_recording(
-        tmp_path / "drive.jsonl",
-        [(0.0, "EV_KEY", "BTN_TL", 1), (0.0, "EV_ABS", "ABS_Y", -32768), (1.5, "EV_KEY", "BTN_TL", 0)],
-    )
-    ranges, events = load_recording(path)
-    node = GamepadNode(robots.bus, "A", "gamepad", GamepadState(mapping_with_ranges(ranges)))
-    node.run(events, paced=True)
-    (released_ns,) = node.released_ns
-    moved = np.array(robots.rx.latest_state("A").position) - start  # type: ignore[union-attr]
-    assert moved[0] > 0.2, f"A drove forward on the pad's stick: {moved[0]:.3f} m"
-    executed = robots.rx.executed["A"]
-    full = max(e.action[0] for e in executed if e.header.stamp_ns < released_ns)
-    assert full == pytest.approx(0.3, abs=1e-6), "full stick is the mapping's 0.3 m/s"
-    # The stop is the operator's input from the console's next tick: the base then slows at the
-    # protocol's step limit (0.05 m/s a tick at 50 Hz) to a standstill.
-    slowing = first_executed_ns(executed, released_ns, lambda e: e.action[0] < full - 1e-9)
-    stopped = first_executed_ns(executed, released_ns, lambda e: e.action[0] == 0.0)
-    assert (slowing - released_ns) / 1e6 <= 20.0 + 20.0, (
-        "the release reached the robot within a tick (+ a tick's transport)"
-    )
-    # 0.3 m/s down by 0.05 a tick: five ticks from the first slower command to zero (two more
-    # for late ticks: a late console tick makes the robot run a command twice).
-    assert (stopped - slowing) / 1e6 <= 5 * 20.0 + 40.0, "then the step limit's five ticks to a stop"
+    with teleop_rig(str(tmp_path), "Pat", "bus:gamepad") as robots:
+        start = np.array(robots.rx.latest_state("A").position)  # type: ignore[union-attr]
+        path = write_recording(
+            tmp_path / "drive.jsonl",
+            [(0.0, "EV_KEY", "BTN_TL", 1), (0.0, "EV_ABS", "ABS_Y", -32768), (1.5, "EV_KEY", "BTN_TL", 0)],
+        )
+        ranges, events = load_recording(path)
+        node = HandDeviceNode(robots.bus, "A", "gamepad", GamepadState(mapping_with_ranges(ranges)))
+        node.run(events, paced=True)
+        (released_ns,) = node.released_ns
+        moved = np.array(robots.rx.latest_state("A").position) - start  # type: ignore[union-attr]
+        assert moved[0] > 0.2, f"A drove forward on the pad's stick: {moved[0]:.3f} m"
+        executed = robots.rx.executed["A"]
+        full = max(e.action[0] for e in executed if e.header.stamp_ns < released_ns)
+        assert full == pytest.approx(0.3, abs=1e-6), "full stick is the mapping's 0.3 m/s"
+        # The stop is the operator's input from the console's next tick: the base then slows at the
+        # protocol's step limit (0.05 m/s a tick at 50 Hz) to a standstill.
+        slowing = first_executed_ns(executed, released_ns, lambda e: e.action[0] < full - 1e-9)
+        stopped = first_executed_ns(executed, released_ns, lambda e: e.action[0] == 0.0)
+        assert (slowing - released_ns) / 1e6 <= 20.0 + 20.0, (
+            "the release reached the robot within a tick (+ a tick's transport)"
+        )
+        # 0.3 m/s down by 0.05 a tick: five ticks from the first slower command to zero (two more
+        # for late ticks: a late console tick makes the robot run a command twice).
+        assert (stopped - slowing) / 1e6 <= 5 * 20.0 + 40.0, "then the step limit's five ticks to a stop"
 
 
 def write_calibration(path: Path, drop: str = "") -> Path:
@@ -156,26 +137,22 @@ def test_a_leader_frame_becomes_the_robots_joint_targets_through_its_calibration
 
 
 @pytest.mark.realtime
-def test_recorded_leader_readings_move_the_robots_arm_through_the_console(
-    rig: tuple[RobotClient, OperatorClient], tmp_path: Path
-) -> None:
-    robots, operator = rig
-    assert operator.call("take_control", robot="A", operator="Lee").ok
-    assert operator.call("select_source", source="bus:leader").ok
-    start = np.array(robots.rx.latest_state("A").position)  # type: ignore[union-attr]
-    rest = np.full(14, 0.1)  # the robot's zero pose, as the calibration reads it
-    rest[[0, 1, 2, 3, 4, 5]] = start[3:9] + 0.1
-    rest[[7, 8, 9, 10, 11, 12]] = -start[10:16] + 0.1
-    lines = []
-    for k in range(100):  # 2 s: the left waist swings 0.4 rad out, as a person moves the leader
-        frame = rest.copy()
-        frame[0] += 0.4 * min(1.0, k / 50)
-        frame[6], frame[13] = 0.2, 1.0  # both handles open
-        lines.append(json.dumps({"t": k * 0.02, "positions": frame.tolist()}))
-    (tmp_path / "leader.jsonl").write_text("\n".join(lines) + "\n")
-    calibration = LeaderArmCalibration.load(write_calibration(tmp_path / "cal.json"))
-    LeaderArmNode(robots.bus, "A", "leader", calibration).run(load_readings(tmp_path / "leader.jsonl"), paced=True)
-    time.sleep(0.5)
-    now = np.array(robots.rx.latest_state("A").position)  # type: ignore[union-attr]
-    assert now[3] - start[3] == pytest.approx(0.4, abs=0.03), "the robot's left waist followed the leader's"
-    assert np.abs(now[10:16] - start[10:16]).max() < 0.02, "the right arm stayed where its leader was"
+def test_recorded_leader_readings_move_the_robots_arm_through_the_console(tmp_path: Path) -> None:
+    with teleop_rig(str(tmp_path), "Lee", "bus:leader") as robots:
+        start = np.array(robots.rx.latest_state("A").position)  # type: ignore[union-attr]
+        rest = np.full(14, 0.1)  # the robot's zero pose, as the calibration reads it
+        rest[[0, 1, 2, 3, 4, 5]] = start[3:9] + 0.1
+        rest[[7, 8, 9, 10, 11, 12]] = -start[10:16] + 0.1
+        lines = []
+        for k in range(100):  # 2 s: the left waist swings 0.4 rad out, as a person moves the leader
+            frame = rest.copy()
+            frame[0] += 0.4 * min(1.0, k / 50)
+            frame[6], frame[13] = 0.2, 1.0  # both handles open
+            lines.append(json.dumps({"t": k * 0.02, "positions": frame.tolist()}))
+        (tmp_path / "leader.jsonl").write_text("\n".join(lines) + "\n")
+        calibration = LeaderArmCalibration.load(write_calibration(tmp_path / "cal.json"))
+        LeaderArmNode(robots.bus, "A", "leader", calibration).run(load_readings(tmp_path / "leader.jsonl"), paced=True)
+        time.sleep(0.5)
+        now = np.array(robots.rx.latest_state("A").position)  # type: ignore[union-attr]
+        assert now[3] - start[3] == pytest.approx(0.4, abs=0.03), "the robot's left waist followed the leader's"
+        assert np.abs(now[10:16] - start[10:16]).max() < 0.02, "the right arm stayed where its leader was"

@@ -40,16 +40,19 @@ class RobotPoser:
     def qpos_for(self, robot: str) -> np.ndarray:
         return self._qadr[robot]
 
+    def pose_robot(self, data: mujoco.MjData, robot: str, position: np.ndarray) -> None:
+        """Write one robot's 17 state slots into qpos (grippers from 0..1 to their joints); no kinematics."""
+        qpos = np.array(position, dtype=float)
+        opened, closed = self._grip[robot]
+        grippers = qpos[[LEFT_GRIPPER, RIGHT_GRIPPER]]
+        qpos[[LEFT_GRIPPER, RIGHT_GRIPPER]] = opened + grippers * (closed - opened)
+        data.qpos[self._qadr[robot]] = qpos
+
     def pose(self, data: mujoco.MjData, states: dict[str, m.RobotState], env: m.EnvState | None) -> None:
-        for robot, qadr in self._qadr.items():
+        for robot in self._qadr:
             state = states.get(robot)
-            if state is None:
-                continue
-            position = np.array(state.position)
-            opened, closed = self._grip[robot]
-            grippers = position[[LEFT_GRIPPER, RIGHT_GRIPPER]]
-            position[[LEFT_GRIPPER, RIGHT_GRIPPER]] = opened + grippers * (closed - opened)
-            data.qpos[qadr] = position
+            if state is not None:
+                self.pose_robot(data, robot, np.array(state.position))
         if env is not None and env.object_pose and self._object_qadr >= 0:
             data.qpos[self._object_qadr : self._object_qadr + 7] = env.object_pose
         mujoco.mj_kinematics(self.model, data)

@@ -11,15 +11,16 @@ from server.protocol.bus_config import DEFAULT_ENDPOINT, BusConfig
 
 @dataclass
 class TeleopDeviceConfig:
-    device: Literal["gamepad", "leader"] = "gamepad"
-    """gamepad: Linux input events (--path) or a recording of them; leader: leader arms' joint
-    readings through --calibration, from a recording or a live reader on standard input (--replay -)."""
+    device: Literal["gamepad", "spacemouse", "leader"] = "gamepad"
+    """gamepad or spacemouse: Linux input events (--path) or a recording of them; leader: leader
+    arms' joint readings through --calibration, from a recording or a live reader on standard
+    input (--replay -)."""
     robot: Literal["A", "B"] = "A"
     """The robot the device's commands are for (the console uses them while that robot is held
     with this device as its source: `bus:NAME`)."""
     name: str = ""
     """The device's name on the bus (sai/v1/teleop/NAME/command; the console's source bus:NAME);
-    "" names it after the device: gamepad, leader."""
+    "" names it after the device: gamepad, spacemouse, leader."""
     path: str = ""
     """The Linux input device (/dev/input/eventN); "" with --replay."""
     replay: Path | None = None
@@ -28,6 +29,10 @@ class TeleopDeviceConfig:
     calibration: Path | None = None
     """Leader arms: the calibration file (server/teleop/leader_arm.py has its format)."""
     control_hz: float = 50.0
+    backend: str = "sim"
+    """The backend whose scene description (its MJCF and joint mapping) the hand jogs' IK uses."""
+    description_timeout_s: float = 10.0
+    """How long to wait for that description; without it a gamepad drives the base only."""
     bus: BusConfig = field(default_factory=lambda: BusConfig(connect=[DEFAULT_ENDPOINT]))
 
     @property

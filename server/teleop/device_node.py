@@ -1,11 +1,12 @@
-"""Teleop device nodes: a gamepad's events, or leader arms' joint readings, in; TeleopCommand on
-the bus out.
+"""Teleop device nodes: a hand-held device's input events (gamepad, space mouse), or leader arms'
+joint readings, in; TeleopCommand on the bus out.
 
-While the deadman is held it publishes the pad's command at the control rate, arms held at the
-robot's measured joints (from its state); on release it publishes one command with the base
-still at once, then nothing, so the console's next tick takes the stop as the operator's input
-(the base then slows at the protocol's step limit) and its device timeout holds the robot after.
-Nothing is sent before the robot's first state arrives.
+While a hand-held device's deadman is held the node publishes its command at the control rate
+(`hand_jog.DeviceCommander`: arms latched from the robot's measured joints at the press, hands
+jogged through IK); on release it publishes one command with the base still at once, then
+nothing, so the console's next tick takes the stop as the operator's input (the base then slows
+at the protocol's step limit) and its device timeout holds the robot after. Nothing is sent
+before the robot's first state arrives.
 """
 
 from __future__ import annotations
@@ -14,24 +15,62 @@ import logging
 import threading
 import time
 from collections.abc import Iterable
+from typing import Protocol
 
 import numpy as np
 
 from server.protocol import messages as m
 from server.protocol import topics as t
-from server.protocol.bus import Bus
+from server.protocol.bus import Bus, BusError
 
-from .gamepad import GamepadState, InputEvent
+from .gamepad import InputEvent
+from .hand_jog import DeviceCommander, DeviceIntent, HandIK
 from .leader_arm import LeaderArmCalibration
 
 log = logging.getLogger("sai.teleop")
 
 
-class GamepadNode:
-    def __init__(self, bus: Bus, robot: str, name: str, pad: GamepadState, control_hz: float = 50.0) -> None:
+def fetch_hand_ik(bus: Bus, backend: str, robot: str, timeout_s: float) -> HandIK | None:
+    """The robot's hands from the backend's scene description, asked until `timeout_s`; None
+    (logged) without one."""
+    request = m.DescriptionRequest(header=m.Header(stamp_ns=time.time_ns(), seq=0, robot=m.ENV_ID))
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            reply = bus.request(t.DESCRIPTION, request, m.DescriptionReply, timeout_s=2.0, backend=backend)
+            return HandIK(reply, robot)
+        except BusError as error:
+            if time.monotonic() >= deadline:
+                log.warning("no scene description from backend %r (%s): no hand jogs", backend, error)
+                return None
+            time.sleep(0.5)
+
+
+class HandDevice(Protocol):
+    """A gamepad or a space mouse as its events leave it (gamepad.GamepadState, spacemouse.SpaceMouseState)."""
+
+    def apply(self, event: InputEvent) -> None: ...
+
+    @property
+    def armed(self) -> bool: ...
+
+    def intent(self) -> DeviceIntent: ...
+
+
+class HandDeviceNode:
+    def __init__(
+        self,
+        bus: Bus,
+        robot: str,
+        name: str,
+        device: HandDevice,
+        commander: DeviceCommander | None = None,
+        control_hz: float = 50.0,
+    ) -> None:
         self.bus = bus
         self.robot = robot
-        self.pad = pad
+        self.device = device
+        self.commander = commander or DeviceCommander()
         self.period_s = 1.0 / control_hz
         self._lock = threading.Lock()
         self._measured: np.ndarray | None = None
@@ -49,20 +88,22 @@ class GamepadNode:
     def feed(self, event: InputEvent) -> None:
         """One input event; a deadman release sends the stop at once."""
         with self._lock:
-            was_armed = self.pad.armed
-            self.pad.apply(event)
-            if was_armed and not self.pad.armed and self._send():
-                self.released_ns.append(self._last_stamp_ns)
+            was_armed = self.device.armed
+            self.device.apply(event)
+            if was_armed and not self.device.armed:
+                if self._send():
+                    self.released_ns.append(self._last_stamp_ns)
+                self.commander.release()
 
     def tick(self) -> None:
         with self._lock:
-            if self.pad.armed:
+            if self.device.armed:
                 self._send()
 
     def _send(self) -> bool:
         if self._measured is None:
             return False
-        action = self.pad.command(self._measured)
+        action = self.commander.command(self.device.intent(), self._measured, self.period_s)
         header = m.Header(stamp_ns=time.time_ns(), seq=self._publisher.seq.next(), robot=self.robot)
         self._publisher.put(m.TeleopCommand(header=header, action=action.tolist()))
         self._last_stamp_ns = header.stamp_ns

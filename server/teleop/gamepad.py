@@ -1,12 +1,16 @@
-"""A gamepad as a teleop device: Linux input events in, the held robot's 17-dim command out.
+"""A gamepad as a teleop device: Linux input events in, what the operator asks for out.
 
-With the deadman button held, the left stick drives the base (forward/back, left/right), the
-right stick's x turns it, and the triggers close the grippers (left, right); the arms hold where
-the robot's state says they are. Released, the device sends one command with the base still and
-then nothing (the console's 200 ms device timeout holds the robot after). Axis ranges come from
-the device (its absinfo) or a recording's header; the mapping's defaults are an Xbox-style pad
-as Linux's xpad driver reports it. Events are `InputEvent`s: read from /dev/input by evdev
-(a well-kept binding of the kernel's interface) or from a recorded JSON-lines stream.
+With the deadman (the left bumper) held, the left stick drives the base (forward/back,
+left/right) and the right stick's x turns it. Holding the right bumper as well switches the
+sticks to the hands: the left stick jogs the left hand and the right stick the right hand
+(forward/back, left/right, in the robot's frame) and the d-pad raises or lowers both hands
+together (lifting a carried board level), the base still. The triggers close the grippers (left,
+right). Let go of the deadman and the device sends one command with the base still, then nothing
+(the console's 200 ms device timeout holds the robot after); `hand_jog.DeviceCommander` makes the
+commands. Axis ranges come from the device (its absinfo) or a recording's header; the mapping's
+defaults are an Xbox-style pad as Linux's xpad driver reports it. Events are `InputEvent`s: read
+from /dev/input by evdev (a well-kept binding of the kernel's interface) or from a recorded
+JSON-lines stream.
 """
 
 from __future__ import annotations
@@ -19,11 +23,12 @@ from pathlib import Path
 import numpy as np
 from evdev import ecodes
 
-from server.protocol.layout import ACTION_DIM, BASE, LEFT_GRIPPER, RIGHT_GRIPPER
+from .hand_jog import DeviceIntent
 
 AxisRange = tuple[int, int]
 XPAD_STICK: AxisRange = (-32768, 32767)
 XPAD_TRIGGER: AxisRange = (0, 1023)
+XPAD_HAT: AxisRange = (-1, 1)
 
 
 @dataclass(frozen=True)
@@ -42,9 +47,16 @@ class GamepadMapping:
     turn: int = ecodes.ABS_RX  # stick left is negative: turn left (+omega)
     left_gripper: int = ecodes.ABS_Z
     right_gripper: int = ecodes.ABS_RZ
+    hands: int = ecodes.BTN_TR  # held with the deadman: the sticks jog the hands, the base stays
+    left_hand_forward: int = ecodes.ABS_Y
+    left_hand_sideways: int = ecodes.ABS_X
+    right_hand_forward: int = ecodes.ABS_RY
+    right_hand_sideways: int = ecodes.ABS_RX
+    hands_up: int = ecodes.ABS_HAT0Y  # the d-pad: up is -1: both hands up
     max_vx: float = 0.3  # m/s at full stick
     max_vy: float = 0.3
     max_omega: float = 0.8  # rad/s
+    max_jog: float = 0.1  # m/s of a hand at full stick
     deadzone: float = 0.1  # of full stick travel, around the centre
     ranges: dict[int, AxisRange] = field(
         default_factory=lambda: {
@@ -54,6 +66,8 @@ class GamepadMapping:
             ecodes.ABS_RY: XPAD_STICK,
             ecodes.ABS_Z: XPAD_TRIGGER,
             ecodes.ABS_RZ: XPAD_TRIGGER,
+            ecodes.ABS_HAT0X: XPAD_HAT,
+            ecodes.ABS_HAT0Y: XPAD_HAT,
         }
     )
 
@@ -64,7 +78,7 @@ def mapping_with_ranges(ranges: dict[int, AxisRange]) -> GamepadMapping:
 
 
 class GamepadState:
-    """The pad as its events have left it, and the command that makes."""
+    """The pad as its events have left it, and what that asks for."""
 
     def __init__(self, mapping: GamepadMapping | None = None) -> None:
         self.mapping = mapping or GamepadMapping()
@@ -94,20 +108,28 @@ class GamepadState:
         low, high = self.mapping.ranges.get(code, XPAD_TRIGGER)
         return float(np.clip((self.axes.get(code, low) - low) / (high - low), 0.0, 1.0))
 
-    def command(self, measured: np.ndarray) -> np.ndarray:
-        """The 17-dim command: base velocities from the sticks (still unless armed), grippers
-        from the triggers, arm joints held at the measured position."""
-        action = np.asarray(measured, dtype=float).copy()
-        assert action.shape == (ACTION_DIM,)
-        action[list(BASE)] = 0.0
-        if self.armed:
-            m = self.mapping
-            action[BASE[0]] = -self._stick(m.forward) * m.max_vx
-            action[BASE[1]] = -self._stick(m.sideways) * m.max_vy
-            action[BASE[2]] = -self._stick(m.turn) * m.max_omega
-        action[LEFT_GRIPPER] = self._trigger(self.mapping.left_gripper)
-        action[RIGHT_GRIPPER] = self._trigger(self.mapping.right_gripper)
-        return action
+    def intent(self) -> DeviceIntent:
+        """Base velocities (or hand jogs) from the sticks while armed; grippers from the triggers always."""
+        m = self.mapping
+        grippers = {"left": self._trigger(m.left_gripper), "right": self._trigger(m.right_gripper)}
+        if not self.armed:
+            return DeviceIntent(grippers=grippers)
+        if m.hands in self.held:
+            up = -self._stick(m.hands_up) * m.max_jog
+            hands = {
+                "left": np.array([-self._stick(m.left_hand_forward), -self._stick(m.left_hand_sideways), 0.0]),
+                "right": np.array([-self._stick(m.right_hand_forward), -self._stick(m.right_hand_sideways), 0.0]),
+            }
+            for jog in hands.values():
+                jog[:2] *= m.max_jog
+                jog[2] = up
+            return DeviceIntent(armed=True, hands=hands, grippers=grippers)
+        base = (
+            -self._stick(m.forward) * m.max_vx,
+            -self._stick(m.sideways) * m.max_vy,
+            -self._stick(m.turn) * m.max_omega,
+        )
+        return DeviceIntent(armed=True, base=base, grippers=grippers)
 
 
 def load_recording(path: Path) -> tuple[dict[int, AxisRange], list[InputEvent]]:
