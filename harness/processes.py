@@ -174,9 +174,16 @@ class Received:
 class RobotClient:
     """A test's view of a backend: subscriptions to everything, command publishers, queries."""
 
-    def __init__(self, backend: BackendProcess, robots: tuple[str, ...] = ("A", "B"), mode: str = "peer") -> None:
+    def __init__(
+        self,
+        backend: BackendProcess,
+        robots: tuple[str, ...] = ("A", "B"),
+        mode: str = "peer",
+        config: BusConfig | None = None,
+    ) -> None:
+        """`config`: how to join (a secured bus's credentials); default: connect to the backend."""
         self.backend = backend
-        self.bus = client_bus(backend.endpoint, mode)
+        self.bus = Bus(config) if config is not None else client_bus(backend.endpoint, mode)
         self.robots = robots
         self.rx = Received()
         self.alive: dict[str, bool] = {}

@@ -172,6 +172,21 @@ def test_resetting_the_estop_needs_the_token_where_one_is_required() -> None:
     assert not core.estop
 
 
+def test_a_client_guessing_the_token_is_refused_unchecked_for_a_while_and_others_are_not() -> None:
+    core, clock = ready_core(token="s3cret")
+    for second in range(5):
+        clock.now = float(second)
+        with pytest.raises(ControlError, match=r"^bad_token"):
+            core.take_control("alice", "A", "Alice", token=f"guess-{second}")
+    clock.now = 9.9  # the right token now is refused unchecked: the first failure is still in the 10 s window
+    with pytest.raises(ControlError, match=r"^rate_limited: 5 wrong tokens from 'alice': try again in 0\.1 s"):
+        core.take_control("alice", "A", "Alice", token="s3cret")
+    core.reset_estop("bob", token="s3cret")  # somebody else's guessing locks nobody else out
+    clock.now = 10.0  # the first failure has left the window: one more try
+    core.take_control("alice", "A", "Alice", token="s3cret")
+    assert (core.access.bad_tokens, core.access.rate_limited) == (5, 1)
+
+
 def test_token_required_off_loopback() -> None:
     core, _ = ready_core(token="s3cret")
     with pytest.raises(ControlError) as refused:

@@ -64,6 +64,7 @@ def test_every_documented_refusal_arrives_at_once_with_the_garbage_collector_off
         try:
             alice = OperatorClient(bus, "alice")
             bob = OperatorClient(bus, "bob")
+            guesser = OperatorClient(bus, "guesser")
             alice.wait_console(robots=("A",))
             assert wait_until(lambda: bus.alive(t.Role.POLICY, "pi-B"), 30.0, 0.1), "policy node pi-B never came"
             stranger = OperatorClient(bus, "stranger", declare_alive=False)
@@ -102,6 +103,10 @@ def test_every_documented_refusal_arrives_at_once_with_the_garbage_collector_off
             assert alice.call("estop").ok
             refused(alice, "take_control", "estopped", robot="A", operator="Alice", token=TOKEN)
             refused(alice, "reset_estop", "bad_token", operator="Alice")
+            for guess in range(5):  # a client guessing the token is slowed down, the others are not
+                refused(guesser, "reset_estop", "bad_token", token=f"guess-{guess}", operator="G")
+            limited = refused(guesser, "reset_estop", "rate_limited", token=TOKEN, operator="G")
+            assert (limited.status.bad_tokens, limited.status.rate_limited) == (7, 1), "counted in the status"
             assert alice.call("reset_estop", token=TOKEN, operator="Alice").ok
             assert ghost.wait_console(robots=("A",), scene=False).status.task == ""  # its backend has no scene
             assert ghost.call("set_stage", stage="stage1").ok

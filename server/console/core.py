@@ -47,7 +47,7 @@ class ConsoleCore:
         control_hz: float = CONTROL_HZ,
     ) -> None:
         self.robots = robots
-        self.access = Access(robots, token)
+        self.access = Access(robots, token, clock)
         self.limiter = limiter or CommandLimiter()
         self.clock = clock
         self.guard = threading.RLock()  # every method holds it; the facade too, for a consistent view
@@ -290,7 +290,7 @@ class ConsoleCore:
         deployed after a stop, so motion resumes only when someone takes control or deploys."""
         with self.guard:
             self.access.check_client(client)
-            self.access.check_token(token, "reset the emergency stop")
+            self.access.check_token(client, token, "reset the emergency stop")
             if self.latch.reset():
                 self._emit("estop_reset", client=client, operator=operator.strip())
 

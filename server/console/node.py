@@ -209,6 +209,8 @@ class ConsoleNode:
             override=bool(holder and holder.override),
             lockstep=self.barrier.joined() if self.barrier is not None else [],
             task=self.episodes.task,
+            bad_tokens=core.access.bad_tokens,
+            rate_limited=core.access.rate_limited,
         )
 
     def _publish_commands(self, commands: dict[str, TickedCommand]) -> dict[str, int]:

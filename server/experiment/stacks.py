@@ -111,7 +111,7 @@ class HostLink:
         self.owner = owner
         try:
             self.bus = Bus(self.config)
-        except Exception as error:  # zenoh.ZError: a client finds no router at its endpoints
+        except Exception as error:  # BusJoinError: a client finds no router at its endpoints
             raise HostError(f"cannot join the hosts' router via {self._where()}: {error}") from None
         self.bus.declare_alive(t.Role.EXPERIMENT, owner)
         self._sent: set[tuple[str, str]] = set()

@@ -12,6 +12,7 @@ import msgspec
 import zenoh
 
 from .bus_config import DEFAULT_ENDPOINT, EPHEMERAL_LISTEN, SHORT_LEASE_MS, BusConfig
+from .bus_security import BusJoinError, why_no_link
 from .codec import Decoder, Rejected, RejectionStats, encode
 from .messages import Header
 from .topics import Delivery, Query, Role, Topic, liveliness_key
@@ -21,6 +22,7 @@ __all__ = ["DEFAULT_ENDPOINT", "EPHEMERAL_LISTEN", "SHORT_LEASE_MS", "Bus", "Bus
 T = TypeVar("T", bound=msgspec.Struct)
 R = TypeVar("R", bound=msgspec.Struct)
 log = logging.getLogger("sai.bus")
+JOIN_CHECK_S = 2.0  # a node with connect endpoints and no peer after this long says why
 
 
 def _qos(delivery: Delivery) -> dict[str, Any]:
@@ -71,9 +73,35 @@ class Bus:
 
     def __init__(self, config: BusConfig) -> None:
         self.config = config
-        self.session = zenoh.open(config.to_zenoh())
+        try:
+            self.session = zenoh.open(config.to_zenoh())
+        except zenoh.ZError as error:  # a client with no router, say: name the reason Zenoh does not
+            reasons = "; ".join(f"{e}: {why_no_link(e, config)}" for e in config.connect)
+            raise BusJoinError(f"cannot join the bus ({error}){': ' + reasons if reasons else ''}") from None
         self.stats = RejectionStats()
         self._declared: list[Any] = []
+        self.join_problems: list[str] = []  # why no link came up to the connect endpoints, once checked
+        if config.connect:
+            threading.Thread(target=self._check_joined, name="bus-join-check", daemon=True).start()
+
+    def _check_joined(self) -> None:
+        """Zenoh retries a refused link in silence: a node that is still alone after JOIN_CHECK_S
+        probes each endpoint and logs why (a certificate, a password, nobody there)."""
+        threading.Event().wait(JOIN_CHECK_S)
+        if self.session.is_closed() or self.has_peers():
+            return
+        for endpoint in self.config.connect:
+            problem = f"{endpoint}: {why_no_link(endpoint, self.config)}"
+            self.join_problems.append(problem)
+            log.warning("no link to the bus yet (Zenoh keeps retrying): %s", problem)
+
+    def has_peers(self) -> bool:
+        """Whether this session has a link to any other node (peer or router)."""
+        try:
+            info = self.session.info
+            return bool(list(info.peers_zid()) or list(info.routers_zid()))
+        except zenoh.ZError:  # closed meanwhile
+            return False
 
     def __enter__(self) -> Bus:
         return self

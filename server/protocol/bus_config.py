@@ -8,6 +8,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from .bus_security import TLS_EPHEMERAL_LISTEN, BusSecurity
+
 if TYPE_CHECKING:
     import zenoh
 
@@ -24,7 +26,7 @@ SHORT_LEASE_MS = 600
 
 
 @dataclass
-class BusConfig:
+class BusConfig(BusSecurity):
     """Where a node joins the bus. With no config file: peer mode, scouting off, explicit
     endpoints only, loopback by default. A Zenoh JSON5 config file replaces all of that
     (for real networks, TLS, routers); `listen`/`connect` given here are then added to it."""
@@ -62,10 +64,12 @@ class BusConfig:
                 config.insert_json5("connect/endpoints", json.dumps(self.connect))
             if self.namespace:
                 config.insert_json5("namespace", json.dumps(self.namespace))
+            for section, value in self.zenoh_sections().items():
+                config.insert_json5(f"transport/{section}", json.dumps(value))
             return config
         listen = self.listen
         if not listen and self.mode == "peer" and self.gossip:
-            listen = [EPHEMERAL_LISTEN]
+            listen = [TLS_EPHEMERAL_LISTEN if self.tls else EPHEMERAL_LISTEN]
         doc: dict[str, Any] = {
             "mode": self.mode,
             "listen": {"endpoints": listen},
@@ -73,8 +77,9 @@ class BusConfig:
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": self.gossip}, "delay": 0},
             "transport": {"shared_memory": {"enabled": self.shared_memory}},
         }
+        doc["transport"] |= self.zenoh_sections()
         if self.lease_ms > 0:
-            doc["transport"]["link"] = {"tx": {"lease": self.lease_ms, "keep_alive": 4}}
+            doc["transport"].setdefault("link", {})["tx"] = {"lease": self.lease_ms, "keep_alive": 4}
         if self.namespace:
             doc["namespace"] = self.namespace
         return zenoh.Config.from_json5(json.dumps(doc))
@@ -89,5 +94,14 @@ class BusConfig:
             options += ["--bus.config-file", str(self.config_file)]
         if self.namespace:
             options += ["--bus.namespace", self.namespace]
+        for flag, path in (
+            ("tls-root-ca", self.tls_root_ca),
+            ("tls-certificate", self.tls_certificate),
+            ("tls-private-key", self.tls_private_key),
+            ("password-file", self.password_file),
+            ("users-file", self.users_file),
+        ):
+            options += [f"--bus.{flag}", str(path)] if path is not None else []
+        options += ["--bus.user", self.user] if self.user else []
         options += [] if self.shared_memory else ["--bus.no-shared-memory"]
         return options + ([] if self.gossip else ["--bus.no-gossip"])

@@ -379,6 +379,8 @@ class ConsoleStatus(_Base):
     override: bool = False  # the holder took a robot the stage does not teleoperate (safety override)
     lockstep: list[str] = []  # a lockstep console: the participants each tick waits for
     task: str = ""  # the backend's scene task once its description has arrived ("": episodes cannot start yet)
+    bad_tokens: int = 0  # operator requests refused for a wrong token, since the console started
+    rate_limited: int = 0  # requests refused unchecked: their client got the token wrong too often
 
 
 class OperatorRequest(_Base):
