@@ -1,5 +1,5 @@
 """Run the benchmarks: `python -m benchmarks [sim] [latency] [console] [recording] [policy] [review]
-[crash] [fanout]` (default: all)."""
+[crash] [fanout] [wan]` (default: all; wan needs root for its network namespaces)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from benchmarks import console, crash, fan_out, latency, policy, recording, review, sim_speed
+from benchmarks import console, crash, fan_out, latency, policy, recording, review, sim_speed, wan
 
 SUITES = {
     "sim": sim_speed.run,
@@ -19,6 +19,7 @@ SUITES = {
     "review": review.run,
     "crash": crash.run,
     "fanout": fan_out.run,
+    "wan": wan.run,
 }
 
 

@@ -16,9 +16,13 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
+
+from server.experiment.processes import free_port
+from server.protocol.bus_config import BusConfig
 
 from .impaired_link import Impairment
-from .processes import read_log, stop_process, wait_until
+from .processes import BackendProcess, RobotClient, read_log, spawn_cli, stop_process, wait_until
 
 START_S = 10.0
 
@@ -105,3 +109,52 @@ def spawn_cli_in(ns: Namespace, argv: list[str], log_path: str) -> subprocess.Po
     command = ["ip", "netns", "exec", ns.name, sys.executable, "-m", "server.cli", *argv]
     with open(log_path, "wb") as log:
         return subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
+
+
+@dataclass
+class NamespacedStack:
+    spaces: dict[str, Namespace]
+    router: str  # the router's loopback endpoint, for clients in the root namespace
+    dataset: Path  # the console's
+    sim: subprocess.Popen[bytes]  # `ip netns exec` of the simulator: it runs as this process
+    console: subprocess.Popen[bytes]
+
+    def client(self) -> RobotClient:
+        """A robot client in the root namespace, on the router in client mode (robot A only: B is
+        the simulator's compliant partner)."""
+        backend = BackendProcess(self.router, "sim", None, "")
+        return RobotClient(backend, robots=("A",), config=BusConfig(connect=[self.router], mode="client"))
+
+
+def client_of(endpoint: str) -> list[str]:
+    """A node in client mode: it talks only through the router at `endpoint`."""
+    return ["--bus.mode", "client", "--bus.connect", endpoint, "--bus.listen"]
+
+
+@contextlib.contextmanager
+def namespaced_stack(
+    impairment: Impairment, tmp_path: Path, sim_args: tuple[str, ...] = ()
+) -> Iterator[NamespacedStack]:
+    """A Stage-1 simulator (robot B its compliant partner) and a recording console, each in its
+    own namespace, both in client mode on a router in the root namespace."""
+    with namespaces(["sim", "console"], impairment, str(tmp_path)) as spaces:
+        port = free_port()
+        listen = [f"tcp/127.0.0.1:{port}", *(f"tcp/{ns.gateway}:{port}" for ns in spaces.values())]
+        router_log = str(tmp_path / "router.log")
+        router = spawn_cli(["router", "--bus.listen", *listen], router_log)
+        sim_log, console_log = str(tmp_path / "sim.log"), str(tmp_path / "console.log")
+        sim = console = None
+        try:
+            assert wait_until(lambda: "listening on" in read_log(router_log), 30.0, 0.05), read_log(router_log)
+            via = {name: f"tcp/{ns.gateway}:{port}" for name, ns in spaces.items()}
+            sim_argv = ["sim", "--name", "sim", "--partner", "human", "--cameras.no-enabled", "--no-status-line"]
+            sim = spawn_cli_in(spaces["sim"], [*sim_argv, *sim_args, *client_of(via["sim"])], sim_log)
+            dataset = tmp_path / "dataset"
+            console_argv = ["serve", "--backend", "sim", "--dataset", str(dataset), "--port", str(free_port())]
+            console = spawn_cli_in(spaces["console"], [*console_argv, *client_of(via["console"])], console_log)
+            assert wait_until(lambda: "console: open" in read_log(console_log), 60.0, 0.1), read_log(console_log)
+            yield NamespacedStack(spaces, f"tcp/127.0.0.1:{port}", dataset, sim, console)
+        finally:
+            for process in (console, sim, router):
+                if process is not None:
+                    stop_process(process)

@@ -6,10 +6,8 @@ bus teleop device inside a Stage-1 episode, and the recording comes back complet
 
 from __future__ import annotations
 
-import subprocess
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,20 +16,13 @@ import pytest
 from datastore import channels as ch
 from datastore.catalog import check_file, list_episodes
 from harness.impaired_link import Impairment
-from harness.netns import Namespace, namespaces, spawn_cli_in, unavailable
+from harness.netns import NamespacedStack, namespaced_stack, unavailable
 from harness.processes import (
-    BackendProcess,
-    RobotClient,
     first_executed_ns,
-    read_log,
-    spawn_cli,
     stop_process,
-    wait_until,
 )
-from server.experiment.processes import free_port
 from server.protocol import messages as m
 from server.protocol import topics as t
-from server.protocol.bus import BusConfig
 from server.protocol.operator_client import OperatorClient
 
 pytestmark = pytest.mark.realtime
@@ -40,49 +31,17 @@ WAN = Impairment(delay_ms=20.0, jitter_ms=5.0, loss=0.01)
 DRIVE_S = 3.0
 
 
-def client_of(endpoint: str) -> list[str]:
-    return ["--bus.mode", "client", "--bus.connect", endpoint, "--bus.listen"]
-
-
-@dataclass
-class Lab:
-    spaces: dict[str, Namespace]
-    router: str  # the router's loopback endpoint, for clients in the root namespace
-    dataset: Path  # the console's
-    console: subprocess.Popen[bytes]
-
-
 @pytest.fixture
-def lab(tmp_path: Path) -> Iterator[Lab]:
+def lab(tmp_path: Path) -> Iterator[NamespacedStack]:
     reason = unavailable()
     if reason:
         pytest.skip(f"no network namespaces here: {reason}")
-    with namespaces(["sim", "console"], WAN, str(tmp_path)) as spaces:
-        port = free_port()
-        listen = [f"tcp/127.0.0.1:{port}", *(f"tcp/{ns.gateway}:{port}" for ns in spaces.values())]
-        router_log = str(tmp_path / "router.log")
-        router = spawn_cli(["router", "--bus.listen", *listen], router_log)
-        sim_log, console_log = str(tmp_path / "sim.log"), str(tmp_path / "console.log")
-        sim = console = None
-        try:
-            assert wait_until(lambda: "listening on" in read_log(router_log), 30.0, 0.05), read_log(router_log)
-            via = {name: f"tcp/{ns.gateway}:{port}" for name, ns in spaces.items()}
-            sim_argv = ["sim", "--name", "sim", "--partner", "human", "--cameras.no-enabled", "--no-status-line"]
-            sim = spawn_cli_in(spaces["sim"], [*sim_argv, *client_of(via["sim"])], sim_log)
-            dataset = tmp_path / "dataset"
-            console_argv = ["serve", "--backend", "sim", "--dataset", str(dataset), "--port", str(free_port())]
-            console = spawn_cli_in(spaces["console"], [*console_argv, *client_of(via["console"])], console_log)
-            assert wait_until(lambda: "console: open" in read_log(console_log), 60.0, 0.1), read_log(console_log)
-            yield Lab(spaces, f"tcp/127.0.0.1:{port}", dataset, console)
-        finally:
-            for process in (console, sim, router):
-                if process is not None:
-                    stop_process(process)
+    with namespaced_stack(WAN, tmp_path) as stack:
+        yield stack
 
 
-def test_a_robot_is_driven_across_namespaces_through_the_router_over_a_lossy_link(lab: Lab) -> None:
-    backend = BackendProcess(lab.router, "sim", None, "")
-    robots = RobotClient(backend, robots=("A",), config=BusConfig(connect=[lab.router], mode="client"))
+def test_a_robot_is_driven_across_namespaces_through_the_router_over_a_lossy_link(lab: NamespacedStack) -> None:
+    robots = lab.client()
     try:
         robots.wait_ready()
         operator = OperatorClient(robots.bus, "far-operator")
