@@ -1,10 +1,11 @@
-"""Control across machines: the simulator and the console in their own network namespaces, in
-client mode on a router (harness/netns.py), once on unimpaired links and once on links with
-20 +- 5 ms delay and 1% loss each way, in the same run. For each: device -> executed latency
-(an operator client in the root namespace sends teleop at 50 Hz inside a recorded Stage-1
-episode), the robot's watchdog holds and stale commands refused while driving, how long after
-the device goes silent the robot starts to stop, how long after the simulator freezes (SIGSTOP)
-the console reports its robot offline, and whether the recording has every tick.
+"""Control across machines: the simulator, the console and a policy node for robot B in their
+own network namespaces, in client mode on a router (harness/netns.py), once on unimpaired links
+and once on links with 20 +- 5 ms delay and 1% loss each way, in the same run. For each: device
+-> executed latency (an operator client in the root namespace sends teleop for A at 50 Hz inside
+a recorded Stage-1 episode, B driven by the deployed policy), robot A's watchdog holds and the
+commands it refused while driving, how long after the device goes silent A starts to stop, how
+long after the simulator freezes (SIGSTOP) the console reports A offline, and whether the
+recording has every tick.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 from datastore import channels as ch
 from datastore.catalog import list_episodes
 from harness.impaired_link import Impairment
-from harness.netns import NamespacedStack, namespaced_stack, unavailable
+from harness.netns import POLICY_NODE, NamespacedStack, namespaced_stack, unavailable
 from harness.processes import RobotClient, wait_until
 from server.protocol import messages as m
 from server.protocol import topics as t
@@ -42,11 +43,13 @@ def measure(stack: NamespacedStack) -> dict[str, float]:
     try:
         robots.wait_ready()
         operator = OperatorClient(robots.bus, "wan-operator")
-        operator.wait_console(robots=("A",))
+        operator.wait_console(robots=("A", "B"))
+        assert wait_until(lambda: robots.bus.alive(t.Role.POLICY, POLICY_NODE), 30.0, 0.1), "the policy node joined"
         for action, request in (
             ("set_stage", {"stage": "stage1"}),
             ("take_control", {"robot": "A", "operator": "Wan"}),
             ("select_source", {"source": "bus:bench"}),
+            ("run_policy", {"robot": "B", "source": POLICY_NODE}),
             ("episode_start", {"seed": 1}),
         ):
             reply = operator.call(action, **request)  # type: ignore[arg-type]
@@ -55,7 +58,8 @@ def measure(stack: NamespacedStack) -> dict[str, float]:
         rejected_before = sum(robots.status().rejected.get(t.COMMAND.key(robot="A"), {}).values())
         latencies, last_sent = _drive(robots, operator)
         silent_ms = _until_slowing(robots, last_sent)
-        assert operator.call("episode_stop", outcome="success").ok
+        stopped = operator.call("episode_stop", outcome="success")
+        assert stopped.ok and stopped.status.policies == {"B": POLICY_NODE}, "B's policy stayed deployed"
         after = robots.status().robots["A"]
         rejected = sum(robots.status().rejected.get(t.COMMAND.key(robot="A"), {}).values()) - rejected_before
         offline_ms = _until_offline(robots, stack)
@@ -145,6 +149,7 @@ def recorded(dataset: Path) -> dict[str, float]:
     return {
         "commands_per_tick": episode.channels.get(ch.COMMAND.key("A"), 0) / ticks,
         "states_per_tick": episode.channels.get(ch.STATE.key("A"), 0) / ticks,
+        "policy_per_tick": episode.channels.get(ch.POLICY_ACTION.key("B"), 0) / ticks,
         "offline_spans": len(episode.offline),
         "problems": len(problems),
     }
@@ -176,6 +181,7 @@ def run() -> dict[str, dict[str, float]]:
         ("simulator frozen -> console: A offline [ms]", "offline_ms", "{:.0f}"),
         ("recorded commands per tick", "commands_per_tick", "{:.3f}"),
         ("recorded states per tick", "states_per_tick", "{:.3f}"),
+        ("recorded policy actions of B per tick", "policy_per_tick", "{:.3f}"),
         ("offline spans in the episode", "offline_spans", "{:.0f}"),
     ]
     for label, key, fmt in rows:

@@ -25,6 +25,7 @@ from .impaired_link import Impairment
 from .processes import BackendProcess, RobotClient, read_log, spawn_cli, stop_process, wait_until
 
 START_S = 10.0
+POLICY_NODE = "pi-B"
 
 
 @dataclass(frozen=True)
@@ -120,10 +121,9 @@ class NamespacedStack:
     console: subprocess.Popen[bytes]
 
     def client(self) -> RobotClient:
-        """A robot client in the root namespace, on the router in client mode (robot A only: B is
-        the simulator's compliant partner)."""
+        """A robot client in the root namespace, on the router in client mode."""
         backend = BackendProcess(self.router, "sim", None, "")
-        return RobotClient(backend, robots=("A",), config=BusConfig(connect=[self.router], mode="client"))
+        return RobotClient(backend, config=BusConfig(connect=[self.router], mode="client"))
 
 
 def client_of(endpoint: str) -> list[str]:
@@ -132,29 +132,31 @@ def client_of(endpoint: str) -> list[str]:
 
 
 @contextlib.contextmanager
-def namespaced_stack(
-    impairment: Impairment, tmp_path: Path, sim_args: tuple[str, ...] = ()
-) -> Iterator[NamespacedStack]:
-    """A Stage-1 simulator (robot B its compliant partner) and a recording console, each in its
-    own namespace, both in client mode on a router in the root namespace."""
-    with namespaces(["sim", "console"], impairment, str(tmp_path)) as spaces:
+def namespaced_stack(impairment: Impairment, tmp_path: Path) -> Iterator[NamespacedStack]:
+    """The simulator, a recording console and a scripted policy node for robot B (POLICY_NODE,
+    to deploy), each in its own namespace, all in client mode on a router in the root namespace."""
+    with namespaces(["sim", "console", "policy"], impairment, str(tmp_path)) as spaces:
         port = free_port()
         listen = [f"tcp/127.0.0.1:{port}", *(f"tcp/{ns.gateway}:{port}" for ns in spaces.values())]
         router_log = str(tmp_path / "router.log")
         router = spawn_cli(["router", "--bus.listen", *listen], router_log)
         sim_log, console_log = str(tmp_path / "sim.log"), str(tmp_path / "console.log")
-        sim = console = None
+        sim = console = policy = None
         try:
             assert wait_until(lambda: "listening on" in read_log(router_log), 30.0, 0.05), read_log(router_log)
             via = {name: f"tcp/{ns.gateway}:{port}" for name, ns in spaces.items()}
-            sim_argv = ["sim", "--name", "sim", "--partner", "human", "--cameras.no-enabled", "--no-status-line"]
-            sim = spawn_cli_in(spaces["sim"], [*sim_argv, *sim_args, *client_of(via["sim"])], sim_log)
+            sim_argv = ["sim", "--name", "sim", "--cameras.no-enabled", "--no-status-line"]
+            sim = spawn_cli_in(spaces["sim"], [*sim_argv, *client_of(via["sim"])], sim_log)
+            policy_argv = ["policy", "--robot", "B", "--scripted", "painting", "--name", POLICY_NODE]
+            policy = spawn_cli_in(
+                spaces["policy"], [*policy_argv, *client_of(via["policy"])], str(tmp_path / "policy.log")
+            )
             dataset = tmp_path / "dataset"
             console_argv = ["serve", "--backend", "sim", "--dataset", str(dataset), "--port", str(free_port())]
             console = spawn_cli_in(spaces["console"], [*console_argv, *client_of(via["console"])], console_log)
             assert wait_until(lambda: "console: open" in read_log(console_log), 60.0, 0.1), read_log(console_log)
             yield NamespacedStack(spaces, f"tcp/127.0.0.1:{port}", dataset, sim, console)
         finally:
-            for process in (console, sim, router):
+            for process in (policy, console, sim, router):
                 if process is not None:
                     stop_process(process)

@@ -1,8 +1,9 @@
-"""Several machines on one box: the simulator and the console each in its own network namespace,
-each reaching a `sai-console router` in the root namespace over a link with 20 +- 5 ms delay and
-1% loss each way (user-space, harness/impaired_link.py), every node in client mode so that all
-traffic crosses the router. An operator client (root namespace) takes robot A, drives it from a
-bus teleop device inside a Stage-1 episode, and the recording comes back complete."""
+"""Several machines on one box: the simulator, the console and a policy node for robot B each in
+its own network namespace, each reaching a `sai-console router` in the root namespace over a link
+with 20 +- 5 ms delay and 1% loss each way (user-space, harness/impaired_link.py), every node in
+client mode so that all traffic crosses the router. An operator client (root namespace) deploys
+the policy on B, takes robot A and drives it from a bus teleop device inside a Stage-1 episode,
+and the recording comes back complete for both robots."""
 
 from __future__ import annotations
 
@@ -16,11 +17,8 @@ import pytest
 from datastore import channels as ch
 from datastore.catalog import check_file, list_episodes
 from harness.impaired_link import Impairment
-from harness.netns import NamespacedStack, namespaced_stack, unavailable
-from harness.processes import (
-    first_executed_ns,
-    stop_process,
-)
+from harness.netns import POLICY_NODE, NamespacedStack, namespaced_stack, unavailable
+from harness.processes import first_executed_ns, stop_process, wait_until
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.operator_client import OperatorClient
@@ -45,10 +43,12 @@ def test_a_robot_is_driven_across_namespaces_through_the_router_over_a_lossy_lin
     try:
         robots.wait_ready()
         operator = OperatorClient(robots.bus, "far-operator")
-        operator.wait_console(robots=("A",))
+        operator.wait_console(robots=("A", "B"))
+        assert wait_until(lambda: robots.bus.alive(t.Role.POLICY, POLICY_NODE), 30.0, 0.1), "the policy node joined"
         assert operator.call("set_stage", stage="stage1").ok
         assert operator.call("take_control", robot="A", operator="Remy").ok
         assert operator.call("select_source", source="bus:rig").ok
+        assert operator.call("run_policy", robot="B", source=POLICY_NODE).ok
         assert operator.call("episode_start", seed=3).ok
         start = np.array(robots.rx.latest_state("A").position)  # type: ignore[union-attr]
         device = robots.bus.publisher(t.TELEOP, device="rig")
@@ -60,7 +60,7 @@ def test_a_robot_is_driven_across_namespaces_through_the_router_over_a_lossy_lin
             device.put(m.TeleopCommand(header=header, action=action.tolist()))
             time.sleep(0.02)
         time.sleep(0.5)  # the last commands cross, then the device timeout holds A
-        assert operator.call("episode_stop", outcome="success").ok
+        assert operator.call("episode_stop", outcome="success").status.policies == {"B": POLICY_NODE}, "still deployed"
         moved = np.array(robots.rx.latest_state("A").position)[0] - start[0]  # type: ignore[union-attr]
         # Device -> console -> simulator crosses three impaired links (root -> console, console ->
         # root, root -> simulator), each at least delay - jitter: the traffic did go through them.
@@ -73,6 +73,6 @@ def test_a_robot_is_driven_across_namespaces_through_the_router_over_a_lossy_lin
     (episode,), problems = list_episodes(lab.dataset)
     assert not problems and not check_file(episode.path)
     ticks = episode.duration_s * 50.0
-    for channel in (ch.COMMAND, ch.STATE):
-        count = episode.channels.get(channel.key("A"), 0)
-        assert count >= 0.95 * ticks, f"{channel.key('A')}: {count} messages in {episode.duration_s:.2f} s"
+    for robot, channel in (("A", ch.COMMAND), ("A", ch.STATE), ("B", ch.COMMAND), ("B", ch.POLICY_ACTION)):
+        count = episode.channels.get(channel.key(robot), 0)
+        assert count >= 0.95 * ticks, f"{channel.key(robot)}: {count} messages in {episode.duration_s:.2f} s"
