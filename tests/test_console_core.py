@@ -282,6 +282,29 @@ def test_a_deployed_policy_drives_its_robot_through_the_limits_and_stops_when_si
     assert "A" not in core.tick(), "robot A is nobody's"
 
 
+def test_a_silent_policy_is_said_to_be_silent_and_a_vanished_node_is_undeployed() -> None:
+    core, clock = ready_core()
+    core.run_policy("alice", "B", "pi_b")
+    core.offer_policy_action("pi_b", "B", np.full(ACTION_DIM, 0.1))
+    core.tick()
+    core.drain_events()
+    clock.now += 0.25  # past the 200 ms input timeout: B holds, and the recording says why
+    core.tick()
+    (silent,) = core.drain_events()
+    assert (silent.kind, silent.detail) == ("policy_silent", {"robot": "B", "policy": "pi_b"})
+    core.tick()
+    assert not core.drain_events(), "said once"
+    core.offer_policy_action("pi_b", "B", np.full(ACTION_DIM, 0.1))
+    core.tick()
+    assert [e.kind for e in core.drain_events()] == ["policy_resumed"]
+    core.policy_gone("someone_else")
+    assert core.policies, "another node leaving undeploys nothing"
+    core.policy_gone("pi_b")
+    (stopped,) = core.drain_events()
+    assert (stopped.kind, stopped.detail["reason"]) == ("policy_stopped", "policy_gone") and not core.policies
+    assert core.tick()["B"][0] == 0.0, "one stop, then it holds"
+
+
 def test_policies_yield_to_people_and_to_the_estop() -> None:
     core, _ = ready_core()
     core.take_control("alice", "A", "Alice")

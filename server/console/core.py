@@ -1,13 +1,12 @@
 """The console core: who holds which robot and what each robot is commanded each tick, as a plain object.
 
 The web front end (through server.console.facade) and the Zenoh operator API both call these
-methods, so a browser, a script and a test do the same thing the same way. No viser, no Zenoh:
-the node (node.py) feeds states and inputs in, calls tick() at the control rate and publishes
-what it returns. Each rule has its own home, called here under one lock: the control lock
-(control_lock.py), who may ask (access.py), the e-stop latch (estop.py), the commands and their
-limits (commands.py, limits.py), deployed policies (deployed.py), input sources
-(server.teleop.sources), corrections and takeover (server.intervention.takeover) and partner
-pauses (server.intervention.pauses). A robot nobody holds gets no commands (it holds).
+methods, so a browser, a script and a test do the same thing the same way. No viser, no Zenoh: the
+node (node.py) feeds states and inputs in, calls tick() at the control rate and publishes what it
+returns. Each rule has its own home, called here under one lock: the control lock (control_lock.py),
+who may ask (access.py), the e-stop latch (estop.py), the commands and their limits (commands.py,
+limits.py), deployed policies (deployed.py), input sources (server.teleop.sources), corrections and
+takeover (server.intervention.takeover), partner pauses (server.intervention.pauses).
 """
 
 from __future__ import annotations
@@ -100,8 +99,7 @@ class ConsoleCore:
                 self._release("client_unresponsive")
 
     def robot_online(self, robot: str, online: bool) -> None:
-        """A robot's liveliness token came or went: raised as robot_online / robot_offline (the
-        recorder keeps the spans; the reader never lets a sample cross one)."""
+        """A robot's liveliness token came or went (the recorder keeps the offline spans)."""
         with self.guard:
             if self.access.set_online(robot, online):
                 self._emit("robot_online" if online else "robot_offline", robot=robot)
@@ -111,6 +109,10 @@ class ConsoleCore:
                 self._release("robot_offline")
             if robot in self.policies:
                 self.deployed.end(robot, "robot_offline")
+
+    def policy_gone(self, policy: str) -> None:  # its node left the bus: undeploy it (reason policy_gone)
+        with self.guard:
+            self.deployed.gone(policy)
 
     def ready_robots(self) -> list[str]:
         """Robots that can be taken: on the bus (liveliness) with a state received."""
@@ -329,9 +331,9 @@ class ConsoleCore:
         with self.guard:
             holder = self.holder
             held = None if holder is None else HeldRobot(holder.robot, self.inputs.current(), not holder.override)
-            return self.commands.tick(
-                self.clock(), self.latch.engaged, self.pauses, self.policies, held, self.interventions
-            )
+            now = self.clock()
+            self.deployed.note_silence(now)
+            return self.commands.tick(now, self.latch.engaged, self.pauses, self.policies, held, self.interventions)
 
     def input_fresh(self) -> bool:
         with self.guard:

@@ -56,6 +56,8 @@ class PolicyDeployer:
                 self._nodes.add(name)
             else:
                 self._nodes.discard(name)
+        if not alive:
+            self.core.policy_gone(name)
 
     def nodes(self) -> list[str]:
         """Policy nodes on the bus now (their liveliness tokens)."""

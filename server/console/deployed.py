@@ -29,6 +29,7 @@ class DeployedPolicies:
         self._emit = emit
         self.sources: dict[str, BusDeviceInput] = {}  # robot -> the policy node deployed on it
         self.descriptions: dict[str, PolicyDescription] = {}  # robot -> what that node said it is
+        self._silent: set[str] = set()  # robots whose deployed node has gone quiet (the robot holds)
 
     def check(self, client: str, robot: str, policy: str, token: str) -> None:
         """Raise unless `client` may deploy `policy` on `robot` now: a named node, a robot the
@@ -55,6 +56,7 @@ class DeployedPolicies:
     def end(self, robot: str, reason: str) -> None:
         """Undeploy: the robot gets one stop, then holds."""
         self.descriptions.pop(robot, None)
+        self._silent.discard(robot)
         policy = self.sources.pop(robot).device
         self._commands.stop(robot)
         self._emit("policy_stopped", robot=robot, policy=policy, reason=reason)
@@ -64,6 +66,23 @@ class DeployedPolicies:
         if robot not in self.sources:
             raise ControlError("no_policy", f"no policy runs on robot {robot}")
         self.end(robot, "stopped")
+
+    def gone(self, policy: str) -> None:
+        """A policy node's liveliness token went (killed, or frozen past its lease): every robot
+        it drives is undeployed, so that a node that comes back does not drive again unasked."""
+        for robot in [r for r, source in self.sources.items() if source.device == policy]:
+            self.end(robot, "policy_gone")
+
+    def note_silence(self, now: float) -> None:
+        """Say when a deployed node's proposals stop (its robot then holds) and when they resume."""
+        for robot, source in self.sources.items():
+            fresh = source.fresh(now)
+            if not fresh and robot not in self._silent and source.action is not None:
+                self._silent.add(robot)
+                self._emit("policy_silent", robot=robot, policy=source.device)
+            elif fresh and robot in self._silent:
+                self._silent.discard(robot)
+                self._emit("policy_resumed", robot=robot, policy=source.device)
 
     def offer(self, policy: str, robot: str, action: np.ndarray, now: float, stamp_ns: int) -> bool:
         """A proposal answering the state stamped `stamp_ns`: used (True) only from the node
