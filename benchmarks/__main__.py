@@ -1,5 +1,6 @@
 """Run the benchmarks: `python -m benchmarks [sim] [latency] [console] [recording] [policy] [review]
-[crash] [fanout] [wan]` (default: all; wan needs root for its network namespaces)."""
+[crash] [fanout] [wan] [faults]` (default: all; wan needs root for its network namespaces;
+`faults --only NAME ...` runs some of the fault suite)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from benchmarks import console, crash, fan_out, latency, policy, recording, review, sim_speed, wan
+from benchmarks import console, crash, fan_out, faults, latency, policy, recording, review, sim_speed, wan
 
 SUITES = {
     "sim": sim_speed.run,
@@ -20,10 +21,14 @@ SUITES = {
     "crash": crash.run,
     "fanout": fan_out.run,
     "wan": wan.run,
+    "faults": faults.run,
 }
 
 
 def main() -> None:
+    if sys.argv[1:2] == ["faults"]:  # the one suite with options of its own
+        faults.run(sys.argv[2:])
+        return
     chosen = sys.argv[1:] or list(SUITES)
     unknown = [name for name in chosen if name not in SUITES]
     if unknown:

@@ -7,7 +7,6 @@ import re
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -204,29 +203,12 @@ def test_commands_beyond_limits_are_clamped(rig: Rig) -> None:
     assert rig.alice.call("status").status.clamped.get("left_waist", 0) > 0
 
 
-KILLABLE_CLIENT = textwrap.dedent("""
-    import sys, time
-    import numpy as np
-    from harness.processes import OperatorClient, client_bus
-    bus = client_bus(sys.argv[1])
-    client = OperatorClient(bus, "doomed")
-    client.wait_console()
-    assert client.call("take_control", robot="A", operator="Doomed").ok
-    assert client.call("select_source", source="bus:doomed").ok
-    action = np.array([float(x) for x in sys.argv[2].split(",")])
-    print("driving", flush=True)
-    while True:
-        client.teleop("doomed", "A", action)
-        time.sleep(0.02)
-""")
-
-
 @contextlib.contextmanager
 def driving_client(rig: Rig) -> Iterator[subprocess.Popen[bytes]]:
-    """KILLABLE_CLIENT in its own process, holding robot A and driving it backwards."""
+    """harness.driving_operator in its own process, holding robot A and driving it backwards."""
     action = forward_action(rig, "A", -0.15)
     proc = subprocess.Popen(
-        [sys.executable, "-c", KILLABLE_CLIENT, rig.backend.endpoint, ",".join(map(str, action))],
+        [sys.executable, "-m", "harness.driving_operator", rig.backend.endpoint, ",".join(map(str, action))],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
     )

@@ -1,0 +1,250 @@
+"""Faults injected into a recorded Stage-3 episode (harness/fault_rig.py), each measured against
+the bound the docs state: what the robots did, how long that took, what the recording kept. The
+fault suite (`python -m benchmarks faults`) runs them all and prints the table; tests run a few.
+Each scenario gets a fresh rig and leaves it dead or degraded.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+
+from datastore import channels as ch
+from datastore.catalog import check_file
+from datastore.layout import DatasetLayout
+from datastore.recover import recover_partial
+from server.protocol import messages as m
+from server.protocol import topics as t
+from server.protocol.bus_config import SHORT_LEASE_MS
+
+from .fault_rig import CORRECTION_VX, FaultRig
+from .processes import stop_process, wait_until
+
+SETTLE_S = 1.5  # of the episode before the fault, and of watching after it
+TICK_MS = 20.0
+ARM_STILL_RAD = 0.01
+
+
+@dataclass(frozen=True)
+class FaultResult:
+    fault: str
+    happened: str  # what the robots and the console did, in words with the figure
+    figure_ms: float  # the time that figure is
+    bound_ms: float  # what the docs promise it within
+    lost: str  # what the recording lost of what came before the fault
+    moved_on_bad_input: bool  # a robot moved on stale or invalid input, or after its driver went
+    records_why: bool = True  # the episode's events say what happened
+
+    @property
+    def within(self) -> bool:
+        return self.figure_ms <= self.bound_ms
+
+
+def _still_from(executed: list[m.ExecutedCommand], since_ns: int) -> tuple[int, bool]:
+    """The stamp from which a robot's executed commands stay still (base 0, arm targets within
+    ARM_STILL_RAD of where they stopped: the watchdog's hold at the measured joints counts as
+    still), and whether they do so to the end of the list."""
+    after = [e for e in executed if e.header.stamp_ns > since_ns]
+    for i, first in enumerate(after):
+        still = all(
+            not any(e.action[:3]) and np.allclose(e.action[3:], first.action[3:], atol=ARM_STILL_RAD) for e in after[i:]
+        )
+        if still:
+            return first.header.stamp_ns, True
+    return (after[-1].header.stamp_ns if after else since_ns), False
+
+
+def _stop_episode(rig: FaultRig) -> list[dict]:
+    reply = rig.operator.call("episode_stop", outcome="failure")
+    assert reply.ok, reply.error
+    return rig.episode_events()
+
+
+def _recorded_up_to(rig: FaultRig, robot: str, channel: ch.Channel, before_ns: int) -> int:
+    """The log time of the last message of `channel` for `robot` before `before_ns` in the rig's
+    finished episode (which must read back whole)."""
+    (episode,) = sorted(Path(rig.console.dataset, "episodes").glob("*.mcap"))
+    assert not check_file(episode), check_file(episode)
+    last = 0
+    with open(episode, "rb") as stream:
+        for _, _, message in make_reader(stream).iter_messages(topics=[channel.key(robot)]):
+            if message.log_time < before_ns:
+                last = max(last, message.log_time)
+    return last
+
+
+def policy_node_fault(rig: FaultRig, sig: signal.Signals) -> FaultResult:
+    """Robot B's policy node killed or frozen while deployed: B holds once its proposals are
+    200 ms overdue; the node's liveliness goes (at once when killed, at the lease when frozen) and
+    it is undeployed, so B stays still even when a frozen node wakes."""
+    time.sleep(SETTLE_S)
+    faulted = time.time_ns()
+    rig.policies["B"].send_signal(sig)
+    time.sleep(SETTLE_S)
+    if sig == signal.SIGSTOP:
+        rig.policies["B"].send_signal(signal.SIGCONT)  # it wakes: it must not drive B again
+        time.sleep(SETTLE_S)
+    still_ns, stays = _still_from(list(rig.robots.rx.executed["B"]), faulted)
+    events = _stop_episode(rig)
+    said = {(e["kind"], e["detail"].get("reason", "")) for e in events if e["detail"].get("robot") == "B"}
+    # Killed, the node's token goes at once and it is undeployed before its proposals are overdue;
+    # frozen, they are overdue first (policy_silent), and the token goes at the lease.
+    expected = {("policy_stopped", "policy_gone")} | ({("policy_silent", "")} if sig == signal.SIGSTOP else set())
+    reasons = " and ".join(sorted(f"{kind}{f' ({why})' if why else ''}" for kind, why in expected)) + " recorded"
+    if not expected <= said:
+        reasons = f"MISSING {sorted(expected - said)} among the events recorded"
+    name = "SIGKILL" if sig == signal.SIGKILL else "SIGSTOP, then SIGCONT"
+    held_ms = (still_ns - faulted) / 1e6
+    return FaultResult(
+        f"policy node of B: {name}",
+        f"B still {held_ms:.0f} ms after; {reasons}",
+        held_ms,
+        250.0,
+        "nothing (the console records on)",
+        moved_on_bad_input=not stays,
+        records_why=expected <= said,
+    )
+
+
+def backend_fault(rig: FaultRig, sig: signal.Signals) -> FaultResult:
+    """The simulator killed, or frozen for 2 s: the console sees its robots go at once (killed) or
+    at the lease (frozen), releases control and undeploys; the recording keeps everything up to
+    the fault; a frozen simulator that wakes finds its queued commands stale and holds."""
+    time.sleep(SETTLE_S)
+    faulted, started = time.time_ns(), time.monotonic()
+    assert rig.backend.process is not None
+    rig.backend.process.send_signal(sig)
+    offline = wait_until(lambda: "A" not in rig.operator.call("status").status.robots_online, 5.0, 0.01)
+    offline_ms = (time.monotonic() - started) * 1e3
+    assert offline, "the console never saw robot A go"
+    moved, woke = False, ""
+    if sig == signal.SIGSTOP:
+        time.sleep(max(0.0, 2.0 - (time.monotonic() - started)))
+        resumed = time.time_ns()
+        rig.backend.process.send_signal(signal.SIGCONT)
+        assert wait_until(lambda: "A" in rig.operator.call("status").status.robots_online, 10.0, 0.05)
+        time.sleep(SETTLE_S)
+        # The commands queued while it slept are over 500 ms old: refused as stale, never run.
+        late = [e for e in list(rig.robots.rx.executed["A"]) if e.header.stamp_ns > resumed]
+        moved = any(any(e.action[:3]) for e in late)
+        stale = rig.robots.status().rejected.get(t.COMMAND.key(robot="A"), {}).get("stale", 0)
+        woke = f"; awake, it refused {stale} stale commands of A and ran {len(late)} still ones"
+    _stop_episode(rig)
+    last_state = _recorded_up_to(rig, "A", ch.STATE, before_ns=faulted)
+    gap_ms = (faulted - last_state) / 1e6
+    name = "SIGKILL" if sig == signal.SIGKILL else "SIGSTOP for 2 s, then SIGCONT"
+    bound = 50.0 if sig == signal.SIGKILL else SHORT_LEASE_MS + 100.0
+    return FaultResult(
+        f"simulator: {name}",
+        f"console saw the robots go after {offline_ms:.0f} ms and released them{woke}",
+        offline_ms,
+        bound,
+        f"nothing: the last state recorded {gap_ms:.0f} ms before the fault",
+        moved_on_bad_input=moved,
+    )
+
+
+def console_kill(rig: FaultRig) -> FaultResult:
+    """The console SIGKILLed: the robots' watchdogs hold them 200 ms after their last command; the
+    episode, rebuilt from its .partial file, keeps all but the last flush period."""
+    time.sleep(SETTLE_S)
+    killed = time.time_ns()
+    rig.console.process.send_signal(signal.SIGKILL)
+    rig.console.process.wait(timeout=10)
+
+    def held_at(robot: str) -> int | None:
+        states = [s for _, s in list(rig.robots.rx.states[robot]) if s.header.stamp_ns > killed and s.holding]
+        return states[0].header.stamp_ns if states else None
+
+    assert wait_until(lambda: held_at("A") is not None and held_at("B") is not None, 5.0, 0.01)
+    held_ms = max((held_at(r) or killed) - killed for r in ("A", "B")) / 1e6
+    (partial,) = [p for p in DatasetLayout(Path(rig.console.dataset)).partial_files() if p.parent.name == "episodes"]
+    report = recover_partial(partial)
+    last = 0
+    with open(report.path, "rb") as stream:
+        for _, _, message in make_reader(stream).iter_messages(topics=[ch.TELEOP.key("A")]):
+            last = max(last, message.log_time)
+    return FaultResult(
+        "console: SIGKILL",
+        f"both robots holding (their watchdog) {held_ms:.0f} ms after",
+        held_ms,
+        200.0 + 2 * TICK_MS,
+        f"the last {(killed - last) / 1e6:.0f} ms of operator input (one kill; `benchmarks crash`: 20)",
+        moved_on_bad_input=False,
+    )
+
+
+def device_silent(rig: FaultRig) -> FaultResult:
+    """The operator's teleop device goes silent: the console's 200 ms device timeout ramps the
+    dims it corrects (A's base) to a stop; the policy keeps the rest."""
+    time.sleep(SETTLE_S)
+    last = rig.device.stop()
+
+    def slower() -> list[int]:
+        executed = list(rig.robots.rx.executed["A"])
+        return [e.header.stamp_ns for e in executed if e.header.stamp_ns > last and e.action[0] < CORRECTION_VX - 1e-9]
+
+    assert wait_until(lambda: bool(slower()), 5.0, 0.01)
+    time.sleep(SETTLE_S)
+    slowing_ms = (min(slower()) - last) / 1e6
+    stopped = [e for e in rig.robots.rx.executed["A"] if e.header.stamp_ns > last + 400e6]
+    _stop_episode(rig)
+    return FaultResult(
+        "teleop device silent",
+        f"A's corrected base starts to stop {slowing_ms:.0f} ms after the last input",
+        slowing_ms,
+        200.0 + 2 * TICK_MS + 10.0,
+        "nothing",
+        moved_on_bad_input=any(e.action[0] != 0.0 for e in stopped),
+    )
+
+
+def operator_frozen(rig: FaultRig) -> FaultResult:
+    """An operator client in its own process holds A, then freezes (SIGSTOP): its liveliness
+    token goes at its 600 ms lease and the console releases its control."""
+    time.sleep(SETTLE_S)
+    rig.device.stop()
+    assert rig.operator.call("release").ok
+    action = rig.robots.hold_pose_action("A")
+    argv = [sys.executable, "-m", "harness.driving_operator", rig.backend.endpoint, ",".join(map(str, action)), "0,1,2"]
+    process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=dict(os.environ))
+    try:
+        assert process.stdout is not None and process.stdout.readline().strip() == b"driving"
+        time.sleep(0.5)
+        started = time.monotonic()
+        process.send_signal(signal.SIGSTOP)
+        released = wait_until(lambda: rig.operator.call("status").status.holder_client == "", 5.0, 0.01)
+        released_ms = (time.monotonic() - started) * 1e3
+        assert released, "the console kept a frozen client's control"
+    finally:
+        process.send_signal(signal.SIGCONT)
+        stop_process(process)
+    _stop_episode(rig)
+    return FaultResult(
+        "operator client frozen",
+        f"its control released {released_ms:.0f} ms after the freeze",
+        released_ms,
+        SHORT_LEASE_MS + 100.0,
+        "nothing",
+        moved_on_bad_input=False,
+    )
+
+
+SCENARIOS: dict[str, Callable[[FaultRig], FaultResult]] = {
+    "policy_kill": lambda rig: policy_node_fault(rig, signal.SIGKILL),
+    "policy_freeze": lambda rig: policy_node_fault(rig, signal.SIGSTOP),
+    "backend_kill": lambda rig: backend_fault(rig, signal.SIGKILL),
+    "backend_freeze": lambda rig: backend_fault(rig, signal.SIGSTOP),
+    "console_kill": console_kill,
+    "device_silent": device_silent,
+    "operator_frozen": operator_frozen,
+}

@@ -1,0 +1,25 @@
+"""Part of the fault suite (`python -m benchmarks faults` runs all of it): faults injected into a
+recorded Stage-3 episode with both policy nodes deployed and the operator correcting robot A, each
+within its documented bound, no robot moving on stale input or after its driver went, and the
+episode saying what happened."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from harness.fault_rig import stage3_rig
+from harness.faults import SCENARIOS
+
+pytestmark = pytest.mark.realtime
+
+
+@pytest.mark.parametrize("fault", ["policy_freeze", "backend_freeze", "device_silent"])
+def test_a_fault_mid_episode_is_held_within_its_bound_and_recorded(fault: str, tmp_path: Path) -> None:
+    with stage3_rig(tmp_path) as rig:
+        result = SCENARIOS[fault](rig)
+    print(f"{result.fault}: {result.happened}; lost {result.lost}")
+    assert result.within, f"{result.fault}: {result.figure_ms:.0f} ms, bound {result.bound_ms:.0f} ms"
+    assert not result.moved_on_bad_input, f"{result.fault}: a robot moved on stale input or with nobody driving it"
+    assert result.records_why, f"{result.fault}: {result.happened}"
