@@ -27,11 +27,12 @@ def run_scenarios(names: list[str]) -> list[FaultResult]:
 
 def print_table(results: list[FaultResult]) -> None:
     print("\nFaults injected into a recorded Stage-3 episode (both policies deployed, A corrected)")
-    print(f"  {'fault':34s} {'what happened':62s} {'bound':>8s} {'ok':>3s}  {'moved on bad input':18s} lost")
+    print(f"  {'fault':44s} {'figure':>8s} {'bound':>8s}  {'within':6s} {'moved on bad input':18s} {'says why':8s}")
     for r in results:
-        ok = "yes" if r.within else "NO"
-        moved = "YES" if r.moved_on_bad_input else "no"
-        print(f"  {r.fault:34s} {r.happened:62s} {r.bound_ms:6.0f}ms {ok:>3s}  {moved:18s} {r.lost}")
+        within, moved = ("yes" if r.within else "NO"), ("YES" if r.moved_on_bad_input else "no")
+        why = "yes" if r.records_why else "NO"
+        print(f"  {r.fault:44s} {r.figure_ms:6.0f}ms {r.bound_ms:6.0f}ms  {within:6s} {moved:18s} {why}")
+        print(f"      {r.happened}; recording lost {r.lost}")
 
 
 def run(argv: list[str] | None = None) -> list[FaultResult]:

@@ -31,9 +31,26 @@ from .processes import (
     wait_until,
 )
 
+TICK_MS = 20.0
+SETTLE_S = 1.5  # of the episode before a fault, and of watching after it
 DEVICE = "rig"
 BASE_DIMS = [0, 1, 2]
 CORRECTION_VX = 0.05  # the operator's base correction: slow enough to stay in the scene for the run
+
+
+@dataclass(frozen=True)
+class FaultResult:
+    fault: str
+    happened: str  # what the robots and the console did, in words with the figure
+    figure_ms: float  # the time that figure is
+    bound_ms: float  # what the docs promise it within
+    lost: str  # what the recording lost of what came before the fault
+    moved_on_bad_input: bool  # a robot moved on stale or invalid input, or after its driver went
+    records_why: bool = True  # the episode's events say what happened
+
+    @property
+    def within(self) -> bool:
+        return self.figure_ms <= self.bound_ms
 
 
 @dataclass
@@ -126,3 +143,9 @@ def stage3_rig(tmp_path: Path) -> Iterator[FaultRig]:
 def _call(client: OperatorClient, action: str, **request: object) -> None:
     reply = client.call(action, **request)  # type: ignore[arg-type]
     assert reply.ok, f"{action}: {reply.error}"
+
+
+def stop_episode(rig: FaultRig) -> list[dict]:
+    reply = rig.operator.call("episode_stop", outcome="failure")
+    assert reply.ok, reply.error
+    return rig.episode_events()

@@ -12,7 +12,6 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,27 +25,11 @@ from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus_config import SHORT_LEASE_MS
 
-from .fault_rig import CORRECTION_VX, FaultRig
+from .fault_rig import CORRECTION_VX, SETTLE_S, TICK_MS, FaultResult, FaultRig, stop_episode
+from .fuzz_fault import fuzz
 from .processes import stop_process, wait_until
 
-SETTLE_S = 1.5  # of the episode before the fault, and of watching after it
-TICK_MS = 20.0
 ARM_STILL_RAD = 0.01
-
-
-@dataclass(frozen=True)
-class FaultResult:
-    fault: str
-    happened: str  # what the robots and the console did, in words with the figure
-    figure_ms: float  # the time that figure is
-    bound_ms: float  # what the docs promise it within
-    lost: str  # what the recording lost of what came before the fault
-    moved_on_bad_input: bool  # a robot moved on stale or invalid input, or after its driver went
-    records_why: bool = True  # the episode's events say what happened
-
-    @property
-    def within(self) -> bool:
-        return self.figure_ms <= self.bound_ms
 
 
 def _still_from(executed: list[m.ExecutedCommand], since_ns: int) -> tuple[int, bool]:
@@ -61,12 +44,6 @@ def _still_from(executed: list[m.ExecutedCommand], since_ns: int) -> tuple[int, 
         if still:
             return first.header.stamp_ns, True
     return (after[-1].header.stamp_ns if after else since_ns), False
-
-
-def _stop_episode(rig: FaultRig) -> list[dict]:
-    reply = rig.operator.call("episode_stop", outcome="failure")
-    assert reply.ok, reply.error
-    return rig.episode_events()
 
 
 def _recorded_up_to(rig: FaultRig, robot: str, channel: ch.Channel, before_ns: int) -> int:
@@ -94,7 +71,7 @@ def policy_node_fault(rig: FaultRig, sig: signal.Signals) -> FaultResult:
         rig.policies["B"].send_signal(signal.SIGCONT)  # it wakes: it must not drive B again
         time.sleep(SETTLE_S)
     still_ns, stays = _still_from(list(rig.robots.rx.executed["B"]), faulted)
-    events = _stop_episode(rig)
+    events = stop_episode(rig)
     said = {(e["kind"], e["detail"].get("reason", "")) for e in events if e["detail"].get("robot") == "B"}
     # Killed, the node's token goes at once and it is undeployed before its proposals are overdue;
     # frozen, they are overdue first (policy_silent), and the token goes at the lease.
@@ -138,7 +115,7 @@ def backend_fault(rig: FaultRig, sig: signal.Signals) -> FaultResult:
         moved = any(any(e.action[:3]) for e in late)
         stale = rig.robots.status().rejected.get(t.COMMAND.key(robot="A"), {}).get("stale", 0)
         woke = f"; awake, it refused {stale} stale commands of A and ran {len(late)} still ones"
-    _stop_episode(rig)
+    stop_episode(rig)
     last_state = _recorded_up_to(rig, "A", ch.STATE, before_ns=faulted)
     gap_ms = (faulted - last_state) / 1e6
     name = "SIGKILL" if sig == signal.SIGKILL else "SIGSTOP for 2 s, then SIGCONT"
@@ -197,7 +174,7 @@ def device_silent(rig: FaultRig) -> FaultResult:
     time.sleep(SETTLE_S)
     slowing_ms = (min(slower()) - last) / 1e6
     stopped = [e for e in rig.robots.rx.executed["A"] if e.header.stamp_ns > last + 400e6]
-    _stop_episode(rig)
+    stop_episode(rig)
     return FaultResult(
         "teleop device silent",
         f"A's corrected base starts to stop {slowing_ms:.0f} ms after the last input",
@@ -228,7 +205,7 @@ def operator_frozen(rig: FaultRig) -> FaultResult:
     finally:
         process.send_signal(signal.SIGCONT)
         stop_process(process)
-    _stop_episode(rig)
+    stop_episode(rig)
     return FaultResult(
         "operator client frozen",
         f"its control released {released_ms:.0f} ms after the freeze",
@@ -247,4 +224,5 @@ SCENARIOS: dict[str, Callable[[FaultRig], FaultResult]] = {
     "console_kill": console_kill,
     "device_silent": device_silent,
     "operator_frozen": operator_frozen,
+    "fuzz": fuzz,
 }

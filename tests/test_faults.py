@@ -15,7 +15,7 @@ from harness.faults import SCENARIOS
 pytestmark = pytest.mark.realtime
 
 
-@pytest.mark.parametrize("fault", ["policy_freeze", "backend_freeze", "device_silent"])
+@pytest.mark.parametrize("fault", ["policy_freeze", "backend_freeze", "device_silent", "fuzz"])
 def test_a_fault_mid_episode_is_held_within_its_bound_and_recorded(fault: str, tmp_path: Path) -> None:
     with stage3_rig(tmp_path) as rig:
         result = SCENARIOS[fault](rig)

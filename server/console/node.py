@@ -211,6 +211,7 @@ class ConsoleNode:
             task=self.episodes.task,
             bad_tokens=core.access.bad_tokens,
             rate_limited=core.access.rate_limited,
+            rejected=self.bus.stats.snapshot(),
         )
 
     def _publish_commands(self, commands: dict[str, TickedCommand]) -> dict[str, int]:

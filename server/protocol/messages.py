@@ -381,6 +381,7 @@ class ConsoleStatus(_Base):
     task: str = ""  # the backend's scene task once its description has arrived ("": episodes cannot start yet)
     bad_tokens: int = 0  # operator requests refused for a wrong token, since the console started
     rate_limited: int = 0  # requests refused unchecked: their client got the token wrong too often
+    rejected: dict[str, dict[str, int]] = {}  # key -> reason -> messages the console refused (docs section 6)
 
 
 class OperatorRequest(_Base):
