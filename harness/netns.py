@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -61,6 +62,7 @@ def unavailable() -> str:
 @contextlib.contextmanager
 def namespaces(names: list[str], impairment: Impairment, log_dir: str) -> Iterator[dict[str, Namespace]]:
     """One namespace per name, each with its impaired link to the root namespace; all removed on exit."""
+    _remove_orphans()
     subnet = os.getpid() % 250
     made: list[str] = []
     forwarders: list[subprocess.Popen[bytes]] = []
@@ -88,6 +90,16 @@ def namespaces(names: list[str], impairment: Impairment, log_dir: str) -> Iterat
         for ns in made:
             with contextlib.suppress(RuntimeError):
                 _ip("netns", "del", ns)
+
+
+def _remove_orphans() -> None:
+    """Namespaces a killed run left behind (named after a process that is gone)."""
+    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
+    for name in listed:
+        match = re.fullmatch(r"sai(\d+)-\w+", name)
+        if match and not os.path.exists(f"/proc/{match.group(1)}"):
+            with contextlib.suppress(RuntimeError):
+                _ip("netns", "del", name)
 
 
 def _start_forwarder(
