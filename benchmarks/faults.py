@@ -11,6 +11,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from harness.clock_step import unavailable as clock_unavailable
 from harness.fault_rig import stage3_rig
 from harness.faults import SCENARIOS, FaultResult
 
@@ -18,8 +19,12 @@ from harness.faults import SCENARIOS, FaultResult
 def run_scenarios(names: list[str]) -> list[FaultResult]:
     results = []
     for name in names:
-        with tempfile.TemporaryDirectory() as tmp, stage3_rig(Path(tmp)) as rig:
-            result = SCENARIOS[name](rig)
+        fault = SCENARIOS[name]
+        if fault.stepped and clock_unavailable():
+            print(f"faults: {name}: skipped: {clock_unavailable()}", flush=True)
+            continue
+        with tempfile.TemporaryDirectory() as tmp, stage3_rig(Path(tmp), stepped=fault.stepped) as rig:
+            result = fault.inject(rig)
         print(f"faults: {name}: {result.happened}", flush=True)
         results.append(result)
     return results

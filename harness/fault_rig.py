@@ -7,6 +7,7 @@ dims from a bus teleop device at 50 Hz (the policy keeps A's arms), in an episod
 from __future__ import annotations
 
 import contextlib
+import os
 import subprocess
 import threading
 import time
@@ -18,6 +19,7 @@ import numpy as np
 
 from server.protocol import topics as t
 
+from .clock_step import SteppableClock
 from .processes import (
     BackendProcess,
     ConsoleProcess,
@@ -90,6 +92,7 @@ class FaultRig:
     operator: OperatorClient
     device: Intervener
     tmp: Path
+    clock: SteppableClock  # steps the wall clock of the node stage3_rig was told to
 
     def episode_events(self) -> list[dict]:
         """The events of the (one) finished episode of this rig's dataset."""
@@ -102,11 +105,16 @@ def policy_name(robot: str) -> str:
 
 
 @contextlib.contextmanager
-def stage3_rig(tmp_path: Path) -> Iterator[FaultRig]:
+def stage3_rig(tmp_path: Path, stepped: str = "") -> Iterator[FaultRig]:
+    """`stepped`: the node ("simulator", "console" or a robot's policy node, "A" or "B") whose
+    wall clock the rig's `clock` steps ("": none)."""
     tmp = str(tmp_path)
+    clock = SteppableClock(tmp_path / "clock-offset")
+    clock.step(0.0)
+    env = {node: clock.env() if node == stepped else {} for node in ("simulator", "console", "A", "B")}
     with (
-        sim_process("--cameras.no-enabled", tmp_path=tmp) as backend,
-        console_process(backend, tmp_path=tmp) as console,
+        sim_process("--cameras.no-enabled", tmp_path=tmp, extra_env=env["simulator"]) as backend,
+        console_process(backend, tmp_path=tmp, extra_env=env["console"]) as console,
     ):
         policies: dict[str, subprocess.Popen[bytes]] = {}
         robots = RobotClient(backend)
@@ -114,7 +122,8 @@ def stage3_rig(tmp_path: Path) -> Iterator[FaultRig]:
         try:
             for robot in ("A", "B"):
                 argv = ["policy", "--robot", robot, "--scripted", "painting", "--name", policy_name(robot)]
-                policies[robot] = spawn_cli([*argv, "--bus.connect", backend.endpoint], f"{tmp}/policy-{robot}.log")
+                log_path, node_env = f"{tmp}/policy-{robot}.log", dict(os.environ, **env[robot])
+                policies[robot] = spawn_cli([*argv, "--bus.connect", backend.endpoint], log_path, node_env)
             robots.wait_ready()
             operator = OperatorClient(robots.bus, "fault-operator")
             operator.wait_console()
@@ -131,7 +140,7 @@ def stage3_rig(tmp_path: Path) -> Iterator[FaultRig]:
             device = Intervener(operator, action)
             device.start()
             _call(operator, "episode_start", seed=1)
-            yield FaultRig(backend, console, policies, robots, operator, device, tmp_path)
+            yield FaultRig(backend, console, policies, robots, operator, device, tmp_path, clock)
         finally:
             if device is not None:
                 device.stop()

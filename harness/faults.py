@@ -6,12 +6,14 @@ Each scenario gets a fresh rig and leaves it dead or degraded.
 
 from __future__ import annotations
 
+import itertools
 import os
 import signal
 import subprocess
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -216,13 +218,98 @@ def operator_frozen(rig: FaultRig) -> FaultResult:
     )
 
 
-SCENARIOS: dict[str, Callable[[FaultRig], FaultResult]] = {
-    "policy_kill": lambda rig: policy_node_fault(rig, signal.SIGKILL),
-    "policy_freeze": lambda rig: policy_node_fault(rig, signal.SIGSTOP),
-    "backend_kill": lambda rig: backend_fault(rig, signal.SIGKILL),
-    "backend_freeze": lambda rig: backend_fault(rig, signal.SIGSTOP),
-    "console_kill": console_kill,
-    "device_silent": device_silent,
-    "operator_frozen": operator_frozen,
-    "fuzz": fuzz,
+def _stale_refused(rig: FaultRig) -> int:
+    rejected = rig.robots.status().rejected
+    return sum(rejected.get(t.COMMAND.key(robot=r), {}).get("stale", 0) for r in ("A", "B"))
+
+
+def _log_time_jumps_s(rig: FaultRig, robot: str) -> tuple[float, float]:
+    """The largest steps forward and back between consecutive log times of the console's commands
+    to `robot` in file order [s]: what a clock step does to the recorded timeline."""
+    (episode,) = sorted(Path(rig.console.dataset, "episodes").glob("*.mcap"))
+    assert not check_file(episode), check_file(episode)
+    times = []
+    with open(episode, "rb") as stream:
+        for _, _, message in make_reader(stream).iter_messages(topics=[ch.COMMAND.key(robot)], log_time_order=False):
+            times.append(message.log_time)
+    steps = [(b - a) / 1e9 for a, b in itertools.pairwise(times)] or [0.0]
+    return max(steps), min(steps)
+
+
+def clock_step(rig: FaultRig, node: str, seconds: float) -> FaultResult:
+    """One node's wall clock stepped by `seconds` mid-episode (harness/clock_step.py), then put back.
+    The console or the simulator stepped: every command's stamp is then `seconds` off the robot's
+    clock, past its 500 ms staleness limit, so the robots refuse them and their watchdogs hold them;
+    put back, they run again. A policy node stepped: its proposals carry the stamp of the state
+    they answer, so nothing changes."""
+    time.sleep(SETTLE_S)
+    stale_before = _stale_refused(rig)
+    stepped = time.monotonic()
+    rig.clock.step(seconds)
+
+    def held_since() -> float | None:
+        """When both robots had been reported holding (receipt times), after the step."""
+        firsts = []
+        for robot in ("A", "B"):
+            holding = [at for at, s in list(rig.robots.rx.states[robot]) if at > stepped and s.holding]
+            firsts.append(min(holding) if holding else None)
+        return None if None in firsts else max(firsts)  # type: ignore[type-var]
+
+    wait_until(lambda: held_since() is not None, SETTLE_S, 0.01)
+    time.sleep(SETTLE_S)
+    held = held_since()
+    stale = _stale_refused(rig) - stale_before
+    rig.clock.step(0.0)
+    back = time.monotonic()
+    resumed = wait_until(
+        lambda: all(any(at > back + 0.1 and not s.holding for at, s in list(rig.robots.rx.states[r])) for r in "AB"),
+        3.0,
+        0.02,
+    )
+    stop_episode(rig)
+    forward, back = _log_time_jumps_s(rig, "A")
+    timeline = f"recorded log times step {forward:+.1f} s and {back:+.1f} s"
+    sign = f"{seconds:+.0f} s"
+    if node in ("console", "simulator"):
+        held_ms = (held - stepped) * 1e3 if held is not None else float("inf")
+        return FaultResult(
+            f"{node}'s wall clock stepped {sign}",
+            f"the robots refused {stale} commands as stale and held after {held_ms:.0f} ms; put back, "
+            f"they {'ran again' if resumed else 'did NOT run again'}; {timeline}",
+            held_ms,
+            200.0 + 3 * TICK_MS,  # the watchdog, a tick for the first refused command, the shim's 20 ms
+            "nothing (the file reads back whole)",
+            moved_on_bad_input=held is None,
+            records_why=resumed,
+        )
+    return FaultResult(
+        f"policy node {node}'s wall clock stepped {sign}",
+        f"{'no robot held' if held is None else 'a robot HELD'}; {stale} commands refused as stale",
+        0.0 if held is None else (held - stepped) * 1e3,
+        0.0,
+        "nothing",
+        moved_on_bad_input=False,
+        records_why=stale == 0,
+    )
+
+
+@dataclass(frozen=True)
+class Fault:
+    inject: Callable[[FaultRig], FaultResult]
+    stepped: str = ""  # the node whose wall clock the rig must make steppable (stage3_rig)
+
+
+SCENARIOS: dict[str, Fault] = {
+    "policy_kill": Fault(lambda rig: policy_node_fault(rig, signal.SIGKILL)),
+    "policy_freeze": Fault(lambda rig: policy_node_fault(rig, signal.SIGSTOP)),
+    "backend_kill": Fault(lambda rig: backend_fault(rig, signal.SIGKILL)),
+    "backend_freeze": Fault(lambda rig: backend_fault(rig, signal.SIGSTOP)),
+    "console_kill": Fault(console_kill),
+    "device_silent": Fault(device_silent),
+    "operator_frozen": Fault(operator_frozen),
+    "fuzz": Fault(fuzz),
+    "clock_console_ahead": Fault(lambda rig: clock_step(rig, "console", +2.0), stepped="console"),
+    "clock_console_behind": Fault(lambda rig: clock_step(rig, "console", -2.0), stepped="console"),
+    "clock_simulator_ahead": Fault(lambda rig: clock_step(rig, "simulator", +2.0), stepped="simulator"),
+    "clock_policy_ahead": Fault(lambda rig: clock_step(rig, "B", +2.0), stepped="B"),
 }

@@ -50,14 +50,19 @@ class BackendProcess:
 
 @contextlib.contextmanager
 def sim_process(
-    *args: str, name: str = "sim", tmp_path: str = "/tmp", endpoint: str | None = None, gl: str | None = None
+    *args: str,
+    name: str = "sim",
+    tmp_path: str = "/tmp",
+    endpoint: str | None = None,
+    gl: str | None = None,
+    extra_env: Mapping[str, str] | None = None,
 ) -> Iterator[BackendProcess]:
     """`sai-console sim ARGS` listening on `endpoint` (default: a free loopback port);
     terminated (SIGTERM, then SIGKILL) on exit. With endpoint="" it listens nowhere. `gl`: the
     MUJOCO_GL it sees (default egl; "" leaves it unset, as a user's shell does)."""
     if "--lockstep" not in args:
         require_realtime_lane("a real-time simulator")
-    env = dict(os.environ, MUJOCO_GL=gl or os.environ.get("MUJOCO_GL", "egl"))
+    env = dict(os.environ, MUJOCO_GL=gl or os.environ.get("MUJOCO_GL", "egl"), **(extra_env or {}))
     if gl == "":
         env.pop("MUJOCO_GL")
     chosen = endpoint
@@ -376,6 +381,7 @@ def console_process(
     host: str = "127.0.0.1",
     dataset: str | None = None,
     gc_disabled: bool = False,
+    extra_env: Mapping[str, str] | None = None,
 ) -> Iterator[ConsoleProcess]:
     """`sai-console serve` connected to `backend`, web UI on a free port, recording to `dataset`
     (a fresh directory under tmp_path by default); waits for its URL line."""
@@ -387,7 +393,8 @@ def console_process(
         log_path = os.path.join(tmp_path, f"console-{port}.log")
         argv = ["serve", "--bus.connect", backend.endpoint, "--port", str(port), "--host", host]
         argv += ["--backend", backend.name, "--dataset", str(chosen["dataset"]), *args]
-        return spawn_cli(argv, log_path, gc_disabled=gc_disabled), log_path
+        env = dict(os.environ, **extra_env) if extra_env else None
+        return spawn_cli(argv, log_path, env, gc_disabled=gc_disabled), log_path
 
     process, log_path = start_on_free_port(start, "console: open")
     port = chosen["port"]
