@@ -11,20 +11,17 @@ import sys
 import tempfile
 from pathlib import Path
 
-from harness.clock_step import unavailable as clock_unavailable
-from harness.fault_rig import stage3_rig
-from harness.faults import SCENARIOS, FaultResult
+from harness.faults import SCENARIOS, FaultResult, run_fault
 
 
 def run_scenarios(names: list[str]) -> list[FaultResult]:
     results = []
     for name in names:
-        fault = SCENARIOS[name]
-        if fault.stepped and clock_unavailable():
-            print(f"faults: {name}: skipped: {clock_unavailable()}", flush=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            result = run_fault(name, Path(tmp))
+        if isinstance(result, str):
+            print(f"faults: {name}: skipped: {result}", flush=True)
             continue
-        with tempfile.TemporaryDirectory() as tmp, stage3_rig(Path(tmp), stepped=fault.stepped) as rig:
-            result = fault.inject(rig)
         print(f"faults: {name}: {result.happened}", flush=True)
         results.append(result)
     return results

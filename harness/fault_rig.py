@@ -105,16 +105,19 @@ def policy_name(robot: str) -> str:
 
 
 @contextlib.contextmanager
-def stage3_rig(tmp_path: Path, stepped: str = "") -> Iterator[FaultRig]:
+def stage3_rig(tmp_path: Path, stepped: str = "", dataset: Path | None = None) -> Iterator[FaultRig]:
     """`stepped`: the node ("simulator", "console" or a robot's policy node, "A" or "B") whose
-    wall clock the rig's `clock` steps ("": none)."""
+    wall clock the rig's `clock` steps ("": none); `dataset`: where the console records (a
+    fresh directory under tmp_path by default)."""
     tmp = str(tmp_path)
     clock = SteppableClock(tmp_path / "clock-offset")
     clock.step(0.0)
     env = {node: clock.env() if node == stepped else {} for node in ("simulator", "console", "A", "B")}
     with (
         sim_process("--cameras.no-enabled", tmp_path=tmp, extra_env=env["simulator"]) as backend,
-        console_process(backend, tmp_path=tmp, extra_env=env["console"]) as console,
+        console_process(
+            backend, tmp_path=tmp, extra_env=env["console"], dataset=str(dataset) if dataset else None
+        ) as console,
     ):
         policies: dict[str, subprocess.Popen[bytes]] = {}
         robots = RobotClient(backend)

@@ -6,6 +6,7 @@ Each scenario gets a fresh rig and leaves it dead or degraded.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import signal
@@ -22,14 +23,17 @@ from mcap.reader import make_reader
 from datastore import channels as ch
 from datastore.catalog import check_file
 from datastore.layout import DatasetLayout
+from datastore.recorder import CRASH_LOSS_BOUND_S
 from datastore.recover import recover_partial
 from server.protocol import messages as m
 from server.protocol import topics as t
 from server.protocol.bus_config import SHORT_LEASE_MS
 
-from .fault_rig import CORRECTION_VX, SETTLE_S, TICK_MS, FaultResult, FaultRig, stop_episode
+from .clock_step import unavailable as clock_unavailable
+from .fault_rig import CORRECTION_VX, SETTLE_S, TICK_MS, FaultResult, FaultRig, stage3_rig, stop_episode
 from .fuzz_fault import fuzz
 from .processes import stop_process, wait_until
+from .small_disk import fill, tmpfs
 
 ARM_STILL_RAD = 0.01
 
@@ -293,10 +297,45 @@ def clock_step(rig: FaultRig, node: str, seconds: float) -> FaultResult:
     )
 
 
+def disk_full(rig: FaultRig) -> FaultResult:
+    """The dataset's disk fills up mid-episode: the recorder's next write fails, the episode stops
+    with the reason in the console's status, control goes on; the .partial file, recovered once
+    there is room, keeps everything up to its last complete chunk."""
+    time.sleep(SETTLE_S)
+    dataset = Path(rig.console.dataset)
+    started, filled_ns = time.monotonic(), time.time_ns()
+    filler = fill(dataset)
+    said = wait_until(lambda: rig.operator.call("status").status.recording_error != "", 5.0, 0.01)
+    stopped_ms = (time.monotonic() - started) * 1e3
+    error = rig.operator.call("status").status.recording_error
+    time.sleep(SETTLE_S)
+    driven = [e for e in list(rig.robots.rx.executed["A"]) if e.header.stamp_ns > filled_ns + 0.5e9]
+    filler.unlink()
+    (partial,) = [p for p in DatasetLayout(dataset).partial_files() if p.parent.name == "episodes"]
+    report = recover_partial(partial)
+    last = 0
+    with open(report.path, "rb") as stream:
+        for _, _, message in make_reader(stream).iter_messages(topics=[ch.STATE.key("A")]):
+            if message.log_time < filled_ns:
+                last = max(last, message.log_time)
+    lost_ms = (filled_ns - last) / 1e6
+    return FaultResult(
+        "the dataset's disk full",
+        f"the episode stopped {stopped_ms:.0f} ms after: {error!r}; control went on "
+        f"({len(driven)} commands executed after)",
+        lost_ms,
+        CRASH_LOSS_BOUND_S * 1e3,
+        f"the last {lost_ms:.0f} ms before the disk filled (the .partial file recovered)",
+        moved_on_bad_input=False,
+        records_why=said and "disk full" in error and bool(driven),
+    )
+
+
 @dataclass(frozen=True)
 class Fault:
     inject: Callable[[FaultRig], FaultResult]
     stepped: str = ""  # the node whose wall clock the rig must make steppable (stage3_rig)
+    disk: str = ""  # a tmpfs of this size for the console's dataset ("": the temp directory)
 
 
 SCENARIOS: dict[str, Fault] = {
@@ -308,8 +347,25 @@ SCENARIOS: dict[str, Fault] = {
     "device_silent": Fault(device_silent),
     "operator_frozen": Fault(operator_frozen),
     "fuzz": Fault(fuzz),
+    "disk_full": Fault(disk_full, disk="16m"),
     "clock_console_ahead": Fault(lambda rig: clock_step(rig, "console", +2.0), stepped="console"),
     "clock_console_behind": Fault(lambda rig: clock_step(rig, "console", -2.0), stepped="console"),
     "clock_simulator_ahead": Fault(lambda rig: clock_step(rig, "simulator", +2.0), stepped="simulator"),
     "clock_policy_ahead": Fault(lambda rig: clock_step(rig, "B", +2.0), stepped="B"),
 }
+
+
+def run_fault(name: str, tmp_path: Path) -> FaultResult | str:
+    """Scenario `name` on a fresh rig built as it needs; the reason instead, where it cannot run here."""
+    fault = SCENARIOS[name]
+    if fault.stepped and clock_unavailable():
+        return clock_unavailable()
+    with contextlib.ExitStack() as stack:
+        dataset = None
+        if fault.disk:
+            why = stack.enter_context(tmpfs(tmp_path / "disk", fault.disk))
+            if why:
+                return why
+            dataset = tmp_path / "disk" / "dataset"
+        rig = stack.enter_context(stage3_rig(tmp_path, stepped=fault.stepped, dataset=dataset))
+        return fault.inject(rig)

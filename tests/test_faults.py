@@ -9,17 +9,16 @@ from pathlib import Path
 
 import pytest
 
-from harness.fault_rig import stage3_rig
-from harness.faults import SCENARIOS
+from harness.faults import run_fault
 
 pytestmark = pytest.mark.realtime
 
 
 @pytest.mark.parametrize("fault", ["policy_freeze", "backend_freeze", "fuzz", "clock_console_ahead"])
 def test_a_fault_mid_episode_is_held_within_its_bound_and_recorded(fault: str, tmp_path: Path) -> None:
-    scenario = SCENARIOS[fault]
-    with stage3_rig(tmp_path, stepped=scenario.stepped) as rig:
-        result = scenario.inject(rig)
+    result = run_fault(fault, tmp_path)
+    if isinstance(result, str):
+        pytest.skip(result)
     print(f"{result.fault}: {result.happened}; lost {result.lost}")
     assert result.within, f"{result.fault}: {result.figure_ms:.0f} ms, bound {result.bound_ms:.0f} ms"
     assert not result.moved_on_bad_input, f"{result.fault}: a robot moved on stale input or with nobody driving it"
