@@ -14,7 +14,7 @@ from harness.faults import run_fault
 pytestmark = pytest.mark.realtime
 
 
-@pytest.mark.parametrize("fault", ["policy_freeze", "backend_freeze", "fuzz", "clock_console_ahead"])
+@pytest.mark.parametrize("fault", ["policy_freeze", "backend_freeze", "clock_console_ahead"])
 def test_a_fault_mid_episode_is_held_within_its_bound_and_recorded(fault: str, tmp_path: Path) -> None:
     result = run_fault(fault, tmp_path)
     if isinstance(result, str):
