@@ -41,10 +41,7 @@ def pct(values: list[float], q: int) -> float:
 def measure(stack: NamespacedStack) -> dict[str, float]:
     robots = stack.client()
     try:
-        robots.wait_ready()
-        operator = OperatorClient(robots.bus, "wan-operator")
-        operator.wait_console(robots=("A", "B"))
-        assert wait_until(lambda: robots.bus.alive(t.Role.POLICY, POLICY_NODE), 30.0, 0.1), "the policy node joined"
+        operator = stack.operator_on(robots, "wan-operator")
         for action, request in (
             ("set_stage", {"stage": "stage1"}),
             ("take_control", {"robot": "A", "operator": "Wan"}),

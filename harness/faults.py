@@ -52,17 +52,27 @@ def _still_from(executed: list[m.ExecutedCommand], since_ns: int) -> tuple[int, 
     return (after[-1].header.stamp_ns if after else since_ns), False
 
 
-def _recorded_up_to(rig: FaultRig, robot: str, channel: ch.Channel, before_ns: int) -> int:
-    """The log time of the last message of `channel` for `robot` before `before_ns` in the rig's
-    finished episode (which must read back whole)."""
+def _log_times(episode: Path, topic: str) -> list[int]:
+    """The log times of `topic`'s messages in an episode file, in file order."""
+    with open(episode, "rb") as stream:
+        return [message.log_time for _, _, message in make_reader(stream).iter_messages([topic], log_time_order=False)]
+
+
+def _finished_episode(rig: FaultRig) -> Path:
+    """The rig's one finished episode, which must read back whole."""
     (episode,) = sorted(Path(rig.console.dataset, "episodes").glob("*.mcap"))
     assert not check_file(episode), check_file(episode)
-    last = 0
-    with open(episode, "rb") as stream:
-        for _, _, message in make_reader(stream).iter_messages(topics=[channel.key(robot)]):
-            if message.log_time < before_ns:
-                last = max(last, message.log_time)
-    return last
+    return episode
+
+
+def _recovered_episode(dataset: Path) -> Path:
+    """The episode a fault left as a .partial file, recovered."""
+    (partial,) = [p for p in DatasetLayout(dataset).partial_files() if p.parent.name == "episodes"]
+    return recover_partial(partial).path
+
+
+def _last_before(times: list[int], before_ns: int) -> int:
+    return max((t for t in times if t < before_ns), default=0)
 
 
 def policy_node_fault(rig: FaultRig, sig: signal.Signals) -> FaultResult:
@@ -122,7 +132,7 @@ def backend_fault(rig: FaultRig, sig: signal.Signals) -> FaultResult:
         stale = rig.robots.status().rejected.get(t.COMMAND.key(robot="A"), {}).get("stale", 0)
         woke = f"; awake, it refused {stale} stale commands of A and ran {len(late)} still ones"
     stop_episode(rig)
-    last_state = _recorded_up_to(rig, "A", ch.STATE, before_ns=faulted)
+    last_state = _last_before(_log_times(_finished_episode(rig), ch.STATE.key("A")), faulted)
     gap_ms = (faulted - last_state) / 1e6
     name = "SIGKILL" if sig == signal.SIGKILL else "SIGSTOP for 2 s, then SIGCONT"
     bound = 50.0 if sig == signal.SIGKILL else SHORT_LEASE_MS + 100.0
@@ -150,12 +160,7 @@ def console_kill(rig: FaultRig) -> FaultResult:
 
     assert wait_until(lambda: held_at("A") is not None and held_at("B") is not None, 5.0, 0.01)
     held_ms = max((held_at(r) or killed) - killed for r in ("A", "B")) / 1e6
-    (partial,) = [p for p in DatasetLayout(Path(rig.console.dataset)).partial_files() if p.parent.name == "episodes"]
-    report = recover_partial(partial)
-    last = 0
-    with open(report.path, "rb") as stream:
-        for _, _, message in make_reader(stream).iter_messages(topics=[ch.TELEOP.key("A")]):
-            last = max(last, message.log_time)
+    last = max(_log_times(_recovered_episode(Path(rig.console.dataset)), ch.TELEOP.key("A")), default=0)
     return FaultResult(
         "console: SIGKILL",
         f"both robots holding (their watchdog) {held_ms:.0f} ms after",
@@ -230,12 +235,7 @@ def _stale_refused(rig: FaultRig) -> int:
 def _log_time_jumps_s(rig: FaultRig, robot: str) -> tuple[float, float]:
     """The largest steps forward and back between consecutive log times of the console's commands
     to `robot` in file order [s]: what a clock step does to the recorded timeline."""
-    (episode,) = sorted(Path(rig.console.dataset, "episodes").glob("*.mcap"))
-    assert not check_file(episode), check_file(episode)
-    times = []
-    with open(episode, "rb") as stream:
-        for _, _, message in make_reader(stream).iter_messages(topics=[ch.COMMAND.key(robot)], log_time_order=False):
-            times.append(message.log_time)
+    times = _log_times(_finished_episode(rig), ch.COMMAND.key(robot))
     steps = [(b - a) / 1e9 for a, b in itertools.pairwise(times)] or [0.0]
     return max(steps), min(steps)
 
@@ -311,13 +311,7 @@ def disk_full(rig: FaultRig) -> FaultResult:
     time.sleep(SETTLE_S)
     driven = [e for e in list(rig.robots.rx.executed["A"]) if e.header.stamp_ns > filled_ns + 0.5e9]
     filler.unlink()
-    (partial,) = [p for p in DatasetLayout(dataset).partial_files() if p.parent.name == "episodes"]
-    report = recover_partial(partial)
-    last = 0
-    with open(report.path, "rb") as stream:
-        for _, _, message in make_reader(stream).iter_messages(topics=[ch.STATE.key("A")]):
-            if message.log_time < filled_ns:
-                last = max(last, message.log_time)
+    last = _last_before(_log_times(_recovered_episode(dataset), ch.STATE.key("A")), filled_ns)
     lost_ms = (filled_ns - last) / 1e6
     return FaultResult(
         "the dataset's disk full",

@@ -20,10 +20,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from server.experiment.processes import free_port
+from server.protocol import topics as t
 from server.protocol.bus_config import BusConfig
 
 from .impaired_link import Impairment
-from .processes import BackendProcess, RobotClient, read_log, spawn_cli, stop_process, wait_until
+from .processes import BackendProcess, OperatorClient, RobotClient, read_log, spawn_cli, stop_process, wait_until
 
 START_S = 10.0
 POLICY_NODE = "pi-B"
@@ -136,6 +137,15 @@ class NamespacedStack:
         """A robot client in the root namespace, on the router in client mode."""
         backend = BackendProcess(self.router, "sim", None, "")
         return RobotClient(backend, config=BusConfig(connect=[self.router], mode="client"))
+
+    def operator_on(self, robots: RobotClient, name: str) -> OperatorClient:
+        """An operator client on `robots`' session once both robots are ready in the console and
+        the policy node is on the bus."""
+        robots.wait_ready()
+        operator = OperatorClient(robots.bus, name)
+        operator.wait_console(robots=("A", "B"))
+        assert wait_until(lambda: robots.bus.alive(t.Role.POLICY, POLICY_NODE), 30.0, 0.1), "the policy node joined"
+        return operator
 
 
 def client_of(endpoint: str) -> list[str]:

@@ -18,10 +18,9 @@ from datastore import channels as ch
 from datastore.catalog import check_file, list_episodes
 from harness.impaired_link import Impairment
 from harness.netns import POLICY_NODE, NamespacedStack, namespaced_stack, unavailable
-from harness.processes import first_executed_ns, stop_process, wait_until
+from harness.processes import first_executed_ns, stop_process
 from server.protocol import messages as m
 from server.protocol import topics as t
-from server.protocol.operator_client import OperatorClient
 
 pytestmark = pytest.mark.realtime
 
@@ -41,10 +40,7 @@ def lab(tmp_path: Path) -> Iterator[NamespacedStack]:
 def test_a_robot_is_driven_across_namespaces_through_the_router_over_a_lossy_link(lab: NamespacedStack) -> None:
     robots = lab.client()
     try:
-        robots.wait_ready()
-        operator = OperatorClient(robots.bus, "far-operator")
-        operator.wait_console(robots=("A", "B"))
-        assert wait_until(lambda: robots.bus.alive(t.Role.POLICY, POLICY_NODE), 30.0, 0.1), "the policy node joined"
+        operator = lab.operator_on(robots, "far-operator")
         assert operator.call("set_stage", stage="stage1").ok
         assert operator.call("take_control", robot="A", operator="Remy").ok
         assert operator.call("select_source", source="bus:rig").ok
